@@ -1,0 +1,1 @@
+"""Collect: build geo-referenced datasets from street-level panoramas."""

@@ -1,0 +1,75 @@
+"""Atomic file writes: a reader never sees a partial file, a crash never leaves one.
+
+Everything perloc writes goes through these helpers: the bytes go to a
+temporary file in the same folder, are flushed to disk, then renamed over the
+target (``os.replace`` is atomic on POSIX).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from perloc.errors import PerlocError
+
+TMP_SUFFIX = ".perloc-tmp"
+
+
+class OutputError(PerlocError):
+    """An output path that cannot be written."""
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TMP_SUFFIX)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write ({exc.strerror})") from None
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    return path
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: str | Path, obj: Any) -> Path:
+    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def encode_image(image: np.ndarray, ext: str, quality: int = 95) -> bytes:
+    params = [cv2.IMWRITE_JPEG_QUALITY, quality] if ext.lower() in (".jpg", ".jpeg") else []
+    ok, buf = cv2.imencode(ext, image, params)
+    if not ok:
+        raise OutputError(f"cannot encode an image as {ext}")
+    return buf.tobytes()
+
+
+def write_image(path: str | Path, image: np.ndarray, quality: int = 95) -> Path:
+    path = Path(path)
+    return atomic_write_bytes(path, encode_image(image, path.suffix or ".png", quality))
+
+
+def write_npy(path: str | Path, array: np.ndarray) -> Path:
+    buf = io.BytesIO()
+    np.save(buf, array, allow_pickle=False)
+    return atomic_write_bytes(path, buf.getvalue())

@@ -1,0 +1,320 @@
+"""Ray casting of a street scene into equirectangular panoramas with an exact depth model.
+
+The scene is made of what streets are made of: vertical textured rectangles
+(facades, shopfronts, signs, car sides, posts, tree crowns) standing on a
+ground plane whose material depends on the position (road, sidewalk, zebra
+crossing), under a sky. Vertical rectangles are rendered column by column: a
+column of an equirectangular image is a vertical half-plane of rays, which
+meets a vertical rectangle in one vertical segment, so each rectangle costs
+the pixels of its own angular extent and nothing else.
+
+Along with the image, the renderer returns the depth model of what it drew:
+the plane index of every cell of a label grid and each plane's normal and
+distance in the panorama frame (x right, y forward, z up), i.e. exactly what
+:mod:`perloc.collect.depth` decodes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from perloc.collect.depth import DepthModel
+from perloc.collect.panorama import equirect_angles
+
+LABEL_GRID = (512, 256)  # width, height, as served by Street View
+
+
+@dataclass
+class Walls:
+    """Vertical textured rectangles, as parallel arrays (one row per rectangle).
+
+    Endpoints ``(x0, y0)``-``(x1, y1)`` of the bottom edge in world metres
+    (east, north), bottom and top heights ``z0``, ``z1``; ``texture`` indexes the
+    atlas; ``tex_u``/``tex_v`` are the metres one texture repeat covers;
+    ``u_offset`` shifts the texture along the wall (so that a module does not
+    always start at the corner); ``shade`` multiplies the colour.
+    """
+
+    x0: np.ndarray
+    y0: np.ndarray
+    x1: np.ndarray
+    y1: np.ndarray
+    z0: np.ndarray
+    z1: np.ndarray
+    texture: np.ndarray
+    tex_u: np.ndarray
+    tex_v: np.ndarray
+    u_offset: np.ndarray
+    shade: np.ndarray
+
+    @classmethod
+    def from_rows(cls, rows: list[tuple]) -> Walls:
+        """Build from tuples (x0, y0, x1, y1, z0, z1, texture, tex_u, tex_v, u_offset, shade)."""
+        cols = list(zip(*rows, strict=True)) if rows else [()] * 11
+        ints = {6}
+        return cls(*[np.asarray(c, dtype=np.int32 if i in ints else np.float64)
+                     for i, c in enumerate(cols)])
+
+    def __len__(self) -> int:
+        return int(self.x0.shape[0])
+
+    def subset(self, index: np.ndarray) -> Walls:
+        return Walls(*[getattr(self, f)[index] for f in self.__dataclass_fields__])
+
+    def concat(self, other: Walls) -> Walls:
+        return Walls(*[np.concatenate([getattr(self, f), getattr(other, f)])
+                       for f in self.__dataclass_fields__])
+
+
+# ground(x, y) -> texture index per point, and metres per texture repeat
+GroundFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass
+class Lighting:
+    """Illumination of one capture: sun direction, colours, exposure."""
+
+    sun_azimuth: float = 135.0  # compass degrees the light comes from
+    sun_elevation: float = 45.0
+    ambient: float = 0.55
+    diffuse: float = 0.45
+    tint: tuple[float, float, float] = (1.0, 1.0, 1.0)  # BGR multipliers
+    exposure: float = 1.0
+    sky_top: tuple[int, int, int] = (200, 140, 90)  # BGR
+    sky_horizon: tuple[int, int, int] = (235, 215, 200)
+    cloud_cover: float = 0.3
+    cloud_seed: int = 0
+
+
+@dataclass
+class Scene:
+    walls: Walls
+    atlas: np.ndarray  # (n_textures * T, T, 3) uint8, texture k at rows k*T..(k+1)*T
+    ground: GroundFn
+    ground_repeat: float = 2.0  # metres per repeat of ground textures
+    texture_size: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.texture_size = int(self.atlas.shape[1])
+
+
+@dataclass
+class _Buffers:
+    rng: np.ndarray  # distance along the ray, inf = nothing
+    wall: np.ndarray  # wall index, -1 = ground or sky
+    u: np.ndarray  # texture coordinate along the wall (repeats)
+    v: np.ndarray  # texture coordinate down the wall (repeats)
+
+
+def _pano_axes(heading: float) -> tuple[np.ndarray, np.ndarray]:
+    """World (east, north) unit vectors of the panorama's right (x) and forward (y) axes."""
+    h = math.radians(heading)
+    return np.array([math.cos(h), -math.sin(h)]), np.array([math.sin(h), math.cos(h)])
+
+
+def _cast_walls(walls: Walls, cam: np.ndarray, heading: float, width: int, height: int,
+                with_texture: bool) -> _Buffers:
+    lam, phi = equirect_angles(width, height)
+    tan_phi = np.tan(phi)
+    inv_cos_phi = 1.0 / np.cos(phi)
+    buf = _Buffers(np.full((height, width), np.inf), np.full((height, width), -1, np.int32),
+                   np.zeros((height, width), np.float32), np.zeros((height, width), np.float32))
+    right, fwd = _pano_axes(heading)
+    # endpoints in the panorama frame (horizontal part)
+    p0 = np.stack([walls.x0 - cam[0], walls.y0 - cam[1]], -1)
+    p1 = np.stack([walls.x1 - cam[0], walls.y1 - cam[1]], -1)
+    a0 = np.arctan2(p0 @ right, p0 @ fwd)
+    a1 = np.arctan2(p1 @ right, p1 @ fwd)
+    col_step = 2 * np.pi / width
+    for k in range(len(walls)):
+        lo, hi = a0[k], a1[k]
+        span = (hi - lo + np.pi) % (2 * np.pi) - np.pi  # signed shorter arc
+        if span < 0:
+            lo, span = hi, -span
+        if span < 1e-9:
+            continue
+        c_start = math.floor((lo + np.pi) / col_step - 0.5)
+        c_end = math.ceil((lo + span + np.pi) / col_step - 0.5)
+        cols = np.arange(c_start, c_end + 1) % width
+        lam_c = lam[cols]
+        # horizontal ray direction in world coordinates for each column
+        dx = np.sin(lam_c)[:, None] * right[None, :] + np.cos(lam_c)[:, None] * fwd[None, :]
+        e = p1[k] - p0[k]
+        # solve p0 + s e = t d  (2x2) for s, t per column
+        det = dx[:, 0] * (-e[1]) - dx[:, 1] * (-e[0])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_h = (p0[k, 0] * (-e[1]) - p0[k, 1] * (-e[0])) / det
+            s = (dx[:, 0] * p0[k, 1] - dx[:, 1] * p0[k, 0]) / det
+        ok = (t_h > 1e-3) & (s >= 0) & (s <= 1) & np.isfinite(t_h)
+        if not ok.any():
+            continue
+        cols, t_h, s = cols[ok], t_h[ok], s[ok]
+        # rows: z = cam_z + t_h * tan(phi) within [z0, z1]
+        # the extreme elevations are reached at the nearest or the farthest column
+        near, far = t_h.min(), t_h.max()
+        top = max(np.arctan((walls.z1[k] - cam[2]) / near), np.arctan((walls.z1[k] - cam[2]) / far))
+        bot = min(np.arctan((walls.z0[k] - cam[2]) / near), np.arctan((walls.z0[k] - cam[2]) / far))
+        r_start = max(0, math.floor((np.pi / 2 - top) / np.pi * height - 0.5))
+        r_end = min(height - 1, math.ceil((np.pi / 2 - bot) / np.pi * height - 0.5))
+        if r_end < r_start:
+            continue
+        rows = np.arange(r_start, r_end + 1)
+        z = cam[2] + t_h[None, :] * tan_phi[rows, None]
+        rng = t_h[None, :] * inv_cos_phi[rows, None]
+        block = np.ix_(rows, cols)
+        hit = (z >= walls.z0[k]) & (z <= walls.z1[k]) & (rng < buf.rng[block])
+        if not hit.any():
+            continue
+        buf.rng[block] = np.where(hit, rng, buf.rng[block])
+        buf.wall[block] = np.where(hit, k, buf.wall[block])
+        if with_texture:
+            length = float(np.hypot(*(p1[k] - p0[k])))
+            u = (s * length + walls.u_offset[k]) / walls.tex_u[k]
+            v = (walls.z1[k] - z) / walls.tex_v[k]
+            buf.u[block] = np.where(hit, u[None, :], buf.u[block])
+            buf.v[block] = np.where(hit, v, buf.v[block])
+    return buf
+
+
+def _ground_range(cam_z: float, height: int) -> np.ndarray:
+    _, phi = equirect_angles(1, height)
+    with np.errstate(divide="ignore"):
+        r = np.where(phi < 0, cam_z / -np.sin(phi), np.inf)
+    return r
+
+
+def render_panorama(scene: Scene, cam: tuple[float, float, float], heading: float,
+                    width: int, height: int, lighting: Lighting | None = None,
+                    label_grid: tuple[int, int] = LABEL_GRID) -> tuple[np.ndarray, DepthModel]:
+    """Render the equirectangular image (BGR uint8) seen from ``cam`` and its depth model.
+
+    ``cam`` is (east, north, height above ground) in metres; ``heading`` the
+    compass direction of the image's centre column.
+    """
+    lighting = lighting or Lighting()
+    cam_arr = np.asarray(cam, dtype=np.float64)
+    buf = _cast_walls(scene.walls, cam_arr, heading, width, height, with_texture=True)
+    image = _shade(scene, buf, cam_arr, heading, width, height, lighting)
+    model = depth_model(scene, cam_arr, heading, label_grid)
+    return image, model
+
+
+def depth_model(scene: Scene, cam: np.ndarray, heading: float,
+                grid: tuple[int, int] = LABEL_GRID) -> DepthModel:
+    """The plane depth model (labels + planes) of the scene seen from ``cam``."""
+    gw, gh = grid
+    buf = _cast_walls(scene.walls, cam, heading, gw, gh, with_texture=False)
+    ground = np.broadcast_to(_ground_range(cam[2], gh)[:, None], (gh, gw))
+    labels = np.zeros((gh, gw), np.int32)
+    labels[ground < buf.rng] = 1
+    planes = [np.zeros(4, np.float32), np.array([0, 0, -1, cam[2]], np.float32)]
+    visible = np.unique(buf.wall[(buf.wall >= 0) & (buf.rng <= ground)])
+    right, fwd = _pano_axes(heading)
+    walls = scene.walls
+    # Coplanar walls (a facade made of modules, a sign on its wall) share a plane.
+    plane_index: dict[tuple, int] = {}
+    wall_label = np.zeros(len(walls), np.int32)
+    for k in visible:
+        e = np.array([walls.x1[k] - walls.x0[k], walls.y1[k] - walls.y0[k]])
+        n_world = np.array([e[1], -e[0]]) / np.hypot(*e)
+        rel = np.array([walls.x0[k] - cam[0], walls.y0[k] - cam[1]])
+        d = float(n_world @ rel)
+        if d < 0:
+            n_world, d = -n_world, -d
+        n = np.array([n_world @ right, n_world @ fwd, 0.0], np.float32)
+        key = (round(float(n[0]), 4), round(float(n[1]), 4), round(d, 3))
+        if key not in plane_index:
+            if len(planes) >= 255:
+                continue  # the one-byte label format: leave the rest unlabelled
+            plane_index[key] = len(planes)
+            planes.append(np.array([n[0], n[1], 0.0, d], np.float32))
+        wall_label[k] = plane_index[key]
+    hit = (buf.wall >= 0) & (buf.rng <= ground)
+    labels[hit] = wall_label[buf.wall[hit]]
+    return DepthModel(labels=labels.astype(np.uint8), planes=np.stack(planes))
+
+
+def _shade(scene: Scene, buf: _Buffers, cam: np.ndarray, heading: float, width: int,
+           height: int, light: Lighting) -> np.ndarray:
+    lam, phi = equirect_angles(width, height)
+    t = scene.texture_size
+    ground_rng = np.broadcast_to(_ground_range(cam[2], height)[:, None], (height, width))
+    is_wall = buf.wall >= 0
+    is_ground = ~is_wall & np.isfinite(ground_rng)
+    is_ground |= is_wall & (ground_rng < buf.rng)
+    is_wall &= ~is_ground
+    map_x = np.zeros((height, width), np.float32)
+    map_y = np.zeros((height, width), np.float32)
+    shade = np.zeros((height, width), np.float32)
+    # walls
+    w_idx = buf.wall[is_wall]
+    walls = scene.walls
+    map_x[is_wall] = (buf.u[is_wall] % 1.0) * (t - 1)
+    map_y[is_wall] = walls.texture[w_idx] * t + (buf.v[is_wall] % 1.0) * (t - 1)
+    sun_az = math.radians(light.sun_azimuth)
+    sun = np.array([math.sin(sun_az), math.cos(sun_az)])
+    sun *= math.cos(math.radians(light.sun_elevation))
+    ex, ey = walls.x1 - walls.x0, walls.y1 - walls.y0
+    norm = np.hypot(ex, ey)
+    nx, ny = ey / norm, -ex / norm
+    # face the camera-side normal: the side of the wall the camera sees
+    side = np.sign((cam[0] - walls.x0) * nx + (cam[1] - walls.y0) * ny)
+    lambert = np.clip((nx * sun[0] + ny * sun[1]) * side, 0, None)
+    wall_light = (light.ambient + light.diffuse * lambert) * walls.shade
+    shade[is_wall] = wall_light[w_idx]
+    # ground
+    right, fwd = _pano_axes(heading)
+    g = np.nonzero(is_ground)
+    r = ground_rng[g] * np.cos(phi[g[0]])
+    gx = cam[0] + r * (np.sin(lam[g[1]]) * right[0] + np.cos(lam[g[1]]) * fwd[0])
+    gy = cam[1] + r * (np.sin(lam[g[1]]) * right[1] + np.cos(lam[g[1]]) * fwd[1])
+    gtex = scene.ground(gx, gy)
+    rep = scene.ground_repeat
+    map_x[g] = ((gx / rep) % 1.0) * (t - 1)
+    map_y[g] = gtex * t + ((gy / rep) % 1.0) * (t - 1)
+    shade[g] = light.ambient + light.diffuse * math.sin(math.radians(light.sun_elevation))
+    image = cv2.remap(scene.atlas, map_x, map_y, cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_REPLICATE)
+    image = image.astype(np.float32) * shade[..., None]
+    # sky
+    sky = ~is_wall & ~is_ground
+    if sky.any():
+        image[sky] = _sky(lam, phi, light, sky)
+    image *= np.asarray(light.tint, np.float32) * light.exposure
+    return np.clip(image, 0, 255).astype(np.uint8)
+
+
+def _sky(lam: np.ndarray, phi: np.ndarray, light: Lighting, mask: np.ndarray) -> np.ndarray:
+    rows, cols = np.nonzero(mask)
+    elev = np.clip(phi[rows] / (np.pi / 2), 0, 1)[:, None]
+    top = np.asarray(light.sky_top, np.float32)
+    hor = np.asarray(light.sky_horizon, np.float32)
+    colour = hor * (1 - elev) + top * elev
+    if light.cloud_cover > 0:
+        noise = _cloud_noise(light.cloud_seed)
+        n_h, n_w = noise.shape
+        cx = ((lam[cols] + np.pi) / (2 * np.pi) * n_w).astype(np.int64) % n_w
+        cy = np.clip((elev[:, 0] * (n_h - 1)).astype(np.int64), 0, n_h - 1)
+        cloud = np.clip((noise[cy, cx] - (1 - light.cloud_cover)) * 3, 0, 1)[:, None]
+        colour = colour * (1 - cloud) + np.float32(235) * cloud
+    return colour
+
+
+_CLOUDS: dict[int, np.ndarray] = {}
+
+
+def _cloud_noise(seed: int) -> np.ndarray:
+    """Smooth noise in [0, 1] over (elevation, azimuth), cached per seed."""
+    if seed not in _CLOUDS:
+        rng = np.random.default_rng(seed)
+        acc = np.zeros((128, 1024), np.float32)
+        for octave, amp in ((8, 0.5), (32, 0.3), (128, 0.2)):
+            small = rng.random((max(2, octave // 8), octave)).astype(np.float32)
+            acc += amp * cv2.resize(small, (1024, 128), interpolation=cv2.INTER_CUBIC)
+        _CLOUDS[seed] = (acc - acc.min()) / (acc.max() - acc.min() + 1e-9)
+    return _CLOUDS[seed]

@@ -1,0 +1,147 @@
+"""Procedural textures for the synthetic city, drawn with OpenCV from a seed.
+
+Rich in corners and blobs on purpose, so that local features find hundreds of
+stable keypoints per view: window grids with frames and curtains, doors,
+brick and stone, shop signs with text, logos, road and sidewalk materials.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+SIZE = 256  # pixels per texture side
+
+FONTS = (cv2.FONT_HERSHEY_SIMPLEX, cv2.FONT_HERSHEY_DUPLEX, cv2.FONT_HERSHEY_TRIPLEX,
+         cv2.FONT_HERSHEY_COMPLEX)
+WORDS = ("CAFE", "BAKERY", "HOTEL", "PHARMACY", "BOOKS", "BAR", "MARKET", "BANK", "SHOES",
+         "PIZZA", "FLOWERS", "OPTIC", "SALON", "TAXI", "KIOSK", "DELI", "GALLERY", "MUSIC")
+
+
+def _noise(rng: np.random.Generator, size: int, scale: int, amp: float) -> np.ndarray:
+    small = rng.normal(0, 1, (max(2, size // scale), max(2, size // scale))).astype(np.float32)
+    return cv2.resize(small, (size, size), interpolation=cv2.INTER_CUBIC) * amp
+
+
+def _base(rng: np.random.Generator, colour: np.ndarray, grain: float = 10) -> np.ndarray:
+    img = np.empty((SIZE, SIZE, 3), np.float32)
+    img[:] = colour
+    img += _noise(rng, SIZE, 8, grain)[..., None]
+    img += rng.normal(0, grain / 3, (SIZE, SIZE, 1))
+    return _finish(img)
+
+
+def _finish(img: np.ndarray) -> np.ndarray:
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def facade(rng: np.random.Generator) -> np.ndarray:
+    """One storey-by-bay module of a facade: wall material, a window, sometimes a balcony."""
+    wall = rng.uniform(90, 220, 3)
+    img = _base(rng, wall, grain=12)
+    if rng.random() < 0.4:  # brick courses
+        for y in range(0, SIZE, 16):
+            cv2.line(img, (0, y), (SIZE, y), tuple(float(c) for c in wall * 0.7), 1)
+            off = 0 if (y // 16) % 2 else 16
+            for x in range(off, SIZE, 32):
+                cv2.line(img, (x, y), (x, y + 16), tuple(float(c) for c in wall * 0.7), 1)
+    ww, wh = int(rng.uniform(0.35, 0.55) * SIZE), int(rng.uniform(0.45, 0.65) * SIZE)
+    x0, y0 = (SIZE - ww) // 2, int(SIZE * 0.18)
+    frame = rng.uniform(20, 240, 3)
+    glass = rng.uniform(30, 90, 3)
+    cv2.rectangle(img, (x0 - 8, y0 - 8), (x0 + ww + 8, y0 + wh + 8), frame.tolist(), -1)
+    cv2.rectangle(img, (x0, y0), (x0 + ww, y0 + wh), glass.tolist(), -1)
+    # reflections and curtains make windows differ
+    if rng.random() < 0.6:
+        cx = x0 + int(rng.uniform(0.1, 0.6) * ww)
+        cv2.rectangle(img, (x0, y0), (cx, y0 + wh), rng.uniform(120, 230, 3).tolist(), -1)
+    cv2.line(img, (x0 + ww // 2, y0), (x0 + ww // 2, y0 + wh), frame.tolist(), 4)
+    cv2.line(img, (x0, y0 + wh // 3), (x0 + ww, y0 + wh // 3), frame.tolist(), 4)
+    cv2.rectangle(img, (x0 - 14, y0 + wh + 8), (x0 + ww + 14, y0 + wh + 18),
+                  (wall * 0.6).tolist(), -1)  # sill
+    if rng.random() < 0.35:  # balcony railing
+        by = y0 + int(wh * 0.7)
+        rail = rng.uniform(10, 80, 3).tolist()
+        cv2.rectangle(img, (x0 - 20, by), (x0 + ww + 20, by + 6), rail, -1)
+        for x in range(x0 - 20, x0 + ww + 21, 12):
+            cv2.line(img, (x, by), (x, y0 + wh + 20), rail, 2)
+    return _finish(img)
+
+
+def shopfront(rng: np.random.Generator, word: str | None = None,
+              colour: np.ndarray | None = None) -> np.ndarray:
+    """A ground-floor shop: a sign board with text, a display window and a door."""
+    wall = rng.uniform(60, 200, 3)
+    img = _base(rng, wall, grain=8)
+    board = colour if colour is not None else rng.uniform(0, 255, 3)
+    cv2.rectangle(img, (0, 10), (SIZE, 70), board.tolist(), -1)
+    word = word or WORDS[int(rng.integers(len(WORDS)))]
+    font = FONTS[int(rng.integers(len(FONTS)))]
+    scale = min(1.6, 7.5 / max(len(word), 1))
+    text_colour = (255 - board).tolist()
+    (tw, th), _ = cv2.getTextSize(word, font, scale, 3)
+    cv2.putText(img, word, ((SIZE - tw) // 2, 40 + th // 2), font, scale, text_colour, 3,
+                cv2.LINE_AA)
+    cv2.rectangle(img, (14, 88), (150, 240), rng.uniform(20, 70, 3).tolist(), -1)
+    for _ in range(int(rng.integers(3, 8))):  # goods in the window
+        x, y = int(rng.integers(20, 140)), int(rng.integers(150, 235))
+        cv2.circle(img, (x, y), int(rng.integers(4, 14)), rng.uniform(0, 255, 3).tolist(), -1)
+    cv2.rectangle(img, (172, 96), (236, 256), rng.uniform(20, 120, 3).tolist(), -1)
+    cv2.circle(img, (226, 180), 4, (40, 200, 230), -1)
+    return _finish(img)
+
+
+def logo_shopfront(colour: np.ndarray, word: str, seed: int) -> np.ndarray:
+    """The chain store that repeats across the city (a confuser): identical everywhere."""
+    rng = np.random.default_rng(seed)
+    img = shopfront(rng, word=word, colour=colour)
+    cv2.circle(img, (200, 150), 30, colour.tolist(), -1)
+    cv2.circle(img, (200, 150), 18, (255, 255, 255), -1)
+    cv2.line(img, (182, 150), (218, 150), colour.tolist(), 5)
+    return _finish(img)
+
+
+def asphalt(rng: np.random.Generator) -> np.ndarray:
+    img = _base(rng, np.array([75, 75, 78]), grain=14)
+    for _ in range(40):
+        x, y = rng.integers(0, SIZE, 2)
+        cv2.circle(img, (int(x), int(y)), int(rng.integers(1, 4)), rng.uniform(40, 120, 3).tolist(),
+                   -1)
+    return _finish(img)
+
+
+def sidewalk(rng: np.random.Generator) -> np.ndarray:
+    img = _base(rng, rng.uniform(140, 190, 3), grain=10)
+    for i in range(0, SIZE, 64):
+        cv2.line(img, (i, 0), (i, SIZE), (90, 90, 90), 2)
+        cv2.line(img, (0, i), (SIZE, i), (90, 90, 90), 2)
+    return _finish(img)
+
+
+def zebra(rng: np.random.Generator) -> np.ndarray:
+    img = asphalt(rng)
+    img[:, : SIZE // 2] = _finish(225 + rng.normal(0, 6, (SIZE, SIZE // 2, 1)))
+    return _finish(img)
+
+
+def foliage(rng: np.random.Generator, season: float = 0.0) -> np.ndarray:
+    """Tree crown: green in summer (season 0) turning orange/bare towards 1."""
+    green = np.array([40, 120, 50]) * (1 - season) + np.array([30, 110, 190]) * season
+    img = _base(rng, green, grain=25)
+    for _ in range(300):
+        x, y = rng.integers(0, SIZE, 2)
+        cv2.circle(img, (int(x), int(y)), int(rng.integers(2, 7)),
+                   (green * rng.uniform(0.6, 1.4)).tolist(), -1)
+    return _finish(img)
+
+
+def car(rng: np.random.Generator) -> np.ndarray:
+    body = rng.uniform(20, 230, 3)
+    img = _base(rng, np.array([110, 110, 110]), grain=4)
+    cv2.rectangle(img, (0, 90), (SIZE, 220), body.tolist(), -1)
+    cv2.rectangle(img, (40, 20), (216, 95), body.tolist(), -1)
+    cv2.rectangle(img, (55, 30), (200, 88), (60, 50, 40), -1)
+    for cx in (60, 196):
+        cv2.circle(img, (cx, 215), 34, (20, 20, 20), -1)
+        cv2.circle(img, (cx, 215), 14, (160, 160, 160), -1)
+    return _finish(img)
