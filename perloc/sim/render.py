@@ -25,6 +25,7 @@ import numpy as np
 
 from perloc.collect.depth import DepthModel
 from perloc.collect.panorama import equirect_angles
+from perloc.sim.textures import ATLAS_COLUMNS
 
 LABEL_GRID = (512, 256)  # width, height, as served by Street View
 
@@ -77,7 +78,7 @@ GroundFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 @dataclass
 class Lighting:
-    """Illumination of one capture: sun direction, colours, exposure."""
+    """Illumination of one capture: sun direction, colours, exposure, night glow."""
 
     sun_azimuth: float = 135.0  # compass degrees the light comes from
     sun_elevation: float = 45.0
@@ -89,18 +90,42 @@ class Lighting:
     sky_horizon: tuple[int, int, int] = (235, 215, 200)
     cloud_cover: float = 0.3
     cloud_seed: int = 0
+    glow: float = 0.0  # strength of lit windows and signs (night)
+    glow_colour: tuple[int, int, int] = (120, 200, 255)  # BGR, warm light
+
+
+MIP_LEVELS = 3  # texture detail levels, each a quarter of the previous side
 
 
 @dataclass
 class Scene:
+    """Walls, a ground plane and textures.
+
+    ``atlas`` lays square textures of side T out in rows of
+    :data:`~perloc.sim.textures.ATLAS_COLUMNS` (texture k at column k % C, row k // C);
+    ``emission`` (same layout, one channel) says where a texture glows at night.
+    """
+
     walls: Walls
-    atlas: np.ndarray  # (n_textures * T, T, 3) uint8, texture k at rows k*T..(k+1)*T
+    atlas: np.ndarray
     ground: GroundFn
+    emission: np.ndarray | None = None
     ground_repeat: float = 2.0  # metres per repeat of ground textures
     texture_size: int = field(init=False)
+    levels: list[tuple[np.ndarray, np.ndarray]] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        self.texture_size = int(self.atlas.shape[1])
+        self.texture_size = int(self.atlas.shape[1]) // ATLAS_COLUMNS
+        if self.emission is None:
+            self.emission = np.zeros(self.atlas.shape[:2], np.uint8)
+        # Pre-filtered copies for distant surfaces: sampling the full texture
+        # there would alias into noise that no real camera sees.
+        self.levels = [(self.atlas, self.emission)]
+        for level in range(1, MIP_LEVELS):
+            f = 4**level
+            size = (self.atlas.shape[1] // f, self.atlas.shape[0] // f)
+            self.levels.append((cv2.resize(self.atlas, size, interpolation=cv2.INTER_AREA),
+                                cv2.resize(self.emission, size, interpolation=cv2.INTER_AREA)))
 
 
 @dataclass
@@ -243,50 +268,97 @@ def _shade(scene: Scene, buf: _Buffers, cam: np.ndarray, heading: float, width: 
            height: int, light: Lighting) -> np.ndarray:
     lam, phi = equirect_angles(width, height)
     t = scene.texture_size
-    ground_rng = np.broadcast_to(_ground_range(cam[2], height)[:, None], (height, width))
+    ground_rng = _ground_range(cam[2], height)
     is_wall = buf.wall >= 0
-    is_ground = ~is_wall & np.isfinite(ground_rng)
-    is_ground |= is_wall & (ground_rng < buf.rng)
+    is_ground = (ground_rng[:, None] < buf.rng) & np.isfinite(ground_rng)[:, None]
     is_wall &= ~is_ground
-    map_x = np.zeros((height, width), np.float32)
-    map_y = np.zeros((height, width), np.float32)
-    shade = np.zeros((height, width), np.float32)
-    # walls
-    w_idx = buf.wall[is_wall]
     walls = scene.walls
-    map_x[is_wall] = (buf.u[is_wall] % 1.0) * (t - 1)
-    map_y[is_wall] = walls.texture[w_idx] * t + (buf.v[is_wall] % 1.0) * (t - 1)
+    right, fwd = _pano_axes(heading)
+    pixel_angle = 2 * np.pi / width
+
+    # per surface pixel: texture index, fractional texture coordinates, light, footprint
+    wr, wc = np.nonzero(is_wall)
+    w_idx = buf.wall[wr, wc]
+    tex = [walls.texture[w_idx]]
+    fu = [buf.u[wr, wc] % 1.0]
+    fv = [buf.v[wr, wc] % 1.0]
     sun_az = math.radians(light.sun_azimuth)
     sun = np.array([math.sin(sun_az), math.cos(sun_az)])
     sun *= math.cos(math.radians(light.sun_elevation))
     ex, ey = walls.x1 - walls.x0, walls.y1 - walls.y0
     norm = np.hypot(ex, ey)
     nx, ny = ey / norm, -ex / norm
-    # face the camera-side normal: the side of the wall the camera sees
+    # the side of the wall the camera sees is the lit or the shaded one
     side = np.sign((cam[0] - walls.x0) * nx + (cam[1] - walls.y0) * ny)
     lambert = np.clip((nx * sun[0] + ny * sun[1]) * side, 0, None)
     wall_light = (light.ambient + light.diffuse * lambert) * walls.shade
-    shade[is_wall] = wall_light[w_idx]
-    # ground
-    right, fwd = _pano_axes(heading)
-    g = np.nonzero(is_ground)
-    r = ground_rng[g] * np.cos(phi[g[0]])
-    gx = cam[0] + r * (np.sin(lam[g[1]]) * right[0] + np.cos(lam[g[1]]) * fwd[0])
-    gy = cam[1] + r * (np.sin(lam[g[1]]) * right[1] + np.cos(lam[g[1]]) * fwd[1])
-    gtex = scene.ground(gx, gy)
+    shade = [wall_light[w_idx]]
+    # obliqueness: |cos| between the ray and the wall normal
+    dir_x = np.sin(lam[wc]) * right[0] + np.cos(lam[wc]) * fwd[0]
+    dir_y = np.sin(lam[wc]) * right[1] + np.cos(lam[wc]) * fwd[1]
+    cos_inc = np.abs(dir_x * nx[w_idx] + dir_y * ny[w_idx]) * np.cos(phi[wr])
+    texel = walls.tex_u[w_idx] / t
+    foot = [buf.rng[wr, wc] * pixel_angle / np.maximum(cos_inc, 0.05) / texel]
+
+    gr, gc = np.nonzero(is_ground)
+    r_h = ground_rng[gr] * np.cos(phi[gr])
+    gx = cam[0] + r_h * (np.sin(lam[gc]) * right[0] + np.cos(lam[gc]) * fwd[0])
+    gy = cam[1] + r_h * (np.sin(lam[gc]) * right[1] + np.cos(lam[gc]) * fwd[1])
     rep = scene.ground_repeat
-    map_x[g] = ((gx / rep) % 1.0) * (t - 1)
-    map_y[g] = gtex * t + ((gy / rep) % 1.0) * (t - 1)
-    shade[g] = light.ambient + light.diffuse * math.sin(math.radians(light.sun_elevation))
-    image = cv2.remap(scene.atlas, map_x, map_y, cv2.INTER_LINEAR,
-                      borderMode=cv2.BORDER_REPLICATE)
-    image = image.astype(np.float32) * shade[..., None]
-    # sky
+    tex.append(np.asarray(scene.ground(gx, gy), np.int64))
+    fu.append((gx / rep) % 1.0)
+    fv.append((gy / rep) % 1.0)
+    shade.append(np.full(gr.shape, light.ambient + light.diffuse
+                         * math.sin(math.radians(max(light.sun_elevation, 0.0)))))
+    foot.append(ground_rng[gr] * pixel_angle / np.maximum(-np.sin(phi[gr]), 0.05) / (rep / t))
+
+    rows = np.concatenate([wr, gr])
+    cols = np.concatenate([wc, gc])
+    tex_all = np.concatenate(tex)
+    fu_all, fv_all = np.concatenate(fu), np.concatenate(fv)
+    level = np.clip(np.floor(np.log(np.maximum(np.concatenate(foot), 1e-9)) / np.log(4) + 0.5),
+                    0, MIP_LEVELS - 1).astype(np.int8)
+    colour = np.empty((rows.size, 3), np.float32)
+    glow = np.empty(rows.size, np.float32)
+    tex_col = (tex_all % ATLAS_COLUMNS).astype(np.float32)
+    tex_row = (tex_all // ATLAS_COLUMNS).astype(np.float32)
+    for lv, (atlas, emission) in enumerate(scene.levels):
+        sel = np.nonzero(level == lv)[0]
+        if sel.size == 0:
+            continue
+        tl = atlas.shape[1] // ATLAS_COLUMNS
+        mx = _chunked(tex_col[sel] * tl + fu_all[sel] * (tl - 1))
+        my = _chunked(tex_row[sel] * tl + fv_all[sel] * (tl - 1))
+        sampled = cv2.remap(atlas, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        colour[sel] = sampled.reshape(-1, 3)[: sel.size]
+        if light.glow > 0:
+            lit = cv2.remap(emission, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            glow[sel] = lit.reshape(-1)[: sel.size]
+    if light.glow > 0:
+        # lit glass shows what is behind it, warmed by the light
+        lit = (glow * (light.glow / 255.0))[:, None]
+        colour = colour * (np.concatenate(shade).astype(np.float32)[:, None] + lit * 1.2)
+        colour += lit * np.asarray(light.glow_colour, np.float32) * 0.5
+    else:
+        colour *= np.concatenate(shade).astype(np.float32)[:, None]
+    image = np.empty((height, width, 3), np.float32)
+    image[rows, cols] = colour
     sky = ~is_wall & ~is_ground
     if sky.any():
         image[sky] = _sky(lam, phi, light, sky)
     image *= np.asarray(light.tint, np.float32) * light.exposure
     return np.clip(image, 0, 255).astype(np.uint8)
+
+
+_CHUNK = 4096
+
+
+def _chunked(values: np.ndarray) -> np.ndarray:
+    """A 1-D list of coordinates as a 2-D float32 map (OpenCV's remap limits each side)."""
+    n = values.size
+    out = np.zeros(-(-n // _CHUNK) * _CHUNK, np.float32)
+    out[:n] = values
+    return out.reshape(-1, _CHUNK)
 
 
 def _sky(lam: np.ndarray, phi: np.ndarray, light: Lighting, mask: np.ndarray) -> np.ndarray:

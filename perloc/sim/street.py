@@ -1,7 +1,7 @@
 """A single straight street with buildings on both sides: the smallest scene.
 
-Used by the first demo and by tests that need a panorama with a known depth
-model; the city (:mod:`perloc.sim.city`) is built from the same parts.
+Used by tests that need a panorama with a known depth model; the city
+(:mod:`perloc.sim.city`) is built from the same parts.
 """
 
 from __future__ import annotations
@@ -12,16 +12,15 @@ from perloc.sim import textures
 from perloc.sim.render import Scene, Walls
 
 
-def build_atlas(tiles: list[np.ndarray]) -> np.ndarray:
-    """Stack square textures into one atlas (texture k at rows k*T..(k+1)*T)."""
-    return np.concatenate(tiles, axis=0)
-
-
 def street_scene(seed: int = 0, length: float = 120.0, road: float = 10.0,
                  sidewalk: float = 3.0) -> Scene:
-    """A north-south street centred on x = 0, from y = -length/2 to length/2."""
+    """A north-south street centred on x = 0, from y = -length/2 to length/2.
+
+    The facades stand at x = +-(road / 2 + sidewalk).
+    """
     rng = np.random.default_rng(seed)
-    tiles = [textures.asphalt(rng), textures.sidewalk(rng)]
+    book = textures.TextureBook()
+    road_tex, walk_tex = book.add(textures.asphalt(rng)), book.add(textures.sidewalk(rng))
     rows = []
     half = road / 2 + sidewalk
     for side in (-1, 1):
@@ -31,17 +30,15 @@ def street_scene(seed: int = 0, length: float = 120.0, road: float = 10.0,
             height = float(rng.uniform(9, 24))
             x = side * half
             y0, y1 = (y, y + frontage) if side < 0 else (y + frontage, y)
-            shop = len(tiles)
-            tiles.append(textures.shopfront(rng))
-            module = len(tiles)
-            tiles.append(textures.facade(rng))
+            shop = book.add(textures.shopfront(rng))
+            module = book.add(textures.facade(rng))
             bay = float(rng.uniform(2.8, 4.0))
             rows.append((x, y0, x, y1, 0.0, 4.0, shop, frontage, 4.0, 0.0, 1.0))
             rows.append((x, y0, x, y1, 4.0, height, module, bay, 3.2, 0.0, 1.0))
             y += frontage
-    atlas = build_atlas(tiles)
 
     def ground(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
-        return np.where(np.abs(gx) < road / 2, 0, 1)
+        return np.where(np.abs(gx) < road / 2, road_tex, walk_tex)
 
-    return Scene(walls=Walls.from_rows(rows), atlas=atlas, ground=ground)
+    return Scene(walls=Walls.from_rows(rows), atlas=book.atlas(), ground=ground,
+                 emission=book.emission())

@@ -35,8 +35,11 @@ def _finish(img: np.ndarray) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-def facade(rng: np.random.Generator) -> np.ndarray:
-    """One storey-by-bay module of a facade: wall material, a window, sometimes a balcony."""
+def facade(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """One storey-by-bay module of a facade: wall material, a window, sometimes a balcony.
+
+    Returns the image and its emission mask (the window glass, lit at night).
+    """
     wall = rng.uniform(90, 220, 3)
     img = _base(rng, wall, grain=12)
     if rng.random() < 0.4:  # brick courses
@@ -51,6 +54,9 @@ def facade(rng: np.random.Generator) -> np.ndarray:
     glass = rng.uniform(30, 90, 3)
     cv2.rectangle(img, (x0 - 8, y0 - 8), (x0 + ww + 8, y0 + wh + 8), frame.tolist(), -1)
     cv2.rectangle(img, (x0, y0), (x0 + ww, y0 + wh), glass.tolist(), -1)
+    emit = np.zeros((SIZE, SIZE), np.uint8)
+    if rng.random() < 0.7:
+        cv2.rectangle(emit, (x0, y0), (x0 + ww, y0 + wh), 255, -1)
     # reflections and curtains make windows differ
     if rng.random() < 0.6:
         cx = x0 + int(rng.uniform(0.1, 0.6) * ww)
@@ -65,12 +71,15 @@ def facade(rng: np.random.Generator) -> np.ndarray:
         cv2.rectangle(img, (x0 - 20, by), (x0 + ww + 20, by + 6), rail, -1)
         for x in range(x0 - 20, x0 + ww + 21, 12):
             cv2.line(img, (x, by), (x, y0 + wh + 20), rail, 2)
-    return _finish(img)
+    return _finish(img), emit
 
 
 def shopfront(rng: np.random.Generator, word: str | None = None,
-              colour: np.ndarray | None = None) -> np.ndarray:
-    """A ground-floor shop: a sign board with text, a display window and a door."""
+              colour: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A ground-floor shop: a sign board with text, a display window and a door.
+
+    Returns the image and its emission mask (sign and display window at night).
+    """
     wall = rng.uniform(60, 200, 3)
     img = _base(rng, wall, grain=8)
     board = colour if colour is not None else rng.uniform(0, 255, 3)
@@ -88,17 +97,20 @@ def shopfront(rng: np.random.Generator, word: str | None = None,
         cv2.circle(img, (x, y), int(rng.integers(4, 14)), rng.uniform(0, 255, 3).tolist(), -1)
     cv2.rectangle(img, (172, 96), (236, 256), rng.uniform(20, 120, 3).tolist(), -1)
     cv2.circle(img, (226, 180), 4, (40, 200, 230), -1)
-    return _finish(img)
+    emit = np.zeros((SIZE, SIZE), np.uint8)
+    emit[10:70] = 200
+    emit[88:240, 14:150] = 255
+    return _finish(img), emit
 
 
 def logo_shopfront(colour: np.ndarray, word: str, seed: int) -> np.ndarray:
     """The chain store that repeats across the city (a confuser): identical everywhere."""
     rng = np.random.default_rng(seed)
-    img = shopfront(rng, word=word, colour=colour)
+    img, emit = shopfront(rng, word=word, colour=colour)
     cv2.circle(img, (200, 150), 30, colour.tolist(), -1)
     cv2.circle(img, (200, 150), 18, (255, 255, 255), -1)
     cv2.line(img, (182, 150), (218, 150), colour.tolist(), 5)
-    return _finish(img)
+    return img, emit
 
 
 def asphalt(rng: np.random.Generator) -> np.ndarray:
@@ -145,3 +157,87 @@ def car(rng: np.random.Generator) -> np.ndarray:
         cv2.circle(img, (cx, 215), 34, (20, 20, 20), -1)
         cv2.circle(img, (cx, 215), 14, (160, 160, 160), -1)
     return _finish(img)
+
+
+def poster(rng: np.random.Generator) -> np.ndarray:
+    """An advertising poster: big shapes and a word; it changes between captures."""
+    img = _base(rng, rng.uniform(30, 230, 3), grain=5)
+    for _ in range(int(rng.integers(2, 5))):
+        centre = (int(rng.integers(20, SIZE - 20)), int(rng.integers(60, SIZE - 20)))
+        cv2.circle(img, centre, int(rng.integers(15, 60)), rng.uniform(0, 255, 3).tolist(), -1)
+    word = WORDS[int(rng.integers(len(WORDS)))]
+    cv2.putText(img, word, (12, 48), FONTS[int(rng.integers(len(FONTS)))], 1.1,
+                rng.uniform(0, 255, 3).tolist(), 3, cv2.LINE_AA)
+    cv2.rectangle(img, (0, 0), (SIZE - 1, SIZE - 1), (240, 240, 240), 6)
+    return img
+
+
+def traffic_sign(kind: int) -> np.ndarray:
+    """A traffic sign on a grey backing; identical wherever it stands (a confuser)."""
+    img = np.full((SIZE, SIZE, 3), 120, np.uint8)
+    c = (SIZE // 2, SIZE // 2)
+    if kind % 3 == 0:  # no entry
+        cv2.circle(img, c, 110, (30, 30, 210), -1)
+        cv2.rectangle(img, (50, 110), (206, 146), (255, 255, 255), -1)
+    elif kind % 3 == 1:  # give way
+        pts = np.array([[20, 30], [236, 30], [128, 230]], np.int32)
+        cv2.fillPoly(img, [pts], (30, 30, 210))
+        cv2.fillPoly(img, [((pts - c) * 0.7 + c).astype(np.int32)], (255, 255, 255))
+    else:  # parking
+        cv2.rectangle(img, (20, 20), (236, 236), (170, 80, 20), -1)
+        cv2.putText(img, "P", (70, 200), cv2.FONT_HERSHEY_DUPLEX, 6, (255, 255, 255), 14)
+    return img
+
+
+def metal(rng: np.random.Generator) -> np.ndarray:
+    """Painted metal for posts and poles."""
+    return _base(rng, np.array([60, 65, 60]), grain=6)
+
+
+def bark(rng: np.random.Generator) -> np.ndarray:
+    img = _base(rng, np.array([40, 60, 80]), grain=20)
+    for x in range(0, SIZE, 9):
+        cv2.line(img, (x, 0), (x + int(rng.integers(-6, 6)), SIZE), (25, 40, 55), 2)
+    return img
+
+
+def marking(rng: np.random.Generator) -> np.ndarray:
+    """White road paint."""
+    return _base(rng, np.array([225, 228, 230]), grain=5)
+
+
+class TextureBook:
+    """Collects textures (with optional emission masks) and numbers them for the atlas."""
+
+    def __init__(self) -> None:
+        self._images: list[np.ndarray] = []
+        self._emission: list[np.ndarray] = []
+
+    def add(self, texture: np.ndarray | tuple[np.ndarray, np.ndarray]) -> int:
+        image, emit = texture if isinstance(texture, tuple) else (texture, None)
+        self._images.append(image)
+        self._emission.append(emit if emit is not None else np.zeros(image.shape[:2], np.uint8))
+        return len(self._images) - 1
+
+    def __len__(self) -> int:
+        return len(self._images)
+
+    def atlas(self) -> np.ndarray:
+        return _grid(self._images)
+
+    def emission(self) -> np.ndarray:
+        return _grid(self._emission)
+
+
+ATLAS_COLUMNS = 16  # textures per atlas row (OpenCV's remap wants sides < 32767)
+
+
+def _grid(tiles: list[np.ndarray]) -> np.ndarray:
+    """Lay square tiles out row by row, ATLAS_COLUMNS to a row: tile k at (k % C, k // C)."""
+    size = tiles[0].shape[0]
+    rows = -(-len(tiles) // ATLAS_COLUMNS)
+    out = np.zeros((rows * size, ATLAS_COLUMNS * size, *tiles[0].shape[2:]), tiles[0].dtype)
+    for k, tile in enumerate(tiles):
+        r, c = divmod(k, ATLAS_COLUMNS)
+        out[r * size:(r + 1) * size, c * size:(c + 1) * size] = tile
+    return out

@@ -1,0 +1,347 @@
+"""A loopback server that speaks the Street View protocol for a synthetic city.
+
+One HTTP server answers at the paths and query parameters of the real
+services (metadata by id, search by position, tiles), so that a client differs
+only in its base URL. Replies are produced by the writers of
+:mod:`perloc.collect.streetview` and parse with the same parsers as the
+recorded real replies.
+
+Faults are injected on request, for testing clients: added latency (fixed and
+random), 5xx replies, dropped connections, truncated bodies, HTTP 429, and
+push-back the way the real service does it: an HTTP 200 HTML page instead of
+data once a client sends more than N requests per second. They are set at
+start-up or at run time through a small control endpoint::
+
+    GET  /_perloc/faults          current fault settings (JSON)
+    POST /_perloc/faults          replace them (JSON body, fields of FaultConfig)
+    GET  /_perloc/log             the request log (JSON list)
+    POST /_perloc/log/clear       empty it
+
+Binds 127.0.0.1 only.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import threading
+import time
+from collections import OrderedDict, deque
+from dataclasses import asdict, dataclass, fields
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
+
+import cv2
+import numpy as np
+
+from perloc.collect import streetview as sv
+from perloc.collect.panorama import TileGrid
+from perloc.io import atomic_write_bytes
+from perloc.sim.city import MAX_ZOOM, City
+
+PUSHBACK_PAGE = (
+    "<!DOCTYPE html><html><head><title>Sorry...</title></head><body>"
+    "<div id='captcha-form'>Our systems have detected unusual traffic from your computer "
+    "network. Please try your request again later.</div></body></html>"
+)
+
+
+@dataclass
+class FaultConfig:
+    latency: float = 0.0  # seconds added to every reply
+    latency_jitter: float = 0.0  # plus uniform random seconds in [0, jitter]
+    error_rate: float = 0.0  # share of replies that are HTTP 500/503
+    drop_rate: float = 0.0  # share of connections closed without a reply
+    truncate_rate: float = 0.0  # share of replies cut short (Content-Length kept)
+    rate_429: float = 0.0  # share of replies that are HTTP 429
+    pushback_rps: float = 0.0  # above this many requests per second: captcha page (0 = off)
+    pushback_seconds: float = 2.0  # how long push-back lasts once triggered
+    seed: int = 0
+
+    @classmethod
+    def from_dict(cls, d: dict) -> FaultConfig:
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown fault settings: {', '.join(sorted(unknown))}")
+        return cls(**d)
+
+
+class _LRU:
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self.data: OrderedDict = OrderedDict()
+        self.lock = threading.Lock()
+
+    def get(self, key):
+        with self.lock:
+            if key in self.data:
+                self.data.move_to_end(key)
+                return self.data[key]
+        return None
+
+    def put(self, key, value) -> None:
+        with self.lock:
+            self.data[key] = value
+            self.data.move_to_end(key)
+            while len(self.data) > self.size:
+                self.data.popitem(last=False)
+
+
+class CityService:
+    """What the server serves: replies and tiles of a city, cached."""
+
+    def __init__(self, city: City, cache_dir: str | Path | None = None) -> None:
+        self.city = city
+        self.cache_dir = Path(cache_dir) if cache_dir else None
+        self._meta = _LRU(4096)
+        self._tiles = _LRU(64)  # (pano, zoom) -> {(x, y): jpeg bytes}
+        self._locks: dict[tuple, threading.Lock] = {}
+        self._locks_guard = threading.Lock()
+        self._black = cv2.imencode(".jpg", np.zeros((512, 512, 3), np.uint8))[1].tobytes()
+
+    def _lock(self, key: tuple) -> threading.Lock:
+        with self._locks_guard:
+            return self._locks.setdefault(key, threading.Lock())
+
+    def metadata(self, pano_id: str) -> sv.PanoMetadata | None:
+        if pano_id not in self.city.nodes:
+            return None
+        meta = self._meta.get(pano_id)
+        if meta is None:
+            with self._lock(("meta", pano_id)):
+                meta = self._meta.get(pano_id) or self.city.metadata(pano_id)
+                self._meta.put(pano_id, meta)
+        return meta
+
+    def photometa(self, pano_id: str | None) -> str:
+        return sv.write_photometa(self.metadata(pano_id) if pano_id else None)
+
+    def search(self, lat: float, lng: float, radius: float, callback: str) -> str:
+        pano = self.city.nearest(lat, lng, radius)
+        return sv.write_search(self.metadata(pano) if pano else None, callback)
+
+    def tile(self, pano_id: str, x: int, y: int, zoom: int) -> bytes:
+        """A 512x512 JPEG; all black where the panorama has no such tile, like the real one."""
+        if pano_id not in self.city.nodes or not 0 <= zoom <= MAX_ZOOM:
+            return self._black
+        tiles = self._tiles.get((pano_id, zoom))
+        if tiles is None:
+            with self._lock(("tiles", pano_id, zoom)):
+                tiles = self._tiles.get((pano_id, zoom)) or self._render_tiles(pano_id, zoom)
+                self._tiles.put((pano_id, zoom), tiles)
+        return tiles.get((x, y), self._black)
+
+    def _render_tiles(self, pano_id: str, zoom: int) -> dict[tuple[int, int], bytes]:
+        folder = self.cache_dir / "tiles" / pano_id / str(zoom) if self.cache_dir else None
+        width, height = self.city.metadata_sizes(pano_id)[zoom]
+        grid = TileGrid(width, height)
+        if folder is not None and (folder / "done").exists():
+            return {(x, y): (folder / f"{x}_{y}.jpg").read_bytes() for x, y in grid.tiles()}
+        image = self.city.render(pano_id, zoom)
+        ts = grid.tile_size
+        # past the right edge the server repeats the panorama's start (as the real one
+        # does); below the bottom it is black
+        cols = np.arange(grid.cols * ts) % width
+        padded = np.zeros((grid.rows * ts, grid.cols * ts, 3), np.uint8)
+        padded[:height] = image[:, cols]
+        out = {}
+        for x, y in grid.tiles():
+            tile = padded[y * ts:(y + 1) * ts, x * ts:(x + 1) * ts]
+            out[(x, y)] = cv2.imencode(".jpg", tile, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+        if folder is not None:
+            for (x, y), data in out.items():
+                atomic_write_bytes(folder / f"{x}_{y}.jpg", data)
+            atomic_write_bytes(folder / "done", b"")
+        return out
+
+
+class _Faults:
+    def __init__(self, config: FaultConfig) -> None:
+        self.lock = threading.Lock()
+        self.set(config)
+
+    def set(self, config: FaultConfig) -> None:
+        with self.lock:
+            self.config = config
+            self.rng = random.Random(config.seed)
+            self.recent: deque[float] = deque()
+            self.pushback_until = 0.0
+
+    def draw(self) -> tuple[str | None, float]:
+        """The fault for the next request (or None) and its added latency."""
+        with self.lock:
+            c = self.config
+            now = time.monotonic()
+            delay = c.latency + (self.rng.uniform(0, c.latency_jitter) if c.latency_jitter else 0)
+            if c.pushback_rps > 0:
+                self.recent.append(now)
+                while self.recent and self.recent[0] < now - 1.0:
+                    self.recent.popleft()
+                if len(self.recent) > c.pushback_rps:
+                    self.pushback_until = now + c.pushback_seconds
+                if now < self.pushback_until:
+                    return "pushback", delay
+            u = self.rng.random()
+            for name, rate in (("drop", c.drop_rate), ("error", c.error_rate),
+                               ("429", c.rate_429), ("truncate", c.truncate_rate)):
+                if u < rate:
+                    return name, delay
+                u -= rate
+            return None, delay
+
+
+class StreetViewServer:
+    """The loopback server. ``with StreetViewServer(city) as server: server.url``."""
+
+    def __init__(self, city: City, port: int = 0, faults: FaultConfig | None = None,
+                 cache_dir: str | Path | None = None, log_limit: int = 1_000_000) -> None:
+        self.service = CityService(city, cache_dir)
+        self.faults = _Faults(faults or FaultConfig())
+        self.log: deque[dict] = deque(maxlen=log_limit)
+        self._log_lock = threading.Lock()
+        handler = _make_handler(self)
+        self.httpd = ThreadingHTTPServer(("127.0.0.1", port), handler)
+        self.httpd.daemon_threads = True
+        self._thread: threading.Thread | None = None
+
+    @property
+    def port(self) -> int:
+        return self.httpd.server_address[1]
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self) -> StreetViewServer:
+        self._thread = threading.Thread(target=self.httpd.serve_forever, daemon=True,
+                                        name="perloc-streetview")
+        self._thread.start()
+        return self
+
+    def serve_forever(self) -> None:
+        self.httpd.serve_forever()
+
+    def stop(self) -> None:
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+    def __enter__(self) -> StreetViewServer:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def record(self, entry: dict) -> None:
+        with self._log_lock:
+            self.log.append(entry)
+
+    def requests(self) -> list[dict]:
+        with self._log_lock:
+            return list(self.log)
+
+
+def _make_handler(server: StreetViewServer):
+    service = server.service
+
+    class Handler(BaseHTTPRequestHandler):
+        protocol_version = "HTTP/1.1"
+        server_version = "perloc-streetview/1"
+
+        def log_message(self, format: str, *args) -> None:  # noqa: A002 - silence stderr
+            pass
+
+        def _send(self, status: int, body: bytes, ctype: str, truncate: bool = False) -> None:
+            self.send_response(status)
+            self.send_header("Content-Type", ctype)
+            self.send_header("Content-Length", str(len(body)))
+            if truncate:
+                self.send_header("Connection", "close")
+            self.end_headers()
+            self.wfile.write(body[: len(body) // 2] if truncate else body)
+            if truncate:
+                self.close_connection = True
+
+        def do_POST(self) -> None:  # noqa: N802 - http.server's name
+            path = urlsplit(self.path).path
+            length = int(self.headers.get("Content-Length") or 0)
+            body = self.rfile.read(length) if length else b""
+            if path == "/_perloc/faults":
+                try:
+                    config = FaultConfig.from_dict(json.loads(body or b"{}"))
+                except (ValueError, TypeError) as exc:
+                    self._send(400, str(exc).encode(), "text/plain")
+                    return
+                server.faults.set(config)
+                self._send(200, json.dumps(asdict(config)).encode(), "application/json")
+            elif path == "/_perloc/log/clear":
+                with server._log_lock:
+                    server.log.clear()
+                self._send(200, b"{}", "application/json")
+            else:
+                self._send(404, b"not found", "text/plain")
+
+        def do_GET(self) -> None:  # noqa: N802 - http.server's name
+            split = urlsplit(self.path)
+            query = {k: v[0] for k, v in parse_qs(split.query).items()}
+            path = split.path
+            if path.startswith("/_perloc/"):
+                self._control(path)
+                return
+            kind = {sv.PHOTOMETA_PATH: "photometa", sv.SEARCH_PATH: "search",
+                    sv.TILE_PATH: "tile"}.get(path, "other")
+            fault, delay = server.faults.draw()
+            entry = {"t": time.time(), "kind": kind, "path": self.path, "fault": fault}
+            server.record(entry)
+            if delay > 0:
+                time.sleep(delay)
+            if fault == "drop":
+                self.close_connection = True
+                try:
+                    self.connection.shutdown(2)
+                except OSError:
+                    pass
+                return
+            if fault == "error":
+                self._send(503 if len(server.log) % 2 else 500, b"server error", "text/plain")
+                return
+            if fault == "429":
+                self._send(429, b"Too Many Requests", "text/plain")
+                return
+            if fault == "pushback":
+                self._send(200, PUSHBACK_PAGE.encode(), "text/html; charset=UTF-8")
+                return
+            try:
+                status, body, ctype = self._answer(kind, query)
+            except (ValueError, KeyError, sv.ReplyError) as exc:
+                status, body, ctype = 400, f"bad request: {exc}".encode(), "text/plain"
+            self._send(status, body, ctype, truncate=fault == "truncate")
+
+        def _answer(self, kind: str, query: dict) -> tuple[int, bytes, str]:
+            if kind == "photometa":
+                pano_id = sv.pb_pano_id(query.get("pb", ""))
+                return 200, service.photometa(pano_id).encode(), "application/json; charset=UTF-8"
+            if kind == "search":
+                position = sv.pb_search_position(query.get("pb", ""))
+                if position is None:
+                    raise ValueError("no position in pb")
+                body = service.search(*position, query.get("callback", sv.JSONP_CALLBACK))
+                return 200, body.encode(), "text/javascript; charset=UTF-8"
+            if kind == "tile":
+                data = service.tile(query["panoid"], int(query["x"]), int(query["y"]),
+                                    int(query["zoom"]))
+                return 200, data, "image/jpeg"
+            return 404, b"not found", "text/plain"
+
+        def _control(self, path: str) -> None:
+            if path == "/_perloc/faults":
+                body = json.dumps(asdict(server.faults.config)).encode()
+            elif path == "/_perloc/log":
+                body = json.dumps(server.requests()).encode()
+            else:
+                self._send(404, b"not found", "text/plain")
+                return
+            self._send(200, body, "application/json")
+
+    return Handler
