@@ -351,7 +351,7 @@ def _status_of(head: Any) -> tuple[Status, str]:
         return Status.FOUND, ""
     if code == 5:
         return Status.NOT_FOUND, str(message or "not found")
-    raise ReplyError(f"reply with unknown status {head!r}")
+    raise ReplyError(f"not a metadata or search reply (no status at [0], found {head!r:.40})")
 
 
 def parse_photometa(body: str | bytes | list) -> SearchResult:

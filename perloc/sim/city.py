@@ -64,12 +64,12 @@ DEFAULT_CAPTURES = (
                                       diffuse=0.1, tint=(1.0, 0.97, 0.95), exposure=0.9,
                                       sky_top=(175, 170, 165), sky_horizon=(205, 205, 200),
                                       cloud_cover=0.85, cloud_seed=2),
-            season=0.7, skip_fraction=0.15, offset=(1.2, -0.8)),
+            season=0.7, skip_fraction=0.15, offset=(0.9, -0.55)),
     Capture(2023, 4, 16384, Lighting(sun_azimuth=285, sun_elevation=9, ambient=0.45,
                                      diffuse=0.6, tint=(0.8, 0.92, 1.15), exposure=0.85,
                                      sky_top=(170, 120, 90), sky_horizon=(150, 190, 240),
                                      cloud_cover=0.4, cloud_seed=3),
-            season=0.3, skip_fraction=0.1, offset=(-0.9, 1.1)),
+            season=0.3, skip_fraction=0.1, offset=(-0.55, 0.85)),
 )
 
 # Conditions the database never saw: the query photos are taken then.
@@ -195,7 +195,7 @@ class City:
     # --- the street graph -----------------------------------------------------------
 
     def _segments(self) -> list[tuple]:
-        """Street segments between intersections: ('v', i, j) from (i, j) to (i, j+1), ('h', ...)."""
+        """Street segments: ('v', i, j) runs from (i, j) to (i, j+1), ('h', i, j) to (i+1, j)."""
         bx, by = self.config.blocks
         segs = [("v", i, j) for i in range(bx + 1) for j in range(by)]
         segs += [("h", i, j) for j in range(by + 1) for i in range(bx)]
@@ -219,9 +219,9 @@ class City:
             adjacency: dict[str, list[str]] = {}
 
             def add(key: tuple, x: float, y: float, heading: float, street: tuple,
-                    rng=rng, cap=cap, k=k) -> str:
+                    rng=rng, cap=cap, k=k, adjacency=adjacency) -> str:
                 pid = pano_id_for(c.seed, k, key)
-                jx, jy = rng.normal(0, 0.25, 2)
+                jx, jy = np.clip(rng.normal(0, 0.15, 2), -0.3, 0.3)
                 nodes[pid] = PanoNode(pid, k, x + cap.offset[0] + jx, y + cap.offset[1] + jy,
                                       heading, street)
                 by_place.setdefault(key, {})[k] = pid
@@ -355,7 +355,8 @@ class City:
                         h = float(rng.uniform(8, 26))
                         p0 = (ax + ux * pos, ay + uy * pos)
                         p1 = (ax + ux * (pos + f), ay + uy * (pos + f))
-                        shop = chain if rng.random() < 0.06 else shops[int(rng.integers(len(shops)))]
+                        pick = int(rng.integers(len(shops)))
+                        shop = chain if rng.random() < 0.06 else shops[pick]
                         module = modules[int(rng.integers(len(modules)))]
                         n_shop = max(1, round(f / 7))
                         rows.append((*p0, *p1, 0.0, 4.0, shop, f / n_shop, 4.0, 0.0, 1.0))

@@ -76,7 +76,7 @@ class Walls:
 GroundFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
-@dataclass
+@dataclass(frozen=True)
 class Lighting:
     """Illumination of one capture: sun direction, colours, exposure, night glow."""
 
@@ -227,6 +227,14 @@ def render_panorama(scene: Scene, cam: tuple[float, float, float], heading: floa
     image = _shade(scene, buf, cam_arr, heading, width, height, lighting)
     model = depth_model(scene, cam_arr, heading, label_grid)
     return image, model
+
+
+def range_map(scene: Scene, cam: np.ndarray, heading: float, width: int,
+              height: int) -> np.ndarray:
+    """Distance along each pixel's ray to the surface the renderer drew (inf = sky)."""
+    buf = _cast_walls(scene.walls, np.asarray(cam, np.float64), heading, width, height,
+                      with_texture=False)
+    return np.minimum(buf.rng, _ground_range(float(cam[2]), height)[:, None])
 
 
 def depth_model(scene: Scene, cam: np.ndarray, heading: float,

@@ -1,0 +1,159 @@
+from __future__ import annotations
+
+import http.client
+import json
+import math
+import time
+import urllib.error
+import urllib.request
+
+import cv2
+import numpy as np
+import pytest
+
+from perloc.collect import streetview as sv
+from perloc.collect.depth import decode_depth_payload
+from perloc.collect.panorama import TileGrid, decode_tile, stitch_tiles
+from perloc.sim.server import FaultConfig, StreetViewServer
+
+
+@pytest.fixture(scope="module")
+def server(small_city):
+    with StreetViewServer(small_city) as s:
+        yield s
+
+
+def get(url: str, timeout: float = 30) -> tuple[int, bytes, str]:
+    try:
+        with urllib.request.urlopen(url, timeout=timeout) as r:
+            return r.status, r.read(), r.headers.get("Content-Type", "")
+    except urllib.error.HTTPError as e:
+        return e.code, e.read(), e.headers.get("Content-Type", "")
+
+
+def set_faults(server, **kw) -> None:
+    req = urllib.request.Request(f"{server.url}/_perloc/faults", data=json.dumps(kw).encode(),
+                                 method="POST")
+    with urllib.request.urlopen(req) as r:
+        assert r.status == 200
+
+
+def test_metadata_reply_parses_into_the_city_record(server, small_city):
+    pid = next(p for p, n in small_city.nodes.items() if n.capture == 1)
+    status, body, ctype = get(sv.photometa_url(pid, base=server.url))
+    assert status == 200 and body.startswith(b")]}'\n")
+    pano = sv.parse_photometa(body).pano
+    truth = small_city.metadata(pid)
+    assert pano == truth
+    assert pano.image_sizes == [(416, 208), (832, 416), (1664, 832), (3328, 1664)]
+    assert pano.links and all(lk.yaw is not None and lk.lat for lk in pano.links)
+    assert pano.history and all(h.year and h.month for h in pano.history)
+    model = decode_depth_payload(pano.depth_payload)
+    assert np.array_equal(model.labels, small_city.depth_model(pid).labels)
+    status, body, _ = get(sv.photometa_url("x" * 22, base=server.url))
+    assert sv.parse_photometa(body).status is sv.Status.NOT_FOUND
+
+
+def test_search_honours_the_radius(server, small_city):
+    pid, node = next((p, n) for p, n in small_city.nodes.items() if n.street[0] == "h")
+    lat, lng = small_city.to_latlng(node.x, node.y + 4.0)  # 4 m beside the panorama
+    found = sv.parse_search(get(sv.search_url(lat, lng, 6, base=server.url))[1])
+    assert found.status is sv.Status.FOUND
+    hit = small_city.nodes[found.pano.pano_id]
+    assert math.hypot(hit.x - node.x, hit.y - node.y - 4.0) <= 6
+    lat, lng = small_city.to_latlng(node.x, node.y + 7.5)  # mid-block: no panorama within 2 m
+    missed = sv.parse_search(get(sv.search_url(lat, lng, 2, base=server.url))[1])
+    assert missed.status is sv.Status.NOT_FOUND
+
+
+def test_tiles_grid_padding_and_black_out_of_range(server, small_city):
+    pid = next(p for p, n in small_city.nodes.items() if n.capture == 1)  # 13312 generation
+    width, height = 3328, 1664
+    grid = TileGrid(width, height)
+    tiles = {}
+    for x, y in grid.tiles():
+        status, body, ctype = get(sv.tile_url(pid, x, y, 3, base=server.url))
+        assert status == 200 and ctype == "image/jpeg"
+        tiles[(x, y)] = decode_tile(body)
+    # the padded right column repeats the start of the panorama; below the bottom is black
+    right = tiles[(6, 1)].astype(int)
+    assert np.abs(right[:, 256:] - tiles[(0, 1)][:, :256].astype(int)).mean() < 6
+    assert tiles[(0, 3)][128:].max() < 20
+    pano = stitch_tiles(tiles, grid)
+    truth = small_city.render(pid, 3)
+    assert np.abs(pano.astype(int) - truth).mean() < 4
+    for url in (sv.tile_url(pid, 99, 0, 3, base=server.url),
+                sv.tile_url(pid, 0, 0, 9, base=server.url),
+                sv.tile_url("y" * 22, 0, 0, 0, base=server.url)):
+        status, body, _ = get(url)
+        tile = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_COLOR)
+        assert status == 200 and tile.shape == (512, 512, 3) and tile.max() < 10
+
+
+def _fetch(url: str) -> str:
+    try:
+        status, body, ctype = get(url, timeout=5)
+    except http.client.IncompleteRead:
+        return "truncate"
+    except (urllib.error.URLError, http.client.RemoteDisconnected, ConnectionError):
+        return "drop"
+    if status == 429:
+        return "429"
+    if status >= 500:
+        return "error"
+    if "html" in ctype:
+        return "pushback"
+    return "ok"
+
+
+def test_fault_modes_occur_at_their_rates(server, small_city):
+    pid = next(iter(small_city.nodes))
+    url = sv.photometa_url(pid, base=server.url)
+    get(url)  # warm the cache
+    rates = {"error_rate": 0.15, "drop_rate": 0.1, "truncate_rate": 0.1, "rate_429": 0.1}
+    set_faults(server, **rates, seed=3)
+    n = 400
+    seen = [_fetch(url) for _ in range(n)]
+    set_faults(server)
+    for name, key in [("error", "error_rate"), ("drop", "drop_rate"), ("truncate", "truncate_rate"),
+                      ("429", "rate_429")]:
+        share = seen.count(name) / n
+        sigma = math.sqrt(rates[key] * (1 - rates[key]) / n)
+        assert abs(share - rates[key]) < 4 * sigma, (name, share)
+    assert _fetch(url) == "ok"
+
+
+def test_latency_and_push_back(server, small_city):
+    pid = next(iter(small_city.nodes))
+    url = sv.photometa_url(pid, base=server.url)
+    get(url)
+    set_faults(server, latency=0.05)
+    t0 = time.perf_counter()
+    for _ in range(5):
+        get(url)
+    assert (time.perf_counter() - t0) / 5 >= 0.05
+    set_faults(server, pushback_rps=5, pushback_seconds=0.5)
+    outcomes = [_fetch(url) for _ in range(15)]
+    assert outcomes[:5] == ["ok"] * 5 and "pushback" in outcomes[5:]
+    status, body, ctype = get(url)
+    assert status == 200 and "html" in ctype
+    with pytest.raises(sv.PushBackError):
+        sv.parse_photometa(body)
+    time.sleep(1.1)
+    assert _fetch(url) == "ok"  # push-back ends once the client slows down
+    set_faults(server)
+
+
+def test_control_endpoint_and_request_log(server):
+    req = urllib.request.Request(f"{server.url}/_perloc/log/clear", data=b"", method="POST")
+    urllib.request.urlopen(req).read()
+    get(sv.tile_url("z" * 22, 0, 0, 0, base=server.url))
+    log = json.loads(get(f"{server.url}/_perloc/log")[1])
+    assert [e["kind"] for e in log] == ["tile"] and log[0]["fault"] is None
+    assert json.loads(get(f"{server.url}/_perloc/faults")[1])["error_rate"] == 0.0
+    bad = urllib.request.Request(f"{server.url}/_perloc/faults", data=b'{"nonsense": 1}',
+                                 method="POST")
+    with pytest.raises(urllib.error.HTTPError) as info:
+        urllib.request.urlopen(bad)
+    assert info.value.code == 400
+    assert FaultConfig.from_dict({"latency": 0.1}).latency == 0.1
