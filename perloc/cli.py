@@ -58,6 +58,14 @@ def _cmd_cutout(args: argparse.Namespace) -> int:
     return 0
 
 
+def _yaws(text: str) -> int | tuple[float, ...]:
+    if "," not in text and text.strip().isdigit():
+        if int(text) < 1:
+            raise argparse.ArgumentTypeError(f"{text!r}: need at least one yaw")
+        return int(text)
+    return tuple(_float_list(text))
+
+
 def _blocks(text: str) -> tuple[int, int]:
     try:
         w, h = (int(x) for x in text.lower().split("x"))
@@ -101,6 +109,73 @@ def _cmd_sim_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _area(args: argparse.Namespace):
+    from perloc.collect.area import Box, Circle, Polygon
+
+    given = [a for a in (args.circle, args.box, args.polygon) if a is not None]
+    if len(given) > 1:
+        raise UsageError("give one area of interest: --circle, --box or --polygon")
+    if args.circle is not None:
+        if len(args.circle) != 3:
+            raise UsageError(f"--circle {args.circle}: expected LAT,LNG,RADIUS_M")
+        return Circle(*args.circle)
+    if args.box is not None:
+        if len(args.box) != 4:
+            raise UsageError(f"--box {args.box}: expected SOUTH,WEST,NORTH,EAST")
+        return Box(*args.box)
+    if args.polygon is not None:
+        return Polygon.from_geojson(args.polygon)
+    return None
+
+
+def _client_config(args: argparse.Namespace):
+    from perloc.collect.client import ClientConfig
+
+    kw = {"max_requests": args.max_requests, "max_rate": args.max_rate,
+          "timeout": args.timeout, "retries": args.retries}
+    return ClientConfig.for_base(args.base, **kw) if args.base else ClientConfig(**kw)
+
+
+def _cmd_collect(args: argparse.Namespace) -> int:
+    from perloc.collect.crawler import CrawlConfig, crawl, resume
+
+    if args.resume:
+        summary = resume(args.resume, _client_config(args))
+        print(summary)
+        return 0
+    if args.from_folder:
+        from perloc.collect.local import collect_folder
+
+        if not args.output:
+            raise UsageError("--from-folder needs -o OUT")
+        print(collect_folder(args.from_folder, args.output, positions=args.positions,
+                             views=_views(args)))
+        return 0
+    if not args.output:
+        raise UsageError("give -o OUT for a new crawl (or --resume DIR)")
+    if not args.seed:
+        raise UsageError("give at least one --seed LAT,LNG or --seed PANO_ID")
+    config = CrawlConfig(
+        seeds=args.seed, area=_area(args), history=args.history, date_from=args.date_from,
+        date_to=args.date_to, max_panoramas=args.max_panoramas, zoom=args.zoom,
+        official_only=args.official_only, panoramas_in_flight=args.panoramas_in_flight,
+        search_radius=args.search_radius, views=_views(args), client=_client_config(args),
+    )
+    print(crawl(config, args.output))
+    return 0
+
+
+def _views(args: argparse.Namespace):
+    from perloc.collect.dataset import ViewConfig
+
+    yaws = args.yaws if args.yaws is not None else 12
+    if not 0 < args.fov < 180:
+        raise UsageError(f"--fov {args.fov}: must be in (0, 180)")
+    return ViewConfig(yaws=yaws, pitches=tuple(args.pitches or (4.0, 28.0)), fov=args.fov,
+                      size=args.size, depth=args.depth, depth_dtype=args.depth_dtype,
+                      enabled=not args.no_views)
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from perloc.demo import run_demo
 
@@ -128,6 +203,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True,
                    help="output folder (or file name when one yaw and one pitch are given)")
     p.set_defaults(func=_cmd_cutout)
+
+    p = sub.add_parser("collect", help="crawl a street-view area into a dataset")
+    p.add_argument("--seed", action="append", metavar="LAT,LNG|PANO_ID",
+                   help="where to start (repeatable)")
+    p.add_argument("--circle", type=_float_list, metavar="LAT,LNG,RADIUS_M")
+    p.add_argument("--box", type=_float_list, metavar="SOUTH,WEST,NORTH,EAST")
+    p.add_argument("--polygon", metavar="GEOJSON", help="area of interest as a GeoJSON file")
+    p.add_argument("--history", action="store_true", help="follow temporal links too")
+    p.add_argument("--date-from", metavar="YYYY[-MM]")
+    p.add_argument("--date-to", metavar="YYYY[-MM]")
+    p.add_argument("--max-panoramas", type=int)
+    p.add_argument("--zoom", type=int, default=3, help="zoom level to download (default 3)")
+    p.add_argument("--official-only", action="store_true", help="skip third-party panoramas")
+    p.add_argument("--search-radius", type=float, default=50.0,
+                   help="metres a position seed's panorama may be away")
+    p.add_argument("--panoramas-in-flight", type=int, default=8)
+    p.add_argument("--max-requests", type=int, default=16, help="HTTP requests in flight")
+    p.add_argument("--max-rate", type=float, help="requests per second at most")
+    p.add_argument("--timeout", type=float, default=20.0)
+    p.add_argument("--retries", type=int, default=8)
+    p.add_argument("--base", metavar="URL",
+                   help="one base URL for every endpoint (e.g. perloc sim serve)")
+    p.add_argument("--yaws", type=_yaws, metavar="N|LIST",
+                   help="number of evenly spaced yaws, or a list of compass yaws (default 12)")
+    p.add_argument("--pitches", type=_float_list, metavar="LIST", help="default 4,28")
+    p.add_argument("--fov", type=float, default=90.0)
+    p.add_argument("--size", type=_size, default=(1024, 768), metavar="WxH")
+    p.add_argument("--depth", action="store_true", help="also write pixel-aligned view depth")
+    p.add_argument("--depth-dtype", choices=("float16", "float32"), default="float16")
+    p.add_argument("--no-views", action="store_true", help="panoramas only, no cut-outs")
+    p.add_argument("--resume", metavar="DIR", help="continue the crawl in DIR")
+    p.add_argument("--from-folder", metavar="DIR", help="build from your own panoramas")
+    p.add_argument("--positions", metavar="CSV", help="with --from-folder: positions file")
+    p.add_argument("-o", "--output", help="output folder")
+    p.set_defaults(func=_cmd_collect)
 
     p = sub.add_parser("sim", help="the built-in synthetic city and its street-view server")
     simsub = p.add_subparsers(dest="sim_command", required=True, parser_class=_Parser)
