@@ -12,15 +12,17 @@
 
 from __future__ import annotations
 
+import http.client
 import random
+import ssl
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TypeVar
+from urllib.parse import urlsplit
 
-import httpx
 import numpy as np
 
 from perloc.collect import streetview as sv
@@ -32,6 +34,73 @@ T = TypeVar("T")
 
 class FetchError(PerlocError):
     """A request that kept failing after every retry."""
+
+
+class TransportError(Exception):
+    """The connection failed: refused, reset, dropped, timed out or cut short."""
+
+
+@dataclass
+class Reply:
+    status: int
+    content_type: str
+    content: bytes
+
+
+class _Connections:
+    """Keep-alive HTTP/1.1 connections, one per thread and host.
+
+    The standard library's client costs a fraction of a millisecond per request;
+    at hundreds of requests per second the per-request cost of heavier clients
+    (and the lock of a shared pool) is what limits a crawl on two cores.
+    """
+
+    def __init__(self, timeout: float, user_agent: str) -> None:
+        self.timeout = timeout
+        self.headers = {"User-Agent": user_agent, "Accept-Encoding": "identity",
+                        "Connection": "keep-alive"}
+        self._local = threading.local()
+        self._all: list[http.client.HTTPConnection] = []
+        self._lock = threading.Lock()
+        self._ssl = ssl.create_default_context()
+
+    def _connection(self, scheme: str, netloc: str) -> http.client.HTTPConnection:
+        pool = getattr(self._local, "pool", None)
+        if pool is None:
+            pool = self._local.pool = {}
+        conn = pool.get((scheme, netloc))
+        if conn is None:
+            if scheme == "https":
+                conn = http.client.HTTPSConnection(netloc, timeout=self.timeout,
+                                                   context=self._ssl)
+            else:
+                conn = http.client.HTTPConnection(netloc, timeout=self.timeout)
+            pool[(scheme, netloc)] = conn
+            with self._lock:
+                self._all.append(conn)
+        return conn
+
+    def get(self, url: str) -> Reply:
+        parts = urlsplit(url)
+        path = parts.path + (f"?{parts.query}" if parts.query else "")
+        conn = self._connection(parts.scheme, parts.netloc)
+        try:
+            conn.request("GET", path, headers=self.headers)
+            reply = conn.getresponse()
+            body = reply.read()
+            if reply.getheader("Connection", "").lower() == "close":
+                conn.close()
+            return Reply(reply.status, reply.getheader("Content-Type", ""), body)
+        except (http.client.HTTPException, OSError) as exc:  # timeouts are OSErrors
+            conn.close()  # a fresh connection next time
+            name = type(exc).__name__
+            raise TransportError(f"{name}: {exc}" if str(exc) else name) from None
+
+    def close(self) -> None:
+        with self._lock:
+            for conn in self._all:
+                conn.close()
+            self._all.clear()
 
 
 class _Retry(Exception):
@@ -129,12 +198,7 @@ class Pacer:
 class StreetViewClient:
     def __init__(self, config: ClientConfig | None = None) -> None:
         self.config = c = config or ClientConfig()
-        self.http = httpx.Client(
-            timeout=httpx.Timeout(c.timeout),
-            limits=httpx.Limits(max_connections=c.max_requests,
-                                max_keepalive_connections=c.max_requests),
-            headers={"User-Agent": "perloc (place-recognition dataset builder)"},
-        )
+        self.http = _Connections(c.timeout, "perloc (place-recognition dataset builder)")
         self.pacer = Pacer(c.max_rate, c.min_rate)
         self.slots = threading.BoundedSemaphore(c.max_requests)
         self.stats = ClientStats()
@@ -155,7 +219,7 @@ class StreetViewClient:
             for k, v in kw.items():
                 setattr(self.stats, k, getattr(self.stats, k) + v)
 
-    def _request(self, url: str, what: str, parse: Callable[[httpx.Response], T]) -> T:
+    def _request(self, url: str, what: str, parse: Callable[[Reply], T]) -> T:
         c = self.config
         last = "no attempt"
         for attempt in range(c.retries + 1):
@@ -168,7 +232,6 @@ class StreetViewClient:
                 with self.slots:
                     self._count(requests=1)
                     reply = self.http.get(url)
-                    reply.read()
                 result = self._check(reply, parse)
             except _Retry as exc:
                 last = str(exc)
@@ -177,16 +240,16 @@ class StreetViewClient:
                         else 0.0
                     self.pacer.slow_down(pause, exc.slow_down)
                 continue
-            except (httpx.TransportError, httpx.DecodingError) as exc:
-                last = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+            except TransportError as exc:
+                last = str(exc)
                 continue
             self.pacer.speed_up()
             return result
         self._count(failures=1)
         raise FetchError(f"{what}: failed after {c.retries + 1} attempts ({last})")
 
-    def _check(self, reply: httpx.Response, parse: Callable[[httpx.Response], T]) -> T:
-        status = reply.status_code
+    def _check(self, reply: Reply, parse: Callable[[Reply], T]) -> T:
+        status = reply.status
         if status == 429:
             self._count(throttled=1)
             raise _Retry("HTTP 429", slow_down=0.5)
@@ -196,7 +259,7 @@ class StreetViewClient:
             raise _Retry(f"HTTP {status}", slow_down=0.85)
         if status != 200:
             raise _Retry(f"HTTP {status}")
-        ctype = reply.headers.get("content-type", "")
+        ctype = reply.content_type
         if "html" in ctype or sv._HTML.match(reply.content[:64].decode("latin-1")):
             self._count(pushbacks=1)
             raise _Retry("push-back page (captcha/consent) instead of data", slow_down=0.5)

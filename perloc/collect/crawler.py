@@ -185,10 +185,11 @@ class Crawler:
             return f"captured {date}, after {c.date_to}"
         return None
 
-    def _process(self, pano_id: str, tile_pool: ThreadPoolExecutor) -> _Outcome:
+    def _process(self, pano_id: str, tile_pool: ThreadPoolExecutor,
+                 prefetched: Future | None = None) -> _Outcome:
         c = self.config
         try:
-            result = self.client.metadata(pano_id)
+            result = prefetched.result() if prefetched else self.client.metadata(pano_id)
         except FetchError as exc:
             return _Outcome(st.FAILED, reason=str(exc))
         if result.status is not Status.FOUND or result.pano is None:
@@ -238,9 +239,11 @@ class Crawler:
             stale.unlink(missing_ok=True)
         limit = c.max_panoramas
         in_flight: dict[Future, tuple[str, int]] = {}
+        prefetch: dict[str, Future] = {}
         bar = tqdm(desc="panoramas", unit="pano", disable=not c.progress, dynamic_ncols=True)
         pano_pool = ThreadPoolExecutor(c.panoramas_in_flight, thread_name_prefix="pano")
-        tile_pool = ThreadPoolExecutor(max(1, c.client.max_requests), thread_name_prefix="tile")
+        # more workers than request slots, so that a freed slot is taken at once
+        tile_pool = ThreadPoolExecutor(2 * max(1, c.client.max_requests), thread_name_prefix="tile")
         try:
             while True:
                 below = None
@@ -251,8 +254,15 @@ class Crawler:
                     below = self.state.kth_done_key(limit)
                 busy = {pid for pid, _ in in_flight.values()}
                 free = c.panoramas_in_flight - len(in_flight)
-                for pid, depth in self.state.next_queued(busy, free, below) if free else []:
-                    in_flight[pano_pool.submit(self._process, pid, tile_pool)] = (pid, depth)
+                ahead = self.state.next_queued(busy, free + c.panoramas_in_flight, below)
+                for pid, depth in ahead[:free]:
+                    job = pano_pool.submit(self._process, pid, tile_pool, prefetch.pop(pid, None))
+                    in_flight[job] = (pid, depth)
+                # Look the next panoramas' metadata up while these download their tiles, so
+                # that no request slot idles during a panorama's metadata round trip.
+                for pid, _ in ahead[free:]:
+                    if pid not in prefetch:
+                        prefetch[pid] = tile_pool.submit(self.client.metadata, pid)
                 if not in_flight:
                     break
                 done, _ = wait(list(in_flight), return_when=FIRST_COMPLETED)
@@ -276,7 +286,7 @@ class Crawler:
                           "filtered": counts.get(st.FILTERED, 0)})
             self.state.set_finished()
         except BaseException:
-            for fut in in_flight:
+            for fut in [*in_flight, *prefetch.values()]:
                 fut.cancel()
             raise
         finally:

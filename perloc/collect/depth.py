@@ -91,13 +91,17 @@ class DepthModel:
         return self.ray_depth(labels, rays)
 
 
+_URLSAFE = bytes.maketrans(b"-_", b"+/")
+
+
 def _b64decode(data: bytes, what: str) -> bytes:
-    data = re.sub(rb"\s+", b"", data)
-    if not data or not _BASE64_TEXT.match(data):
+    if not data.isascii():
         raise DepthPayloadError(f"depth payload: {what} is not base64 text")
-    data = data.rstrip(b"=").replace(b"-", b"+").replace(b"_", b"/")
-    if len(data) % 4 == 1:
-        raise DepthPayloadError(f"depth payload: {what} has an impossible base64 length")
+    if any(c in data for c in b" \t\r\n"):
+        data = b"".join(data.split())
+    data = data.rstrip(b"=").translate(_URLSAFE)
+    if not data or len(data) % 4 == 1:
+        raise DepthPayloadError(f"depth payload: {what} is not base64 text of a valid length")
     data += b"=" * ((4 - len(data) % 4) % 4)
     try:
         return base64.b64decode(data, validate=True)
@@ -124,7 +128,7 @@ def unwrap_payload(payload: str | bytes) -> bytes:
                 pass
         if _looks_like_blob(raw):
             return raw
-        if _BASE64_TEXT.match(raw.strip() or b"!"):
+        if raw[:64].strip() and _BASE64_TEXT.match(raw[:64].strip()):
             raw = _b64decode(raw, "the inner base64 layer")
             continue
         break

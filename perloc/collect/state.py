@@ -70,13 +70,15 @@ class CrawlState:
     def _check(self) -> None:
         rows = dict(self.db.execute("SELECT key, value FROM meta").fetchall())
         if rows.get("schema") != str(SCHEMA_VERSION) or "params" not in rows:
-            raise StateError(f"{self.path}: not a perloc crawl state (schema {rows.get('schema')})")
+            raise StateError(
+                f"{self.path}: not a perloc crawl state (schema {rows.get('schema')})")
         json.loads(rows["params"])
         self.db.execute("SELECT count(*) FROM panos").fetchone()
 
     @property
     def params(self) -> dict:
-        return json.loads(self.db.execute("SELECT value FROM meta WHERE key='params'").fetchone()[0])
+        row = self.db.execute("SELECT value FROM meta WHERE key='params'").fetchone()
+        return json.loads(row[0])
 
     @property
     def finished(self) -> bool:

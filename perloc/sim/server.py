@@ -95,8 +95,8 @@ class CityService:
     def __init__(self, city: City, cache_dir: str | Path | None = None) -> None:
         self.city = city
         self.cache_dir = Path(cache_dir) if cache_dir else None
-        self._meta = _LRU(4096)
-        self._tiles = _LRU(64)  # (pano, zoom) -> {(x, y): jpeg bytes}
+        self._meta = _LRU(8192)
+        self._tiles = _LRU(1024)  # (pano, zoom) -> {(x, y): jpeg bytes}
         self._locks: dict[tuple, threading.Lock] = {}
         self._locks_guard = threading.Lock()
         self._black = cv2.imencode(".jpg", np.zeros((512, 512, 3), np.uint8))[1].tobytes()
@@ -115,8 +115,13 @@ class CityService:
                 self._meta.put(pano_id, meta)
         return meta
 
-    def photometa(self, pano_id: str | None) -> str:
-        return sv.write_photometa(self.metadata(pano_id) if pano_id else None)
+    def photometa(self, pano_id: str | None) -> bytes:
+        key = ("reply", pano_id)
+        body = self._meta.get(key)
+        if body is None:  # serialising the reply costs more than serving it: keep it
+            body = sv.write_photometa(self.metadata(pano_id) if pano_id else None).encode()
+            self._meta.put(key, body)
+        return body
 
     def search(self, lat: float, lng: float, radius: float, callback: str) -> str:
         pano = self.city.nearest(lat, lng, radius)
@@ -248,6 +253,9 @@ def _make_handler(server: StreetViewServer):
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"
         server_version = "perloc-streetview/1"
+        # Headers and body go out in separate writes; with Nagle's algorithm the body then
+        # waits for the client's delayed ACK (~40 ms on Linux) on every keep-alive reply.
+        disable_nagle_algorithm = True
 
         def log_message(self, format: str, *args) -> None:  # noqa: A002 - silence stderr
             pass
@@ -321,7 +329,7 @@ def _make_handler(server: StreetViewServer):
         def _answer(self, kind: str, query: dict) -> tuple[int, bytes, str]:
             if kind == "photometa":
                 pano_id = sv.pb_pano_id(query.get("pb", ""))
-                return 200, service.photometa(pano_id).encode(), "application/json; charset=UTF-8"
+                return 200, service.photometa(pano_id), "application/json; charset=UTF-8"
             if kind == "search":
                 position = sv.pb_search_position(query.get("pb", ""))
                 if position is None:

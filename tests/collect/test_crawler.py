@@ -121,6 +121,7 @@ def test_kill_minus_9_three_times_then_resume_gives_the_same_dataset(reference, 
     rng = random.Random(7)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "perloc.cli"]
+    set_faults(crawl_server, latency=0.4)  # slow enough that no killed run can finish
     for k in range(3):
         args = crawl_args(crawl_server, crawl_city, out) if k == 0 else \
             ["collect", "--resume", str(out)]
@@ -129,6 +130,7 @@ def test_kill_minus_9_three_times_then_resume_gives_the_same_dataset(reference, 
         time.sleep(rng.uniform(1.0, 2.5))
         proc.send_signal(signal.SIGKILL)
         proc.wait()
+    set_faults(crawl_server)
     with sqlite3.connect(out / "crawl_state.sqlite") as db:
         done_before = {p for (p,) in db.execute("SELECT pano_id FROM panos WHERE status='done'")}
         finished = db.execute("SELECT value FROM meta WHERE key='finished'").fetchone()[0]
