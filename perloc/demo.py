@@ -36,7 +36,8 @@ def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = 2,
     dataset = out / "dataset"
     with StreetViewServer(city, cache_dir=city_dir / "cache") as server:
         print(f"server:  {server.url} (Street View protocol on loopback)")
-        client = ClientConfig.for_base(server.url)
+        # the server renders on first request, several panoramas at once: be patient
+        client = ClientConfig.for_base(server.url, timeout=120.0)
         if (dataset / STATE_FILE).exists():
             summary = resume(dataset, client)
         else:

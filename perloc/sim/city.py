@@ -22,6 +22,7 @@ from __future__ import annotations
 import base64
 import hashlib
 import math
+import threading
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
@@ -166,6 +167,8 @@ class City:
         self.pitch_x = c.block_size[0] + c.road + 2 * c.sidewalk
         self.pitch_y = c.block_size[1] + c.road + 2 * c.sidewalk
         self._scenes: dict[object, Scene] = {}
+        # the server renders from many threads: build shared state once
+        self._scene_lock = threading.RLock()
 
     # --- geodesy ---------------------------------------------------------------
 
@@ -447,6 +450,10 @@ class City:
 
     def scene(self, key: int | str) -> Scene:
         """The scene of capture ``key`` (an index) or of a query condition (a name)."""
+        with self._scene_lock:
+            return self._scene(key)
+
+    def _scene(self, key: int | str) -> Scene:
         if key not in self._scenes:
             rows, book, _ = self._static
             if isinstance(key, int):
