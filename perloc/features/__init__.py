@@ -1,0 +1,1 @@
+"""Image representations: rootSIFT, visual vocabularies, tf-idf BOW, Fisher vectors."""

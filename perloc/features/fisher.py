@@ -1,0 +1,144 @@
+"""Fisher vectors of rootSIFT descriptors (thesis section 5.1.2; Perronnin et al. 2010).
+
+descriptors -> PCA to 64 -> diagonal GMM with 256 components -> gradients with
+respect to the means and variances (2 x 256 x 64 = 32,768 dimensions) ->
+power ("signed square root") and L2 normalisation -> PCA to d, learned on
+the database vectors -> L2 normalisation.
+
+The gradients follow scikit-image's ``fisher_vector`` exactly (including its
+sign of the variance term), without its K mixture-weight entries; the
+posteriors and statistics are computed with four float32 matrix products, so
+an image of 3,000 descriptors takes a few milliseconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from sklearn.decomposition import PCA
+from sklearn.mixture import GaussianMixture
+
+from perloc.errors import PerlocError
+
+
+class FisherError(PerlocError):
+    """Fisher vector models that cannot be trained or used."""
+
+
+class GmmTerms:
+    """A diagonal GMM's parameters arranged for two matrix products per image.
+
+    log w_k N(x | mu_k, var_k) = [x, x^2] @ W[:, k] + c_k with
+    W = [mu / var ; -1 / (2 var)] (2D x K) and c the per-component constant.
+    """
+
+    def __init__(self, weights: np.ndarray, means: np.ndarray, variances: np.ndarray) -> None:
+        self.weights, self.means, self.variances = weights, means, variances
+        prec = 1.0 / variances
+        self.w = np.ascontiguousarray(
+            np.concatenate([(means * prec).T, (-0.5 * prec).T]), dtype=np.float32)
+        self.const = (-0.5 * (np.sum(means ** 2 * prec, axis=1) + np.sum(np.log(variances), 1)
+                              + means.shape[1] * np.log(2 * np.pi))
+                      + np.log(weights)).astype(np.float32)
+        self.sqrt_w = np.sqrt(weights)[:, None]
+
+
+def fisher_gradients(x: np.ndarray, weights: np.ndarray, means: np.ndarray,
+                     variances: np.ndarray, terms: GmmTerms | None = None) -> np.ndarray:
+    """Raw FV (means then variances, K*D each) of descriptors ``x`` (N, D), float64 out."""
+    terms = terms or GmmTerms(weights, means, variances)
+    n, d = len(x), means.shape[1]
+    if n == 0:
+        return np.zeros(2 * means.size)
+    xx = np.empty((n, 2 * d), np.float32)
+    xx[:, :d] = x
+    np.multiply(xx[:, :d], xx[:, :d], out=xx[:, d:])
+    gamma = xx @ terms.w  # log-likelihoods (N, K) ...
+    gamma += terms.const
+    gamma -= gamma.max(axis=1, keepdims=True)
+    # far-off components would underflow into denormals, which make exp ten times slower
+    np.maximum(gamma, -80.0, out=gamma)
+    np.exp(gamma, out=gamma)
+    gamma /= gamma.sum(axis=1, keepdims=True)  # ... turned into posteriors in place
+    stats = (gamma.T @ xx).astype(np.float64) / n  # (K, 2D): [sum g x, sum g x^2] / N
+    s0 = gamma.mean(axis=0, dtype=np.float64)[:, None]
+    s1, s2 = stats[:, :d], stats[:, d:]
+    d_mu = s1 - s0 * means
+    d_sigma = -s2 - s0 * means ** 2 + s0 * variances + 2 * s1 * means
+    d_mu /= terms.sqrt_w * np.sqrt(variances)
+    d_sigma /= np.sqrt(2) * terms.sqrt_w * variances
+    return np.concatenate([d_mu.ravel(), d_sigma.ravel()])
+
+
+def power_l2(v: np.ndarray, alpha: float = 0.5) -> np.ndarray:
+    v = np.sign(v) * np.abs(v) ** alpha
+    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.maximum(norm, 1e-12)
+
+
+@dataclass
+class FisherEncoder:
+    """``fit(sample descriptors)`` learns the PCA and GMM; ``transform`` gives raw-normalised FVs.
+
+    The final projection to ``dim`` (learned on database vectors) is
+    :class:`FisherProjection`.
+    """
+
+    pca_dim: int = 64
+    n_components: int = 256
+    seed: int = 0
+    gmm_iter: int = 100
+
+    def fit(self, descriptors: np.ndarray) -> FisherEncoder:
+        x = np.asarray(descriptors, dtype=np.float32)
+        if len(x) < max(self.n_components * 4, self.pca_dim):
+            raise FisherError(f"Fisher vectors: {len(x)} descriptors are too few to learn "
+                              f"{self.n_components} components")
+        self.pca_ = PCA(self.pca_dim, random_state=self.seed).fit(x)
+        y = self.pca_.transform(x)
+        self.gmm_ = GaussianMixture(self.n_components, covariance_type="diag",
+                                    max_iter=self.gmm_iter, random_state=self.seed,
+                                    reg_covar=1e-4).fit(y)
+        self._cache()
+        return self
+
+    def _cache(self) -> None:
+        self._mean = self.pca_.mean_.astype(np.float32)
+        self._proj = np.ascontiguousarray(self.pca_.components_.T, dtype=np.float32)
+        self._terms = GmmTerms(self.gmm_.weights_, self.gmm_.means_, self.gmm_.covariances_)
+
+    def project(self, descriptors: np.ndarray) -> np.ndarray:
+        if not hasattr(self, "_proj"):
+            self._cache()
+        return (np.asarray(descriptors, np.float32) - self._mean) @ self._proj
+
+    def raw(self, descriptors: np.ndarray) -> np.ndarray:
+        """Unnormalised gradients (2 K D) of one image's descriptors."""
+        g = self.gmm_
+        return fisher_gradients(self.project(descriptors), g.weights_, g.means_, g.covariances_,
+                                self._terms)
+
+    def transform_one(self, descriptors: np.ndarray) -> np.ndarray:
+        return power_l2(self.raw(descriptors)).astype(np.float32)
+
+    def transform(self, descriptor_lists: list[np.ndarray]) -> np.ndarray:
+        return np.stack([self.transform_one(d) for d in descriptor_lists])
+
+
+@dataclass
+class FisherProjection:
+    """PCA of database Fisher vectors to ``dim``, then L2 (the thesis' FV128, FV512, ...)."""
+
+    dim: int = 128
+    seed: int = 0
+
+    def fit(self, vectors: np.ndarray) -> FisherProjection:
+        dim = min(self.dim, vectors.shape[0], vectors.shape[1])
+        self.pca_ = PCA(dim, random_state=self.seed, svd_solver="auto").fit(vectors)
+        self.dim_ = dim
+        return self
+
+    def transform(self, vectors: np.ndarray) -> np.ndarray:
+        y = self.pca_.transform(np.atleast_2d(vectors)).astype(np.float32)
+        return y / np.maximum(np.linalg.norm(y, axis=1, keepdims=True), 1e-12)

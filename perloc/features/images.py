@@ -1,0 +1,45 @@
+"""Where the images are: a perloc dataset, a folder, or a folder plus a CSV of positions.
+
+Every source gives image names relative to a root folder, sorted, so that
+every later step indexes images the same way.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+from perloc.errors import PerlocError
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+
+
+class ImageSourceError(PerlocError):
+    """A folder or dataset without usable images."""
+
+
+def list_images(source: str | Path, csv_file: str | Path | None = None) -> tuple[Path, list[str]]:
+    """(root, sorted image names relative to root) of a dataset, folder or CSV list."""
+    root = Path(source)
+    if not root.is_dir():
+        raise ImageSourceError(f"{root}: not a folder")
+    if csv_file is not None:
+        try:
+            with open(csv_file, newline="") as f:
+                rows = list(csv.DictReader(f))
+        except OSError as exc:
+            raise ImageSourceError(f"{csv_file}: cannot read ({exc.strerror})") from None
+        column = next((c for c in ("file", "image", "name") if rows and c in rows[0]), None)
+        if column is None:
+            raise ImageSourceError(f"{csv_file}: needs a 'file' column")
+        names = sorted({r[column] for r in rows})
+    elif (root / "views.csv").is_file() and (root / "dataset.json").is_file():
+        with open(root / "views.csv", newline="") as f:
+            names = sorted(r["file"] for r in csv.DictReader(f))
+    else:
+        names = sorted(str(p.relative_to(root)) for p in root.rglob("*")
+                       if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
+                       and "_depth" not in p.stem and not p.name.endswith("depth@.npy"))
+    if not names:
+        raise ImageSourceError(f"{root}: no images found")
+    return root, names

@@ -1,0 +1,105 @@
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from sklearn.cluster import KMeans
+from sklearn.mixture import GaussianMixture
+
+from perloc.features.bow import BowEncoder, InvertedFile
+from perloc.features.fisher import FisherEncoder, fisher_gradients, power_l2
+from perloc.features.sift import SiftConfig, extract
+from perloc.features.vocabulary import Vocabulary
+from tests.features.conftest import nordland
+
+
+@pytest.fixture(scope="module")
+def real_descriptors(real_views):
+    return [extract(v, SiftConfig(max_keypoints=1500))[1] for v in real_views]
+
+
+@pytest.mark.shared
+def test_approximate_kmeans_inertia_within_2_percent_of_exact(real_descriptors):
+    x = np.concatenate(real_descriptors)[::2]
+    ours = Vocabulary(64, n_iter=25, seed=0).fit(x)
+    exact = KMeans(64, n_init=1, random_state=0, max_iter=300).fit(x)
+    assert ours.inertia_ <= exact.inertia_ * 1.02
+    big = Vocabulary(4096, n_iter=5).fit(np.concatenate(real_descriptors))  # HNSW assignment
+    words = big.assign(x[:2000])
+    import faiss
+
+    flat = faiss.IndexFlatL2(128)
+    flat.add(big.centroids_)
+    exact_words = flat.search(x[:2000], 1)[1][:, 0]
+    assert (words == exact_words).mean() > 0.9
+
+
+def test_tfidf_inverted_file_matches_a_dense_reference():
+    rng = np.random.default_rng(0)
+    vocab = Vocabulary(50, seed=0).fit(rng.normal(size=(2000, 8)).astype(np.float32))
+    db_words = [rng.integers(0, 50, rng.integers(5, 40)) for _ in range(30)]
+    enc = BowEncoder(vocab).fit(db_words)
+    x = enc.transform(db_words)
+    # dense reference, written out plainly
+    counts = np.zeros((30, 50))
+    for i, w in enumerate(db_words):
+        for word in w:
+            counts[i, word] += 1
+    df = (counts > 0).sum(0)
+    idf = np.where(df > 0, np.log(30 / np.maximum(df, 1)), 0)
+    dense = counts * idf
+    dense /= np.linalg.norm(dense, axis=1, keepdims=True)
+    assert np.allclose(x.toarray(), dense, atol=1e-6)
+    q_words = [rng.integers(0, 50, 20) for _ in range(4)]
+    q = enc.transform(q_words)
+    qd = np.zeros((4, 50))
+    for i, w in enumerate(q_words):
+        for word in w:
+            qd[i, word] += 1
+    qd *= idf
+    qd /= np.linalg.norm(qd, axis=1, keepdims=True)
+    inv = InvertedFile(x)
+    assert np.allclose(inv.scores(q), qd @ dense.T, atol=1e-6)
+    assert np.allclose(inv.scores_fast(q), qd @ dense.T, atol=1e-6)
+    assert sp.issparse(x) and x.dtype == np.float32
+
+
+@pytest.mark.shared
+def test_fisher_vector_equals_scikit_image(real_descriptors):
+    from skimage.feature import fisher_vector
+
+    warnings.filterwarnings("ignore")
+    enc = FisherEncoder(pca_dim=64, n_components=32, gmm_iter=20).fit(
+        np.concatenate(real_descriptors))
+    y = enc.project(real_descriptors[0]).astype(np.float64)
+    theirs = fisher_vector(y, enc.gmm_)[32:]  # without the K mixture-weight entries
+    ours = enc.raw(real_descriptors[0])
+    assert ours.shape == (2 * 32 * 64,)
+    assert np.abs(ours - theirs).max() < 1e-5
+    final = enc.transform_one(real_descriptors[0])
+    assert np.allclose(final, power_l2(theirs), atol=1e-5)
+    assert np.linalg.norm(final) == pytest.approx(1.0, abs=1e-5)
+
+
+@pytest.mark.shared
+def test_fisher_vectors_of_nordland_dense_sift(shared):
+    warnings.filterwarnings("ignore")
+    config = SiftConfig(dense=True, dense_step=4, upscale_small=128)
+    summer = [extract(im, config)[1] for im in nordland("summer", 20)]
+    enc = FisherEncoder(pca_dim=32, n_components=16, gmm_iter=10).fit(np.concatenate(summer))
+    fv = enc.transform(summer)
+    assert fv.shape == (20, 2 * 16 * 32) and np.isfinite(fv).all()
+    g = enc.gmm_
+    direct = fisher_gradients(enc.project(summer[0]), g.weights_, g.means_, g.covariances_)
+    assert np.allclose(power_l2(direct), fv[0], atol=1e-6)
+
+
+def test_gmm_fit_is_deterministic():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(3000, 16))
+    warnings.filterwarnings("ignore")
+    a = GaussianMixture(8, covariance_type="diag", random_state=0).fit(x).means_
+    b = GaussianMixture(8, covariance_type="diag", random_state=0).fit(x).means_
+    assert np.array_equal(a, b)

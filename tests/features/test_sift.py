@@ -1,0 +1,52 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from perloc.features.extract import extract_features
+from perloc.features.sift import SiftConfig, extract
+from perloc.features.store import FeatureStore
+from tests.features.conftest import nordland
+
+
+@pytest.mark.shared
+def test_rootsift_on_real_views(real_views):
+    kp, desc = extract(real_views[3])
+    assert 300 < len(kp) <= 3000 and desc.shape == (len(kp), 128)
+    # rootSIFT: unit L2 norm (the square root of an L1-normalised vector), non-negative
+    assert np.allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-4) and desc.min() >= 0
+    kp2, desc2 = extract(real_views[3])
+    assert np.array_equal(desc, desc2)  # deterministic order
+    few = extract(real_views[3], SiftConfig(max_keypoints=100))[0]
+    assert len(few) == 100
+    small = extract(real_views[3], SiftConfig(max_side=320))[0]
+    assert small[:, 0].max() > 400  # keypoints in the original image's coordinates
+
+
+@pytest.mark.shared
+def test_dense_sift_on_tiny_nordland_images(shared):
+    image = nordland("summer", 1)[0]
+    assert image.shape == (32, 64)
+    assert len(extract(image)[0]) < 20  # the detector finds almost nothing at 64x32
+    kp, desc = extract(image, SiftConfig(dense=True, dense_step=4, upscale_small=128))
+    assert len(kp) > 200 and np.isfinite(desc).all()
+
+
+@pytest.mark.shared
+def test_dask_result_is_the_same_for_any_worker_count(view_folder, tmp_path):
+    (view_folder / "zz_corrupt.jpg").write_bytes(b"\xff\xd8\xff\xe0 truncated")
+    (view_folder / "zz_empty.png").write_bytes(b"")
+    names = sorted(p.name for p in view_folder.iterdir())
+    two = extract_features(view_folder, names, tmp_path / "two.h5", n_workers=2, progress=False)
+    one = extract_features(view_folder, names, tmp_path / "one.h5", n_workers=1, progress=False)
+    assert two.extracted == one.extracted == 12
+    assert [n for n, _ in two.failed] == ["zz_corrupt.jpg", "zz_empty.png"]
+    with FeatureStore(tmp_path / "two.h5") as a, FeatureStore(tmp_path / "one.h5") as b:
+        assert a.names() == b.names()
+        for name in a.names():
+            assert np.array_equal(a.get(name)[0], b.get(name)[0])
+            assert np.array_equal(a.get(name)[1], b.get(name)[1])
+    # a rerun skips what is done
+    again = extract_features(view_folder, names, tmp_path / "two.h5", n_workers=1,
+                             progress=False)
+    assert again.extracted == 0 and again.skipped_done == 12
