@@ -192,8 +192,13 @@ def _cmd_features(args: argparse.Namespace) -> int:
 
 
 def _cmd_encode(args: argparse.Namespace) -> int:
-    from perloc.features.encode import (ENCODINGS, encode_dataset, encode_queries,
-                                        import_descriptors, parse_method)
+    from perloc.features.encode import (
+        ENCODINGS,
+        encode_dataset,
+        encode_queries,
+        import_descriptors,
+        parse_method,
+    )
 
     if args.import_file:
         out = import_descriptors(args.dataset, args.import_file, args.names,
