@@ -26,7 +26,8 @@ def test_approximate_kmeans_inertia_within_2_percent_of_exact(real_descriptors):
     ours = Vocabulary(64, n_iter=25, seed=0).fit(x)
     exact = KMeans(64, n_init=1, random_state=0, max_iter=300).fit(x)
     assert ours.inertia_ <= exact.inertia_ * 1.02
-    big = Vocabulary(4096, n_iter=5).fit(np.concatenate(real_descriptors))  # HNSW assignment
+    # from 4096 words on, assignment is approximate (IVF)
+    big = Vocabulary(4096, n_iter=5).fit(np.concatenate(real_descriptors))
     words = big.assign(x[:2000])
     import faiss
 
