@@ -208,6 +208,14 @@ class City:
         kind, i, j = seg
         return ((i, j), (i, j + 1)) if kind == "v" else ((i, j), (i + 1, j))
 
+    def _segment_frame(self, seg: tuple) -> tuple[float, float, float, float, float]:
+        """Start (x0, y0), length and unit direction (ux, uy) of a street segment."""
+        (i0, j0), (i1, j1) = self._segment_ends(seg)
+        x0, y0 = i0 * self.pitch_x, j0 * self.pitch_y
+        x1, y1 = i1 * self.pitch_x, j1 * self.pitch_y
+        length = math.hypot(x1 - x0, y1 - y0)
+        return x0, y0, length, (x1 - x0) / length, (y1 - y0) / length
+
     @cached_property
     def nodes(self) -> dict[str, PanoNode]:
         """Every panorama of every capture, with spatial and temporal links."""
@@ -380,11 +388,7 @@ class City:
         rows: list[tuple] = []
         kerb = c.road / 2 + 0.5
         for seg in self._segments():
-            (i0, j0), (i1, j1) = self._segment_ends(seg)
-            x0, y0 = i0 * self.pitch_x, j0 * self.pitch_y
-            x1, y1 = i1 * self.pitch_x, j1 * self.pitch_y
-            length = math.hypot(x1 - x0, y1 - y0)
-            ux, uy = (x1 - x0) / length, (y1 - y0) / length
+            x0, y0, length, ux, uy = self._segment_frame(seg)
             px, py = -uy, ux
             for side in (-1, 1):
                 for s in np.arange(12.0, length - 10.0, 24.0):
@@ -410,11 +414,7 @@ class City:
         cars = [book.add(textures.car(rng)) for _ in range(8)]
         tree_rng = np.random.default_rng([c.seed, 11])  # trees stand still
         for seg in self._segments():
-            (i0, j0), (i1, j1) = self._segment_ends(seg)
-            x0, y0 = i0 * self.pitch_x, j0 * self.pitch_y
-            x1, y1 = i1 * self.pitch_x, j1 * self.pitch_y
-            length = math.hypot(x1 - x0, y1 - y0)
-            ux, uy = (x1 - x0) / length, (y1 - y0) / length
+            x0, y0, length, ux, uy = self._segment_frame(seg)
             px, py = -uy, ux
             margin = c.road / 2 + c.sidewalk + 4
             if tree_rng.random() < 0.4:
@@ -537,11 +537,7 @@ class City:
         conditions = list(QUERY_CONDITIONS)
         for q in range(n):
             seg = segments[int(rng.integers(len(segments)))]
-            (i0, j0), (i1, j1) = self._segment_ends(seg)
-            x0, y0 = i0 * self.pitch_x, j0 * self.pitch_y
-            x1, y1 = i1 * self.pitch_x, j1 * self.pitch_y
-            length = math.hypot(x1 - x0, y1 - y0)
-            ux, uy = (x1 - x0) / length, (y1 - y0) / length
+            x0, y0, length, ux, uy = self._segment_frame(seg)
             s = float(rng.uniform(c.road / 2 + c.sidewalk, length - c.road / 2 - c.sidewalk))
             side = 1 if rng.random() < 0.5 else -1
             lateral = side * (c.road / 2 + float(rng.uniform(0.6, c.sidewalk - 0.4)))
