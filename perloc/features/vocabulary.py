@@ -43,11 +43,22 @@ class Vocabulary:
                 "(need at least as many descriptors as words)")
         if self.n_threads:
             faiss.omp_set_num_threads(self.n_threads)
-        kmeans = faiss.Kmeans(x.shape[1], self.n_words, niter=self.n_iter, seed=self.seed,
-                              verbose=False, spherical=False,
-                              max_points_per_centroid=max(256, len(x) // self.n_words + 1))
-        kmeans.train(x)
-        self.centroids_ = kmeans.centroids.copy()
+        d = x.shape[1]
+        clus = faiss.Clustering(d, self.n_words)
+        clus.niter = self.n_iter
+        clus.seed = self.seed
+        clus.max_points_per_centroid = max(256, len(x) // self.n_words + 1)
+        if self.n_words >= APPROXIMATE_FROM:
+            # Lloyd iterations with approximate assignment (an HNSW graph over the
+            # current centroids, rebuilt each iteration): exhaustive search of 2M
+            # descriptors against 100k centroids would cost minutes per iteration.
+            index = faiss.IndexHNSWFlat(d, 16)
+            index.hnsw.efConstruction = 40
+            index.hnsw.efSearch = 16
+        else:
+            index = faiss.IndexFlatL2(d)
+        clus.train(x, index)
+        self.centroids_ = faiss.vector_to_array(clus.centroids).reshape(self.n_words, d).copy()
         self.inertia_ = float(self.inertia(x))
         self._index = None
         return self

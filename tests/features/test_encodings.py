@@ -104,3 +104,37 @@ def test_gmm_fit_is_deterministic():
     a = GaussianMixture(8, covariance_type="diag", random_state=0).fit(x).means_
     b = GaussianMixture(8, covariance_type="diag", random_state=0).fit(x).means_
     assert np.array_equal(a, b)
+
+
+def test_representations_on_synthetic_city_views():
+    """BOW and FV on views of the synthetic city: a view of another capture of the same
+    place ranks above the views of far-away places."""
+    from perloc.collect.cutouts import CutoutPlan, View
+    from perloc.features.fisher import FisherProjection
+    from perloc.sim.city import City, CityConfig
+
+    warnings.filterwarnings("ignore")
+    city = City(CityConfig(seed=4, blocks=(2, 1)))
+    nodes = city.nodes
+    places = [p for p, n in nodes.items() if n.capture == 0 and n.street[0] == "h"
+              and len(n.history) == 2][:6]
+    config = SiftConfig(max_keypoints=1500)
+
+    def view(pid: str) -> np.ndarray:
+        image = city.render(pid, 2)
+        node = nodes[pid]
+        plan = CutoutPlan(image.shape[1], image.shape[0])
+        return plan.cut_image(image, 0.0, View(node.heading + 90, 4.0, 90, 512, 384))
+
+    db = [extract(view(p), config)[1] for p in places]
+    assert min(len(d) for d in db) >= 300
+    queries = [extract(view(nodes[p].history[0]), config)[1] for p in places]
+    vocab = Vocabulary(500, seed=0).fit(np.concatenate(db))
+    bow = BowEncoder(vocab).fit([vocab.assign(d) for d in db])
+    scores = InvertedFile(bow.encode_descriptors(db)).scores(bow.encode_descriptors(queries))
+    assert (scores.argmax(axis=1) == np.arange(len(places))).mean() >= 0.8
+    fisher = FisherEncoder(pca_dim=32, n_components=16, gmm_iter=20).fit(np.concatenate(db))
+    proj = FisherProjection(6).fit(fisher.transform(db))
+    fdb, fq = proj.transform(fisher.transform(db)), proj.transform(fisher.transform(queries))
+    assert fdb.shape == (6, 6)
+    assert (np.argmax(fq @ fdb.T, axis=1) == np.arange(len(places))).mean() >= 0.5
