@@ -50,3 +50,21 @@ def test_dask_result_is_the_same_for_any_worker_count(view_folder, tmp_path):
     again = extract_features(view_folder, names, tmp_path / "two.h5", n_workers=1,
                              progress=False)
     assert again.extracted == 0 and again.skipped_done == 12
+
+
+@pytest.mark.shared
+def test_an_existing_dask_scheduler_runs_the_same_job(view_folder, tmp_path):
+    from dask.distributed import LocalCluster
+
+    names = sorted(p.name for p in view_folder.glob("view_*.jpg"))[:4]
+    with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None,
+                      silence_logs=40) as cluster:
+        remote = extract_features(view_folder, names, tmp_path / "remote.h5",
+                                  scheduler=cluster.scheduler_address, progress=False)
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1")
+    local = extract_features(view_folder, names, tmp_path / "local.h5", n_workers=1,
+                             progress=False)
+    assert remote.extracted == local.extracted == 4
+    with FeatureStore(tmp_path / "remote.h5") as a, FeatureStore(tmp_path / "local.h5") as b:
+        for name in names:
+            assert np.array_equal(a.get(name)[1], b.get(name)[1])
