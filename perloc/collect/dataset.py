@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from perloc import __version__
-from perloc.collect.cutouts import CutoutPlan, View, default_views, depth_to_png  # noqa: F401
+from perloc.collect.cutouts import CutoutPlan, View, default_views
 from perloc.collect.depth import DepthModel
 from perloc.collect.naming import to_utm, view_file_name
 from perloc.collect.streetview import PanoMetadata

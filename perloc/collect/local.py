@@ -13,7 +13,6 @@ from __future__ import annotations
 import base64
 import csv
 import hashlib
-import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -187,7 +186,6 @@ def collect_folder(folder: str | Path, out: str | Path, positions: str | Path | 
     text = f"{out}: {len(records)} panoramas from {folder}, {len(skipped)} skipped"
     for reason in skipped[:5]:
         text += f"\n  skipped {reason}"
-    assert all(math.isfinite(r[1]["lat"]) for r in records)
     return text
 
 

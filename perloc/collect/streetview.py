@@ -31,7 +31,7 @@ import re
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
-from urllib.parse import quote, urlencode
+from urllib.parse import urlencode
 
 from perloc.errors import PerlocError
 
@@ -506,6 +506,6 @@ __all__ = [
     "HistoricalPano", "Link", "PanoMetadata", "PushBackError", "ReplyError", "SearchResult",
     "Status", "legacy_metadata_url", "parse_legacy_metadata", "parse_legacy_temporal",
     "parse_pb", "parse_photometa", "parse_search", "pb_pano_id", "pb_search_position",
-    "photometa_url", "quote", "reply_json", "repair_js_array", "search_url", "tile_url",
+    "photometa_url", "reply_json", "repair_js_array", "search_url", "tile_url",
     "write_photometa", "write_search",
 ]

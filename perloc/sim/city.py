@@ -422,7 +422,7 @@ class City:
                     side = 1 if tree_rng.random() < 0.5 else -1
                     cx = x0 + ux * s + px * side * (c.road / 2 + 1.3)
                     cy = y0 + uy * s + py * side * (c.road / 2 + 1.3)
-                    rows += _post(cx, cy, 0.35, 2.8, tex_bark(self))
+                    rows += _post(cx, cy, 0.35, 2.8, self._static[2]["tex"]["bark"])
                     rows += _post(cx, cy, 3.2, 7.0, foliage, z0=2.4, repeat=2.0)
             for side in (-1, 1):
                 s = margin + float(rng.uniform(0, 6))
@@ -568,10 +568,6 @@ class City:
             lat, lng = self.to_latlng(x, y)
             yield QueryPhoto(f"query_{q:04d}", photo, x, y, z, lat, lng, yaw, pitch, roll,
                              fov, condition, "2025-01", occluded)
-
-
-def tex_bark(city: City) -> int:
-    return city._static[2]["tex"]["bark"]
 
 
 def _with_walls(scene: Scene, extra: Walls) -> Scene:

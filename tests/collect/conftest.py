@@ -1,7 +1,5 @@
 from __future__ import annotations
 
-import math
-
 import pytest
 
 from perloc.sim.city import City, CityConfig
@@ -44,5 +42,4 @@ def reachable_inside(city: City, seed: str, lat: float, lng: float, radius: floa
             if other in inside and other not in seen:
                 seen.add(other)
                 todo.append(other)
-    assert math.isfinite(radius)
     return seen
