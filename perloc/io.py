@@ -73,3 +73,17 @@ def write_npy(path: str | Path, array: np.ndarray) -> Path:
     buf = io.BytesIO()
     np.save(buf, array, allow_pickle=False)
     return atomic_write_bytes(path, buf.getvalue())
+
+
+def write_npz(path: str | Path, **arrays: np.ndarray) -> Path:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def write_sparse(path: str | Path, matrix) -> Path:
+    import scipy.sparse as sp
+
+    buf = io.BytesIO()
+    sp.save_npz(buf, matrix, compressed=False)
+    return atomic_write_bytes(path, buf.getvalue())

@@ -1,0 +1,94 @@
+"""Calibration of per-location classifier scores (thesis sections 4.2 and 4.3).
+
+- ``none``: raw SVM scores w_j.q + b_j (the baseline the thesis shows to fail).
+- ``wnorm``: w_j / ||w_j|| becomes the descriptor of image j and the score is its
+  dot product with the L2-normalised query (eq. 4.9); the bias is dropped.
+- ``pvalue``: the empirical CDF of classifier j's scores on its negatives
+  (Algorithms 2 and 3). Of the M_j negative scores only the top K are kept,
+  sorted ascending: t_1 <= ... <= t_K, at which the CDF is (M_j - K + k) / M_j.
+  Between stored points the CDF is interpolated linearly. Above t_K it is 1;
+  below t_1 it is not known beyond being at most (M_j - K) / M_j, which is the
+  value reported. Ranking is by (range, CDF, raw score): scores above their
+  stored range first, then those inside it, then those below it; ties, which
+  are common above and below the range, are broken by the raw score.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+CALIBRATIONS = ("pvalue", "wnorm", "none")
+
+
+@dataclass
+class PValueCalibration:
+    """``fit(table, counts)`` stores the top-K negative scores; ``transform`` calibrates."""
+
+    K: int = 1000
+
+    def fit(self, table: np.ndarray, counts: np.ndarray) -> PValueCalibration:
+        table = np.asarray(table, np.float32)
+        if table.ndim != 2 or len(counts) != len(table):
+            raise ValueError("p-value table: (classifiers, K) scores and one count per row")
+        self.table_ = np.sort(table, axis=1)
+        self.counts_ = np.maximum(np.asarray(counts, np.float64), table.shape[1])
+        return self
+
+    def transform(self, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(calibrated CDF values, range group: 2 above, 1 inside, 0 below), both (Q, N)."""
+        raw = np.atleast_2d(raw)
+        t, m = self.table_, self.counts_
+        k = t.shape[1]
+        lo, hi = t[:, 0], t[:, -1]
+        floor = (m - k) / m
+        out = np.broadcast_to(floor, raw.shape).copy()
+        group = np.zeros(raw.shape, np.int8)
+        above = raw > hi
+        out[above], group[above] = 1.0, 2
+        qi, ji = np.nonzero(~above & (raw >= lo))  # the few scores that need interpolation
+        if len(ji):
+            rows, s = t[ji], raw[qi, ji][:, None]
+            n = (rows <= s).sum(axis=1)  # t_n <= s < t_{n+1}, 1 <= n <= K
+            lo_v = rows[np.arange(len(ji)), n - 1]
+            hi_v = rows[np.arange(len(ji)), np.minimum(n, k - 1)]
+            span = hi_v - lo_v
+            frac = np.where(span > 0, (raw[qi, ji] - lo_v) / np.where(span > 0, span, 1), 0.0)
+            frac = np.where(n >= k, 0.0, frac)
+            mj = m[ji]
+            out[qi, ji] = (mj - k + n + frac) / mj
+            group[qi, ji] = 1
+        return out, group
+
+
+def rank(calibrated: np.ndarray, raw: np.ndarray, group: np.ndarray | None,
+         top: int) -> np.ndarray:
+    """Indices of the ``top`` best database images per query (Q, top), best first.
+
+    Sorted by (group, calibrated, raw) descending; only the candidates that can
+    reach the top are sorted.
+    """
+    calibrated, raw = np.atleast_2d(calibrated), np.atleast_2d(raw)
+    q, n = calibrated.shape
+    top = min(top, n)
+    out = np.empty((q, top), np.int64)
+    for i in range(q):
+        if group is None:
+            key = calibrated[i]
+            cand = np.argpartition(-key, top - 1)[:top] if top < n else np.arange(n)
+            order = np.lexsort((-raw[i, cand], -key[cand]))
+        else:
+            g = group[i]
+            ahead = np.flatnonzero(g > 0)  # above or inside the range: usually few
+            rest = np.flatnonzero(g == 0)
+            if len(ahead) < top and len(rest):
+                need = min(top - len(ahead), len(rest))
+                r = raw[i, rest]
+                pick = np.argpartition(-r, need - 1)[:need] if need < len(rest) else slice(None)
+                cand = np.concatenate([ahead, rest[pick]])
+            else:
+                cand = ahead
+            order = np.lexsort((-raw[i, cand], -calibrated[i, cand], -g[cand]))
+        out[i] = cand[order[:top]]
+    return out

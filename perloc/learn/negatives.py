@@ -1,0 +1,70 @@
+"""Hard negatives mined with geotags (thesis section 5.1.3).
+
+For database image j: the images farther than ``radius`` metres from j, ranked
+by descriptor dot product with x_j, the top ``count`` kept. The similarities are
+computed a block of rows at a time, so memory stays at about
+``block * N * 16`` bytes (400 MB at N = 25,000) whatever N is (BLAS for dense matrices, a sparse
+product for BOW).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from tqdm import tqdm
+
+
+@dataclass(frozen=True)
+class NegativeConfig:
+    radius: float = 200.0  # metres: closer images may show the same place
+    count: int = 500
+    block: int = 1024
+
+
+def similarities(matrix, rows: slice) -> np.ndarray:
+    """x_i . x_k for i in ``rows`` and every database image k, dense float32."""
+    part = matrix[rows]
+    sim = part @ matrix.T
+    return (sim.toarray() if sp.issparse(sim) else np.asarray(sim)).astype(np.float32, copy=False)
+
+
+def far_mask(positions: np.ndarray, rows: slice, radius: float) -> np.ndarray:
+    """True where database image k is farther than ``radius`` from image i (block of rows)."""
+    pos = np.asarray(positions, np.float64)
+    pos = (pos - pos.mean(axis=0)).astype(np.float32)  # UTM eastings do not fit float32
+    d2 = np.subtract.outer(pos[rows, 0], pos[:, 0])
+    d2 *= d2
+    dy = np.subtract.outer(pos[rows, 1], pos[:, 1])
+    dy *= dy
+    d2 += dy
+    return d2 > radius * radius
+
+
+def mine_negatives(matrix, positions: np.ndarray, config: NegativeConfig = NegativeConfig(),
+                   progress: bool = False) -> np.ndarray:
+    """(N, count) indices of each image's hardest far-away images, most similar first.
+
+    Rows with fewer far-away images than ``count`` are padded with -1.
+    """
+    n = matrix.shape[0]
+    count = min(config.count, n)
+    out = np.full((n, count), -1, np.int32)
+    for start in tqdm(range(0, n, config.block), desc="negatives", unit="block",
+                      disable=not progress):
+        rows = slice(start, min(start + config.block, n))
+        sim = similarities(matrix, rows)
+        far = far_mask(positions, rows, config.radius)
+        sim[~far] = -np.inf
+        if count < n:
+            top = np.argpartition(-sim, count - 1, axis=1)[:, :count]
+        else:
+            top = np.broadcast_to(np.arange(n), sim.shape)
+        values = np.take_along_axis(sim, top, axis=1)
+        # most similar first; equal similarities by index, so the result is unique
+        order = np.lexsort((top, -values), axis=1)
+        top = np.take_along_axis(top, order, axis=1)
+        values = np.take_along_axis(values, order, axis=1)
+        out[rows] = np.where(np.isfinite(values), top, -1)
+    return out
