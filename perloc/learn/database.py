@@ -148,3 +148,22 @@ def load_database(encoding: str | Path, positions_csv: str | Path | None = None)
                                 Path(positions_csv) if positions_csv else None)
     return Database(folder, matrix, names, positions, info.get("kind", "import"),
                     file_digest(matrix_file(folder), folder / "names.txt"))
+
+
+def image_latlng(root: Path, names: list[str]) -> np.ndarray:
+    """(N, 2) lat/lng of ``names`` where known (views.csv or @UTM@ names), NaN elsewhere."""
+    table = {}
+    if (root / "views.csv").is_file():
+        with open(root / "views.csv", newline="") as f:
+            table = {r["file"]: (float(r["lat"]), float(r["lng"])) for r in csv.DictReader(f)}
+    out = np.full((len(names), 2), np.nan)
+    for i, name in enumerate(names):
+        if name in table:
+            out[i] = table[name]
+            continue
+        try:
+            f = parse_file_name(Path(name).name)
+            out[i] = float(f["lat"]), float(f["lng"])
+        except (ValueError, KeyError):
+            pass
+    return out
