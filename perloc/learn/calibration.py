@@ -62,6 +62,14 @@ class PValueCalibration:
         return out, group
 
 
+def _at_least_kth(values: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the values >= the k-th largest: the top k and everything tied with it."""
+    if k >= len(values):
+        return np.arange(len(values))
+    kth = np.partition(values, len(values) - k)[len(values) - k]
+    return np.flatnonzero(values >= kth)
+
+
 def rank(calibrated: np.ndarray, raw: np.ndarray, group: np.ndarray | None,
          top: int) -> np.ndarray:
     """Indices of the ``top`` best database images per query (Q, top), best first.
@@ -76,7 +84,7 @@ def rank(calibrated: np.ndarray, raw: np.ndarray, group: np.ndarray | None,
     for i in range(q):
         if group is None:
             key = calibrated[i]
-            cand = np.argpartition(-key, top - 1)[:top] if top < n else np.arange(n)
+            cand = _at_least_kth(key, top)
             order = np.lexsort((-raw[i, cand], -key[cand]))
         else:
             g = group[i]
@@ -84,9 +92,7 @@ def rank(calibrated: np.ndarray, raw: np.ndarray, group: np.ndarray | None,
             rest = np.flatnonzero(g == 0)
             if len(ahead) < top and len(rest):
                 need = min(top - len(ahead), len(rest))
-                r = raw[i, rest]
-                pick = np.argpartition(-r, need - 1)[:need] if need < len(rest) else slice(None)
-                cand = np.concatenate([ahead, rest[pick]])
+                cand = np.concatenate([ahead, rest[_at_least_kth(raw[i, rest], need)]])
             else:
                 cand = ahead
             order = np.lexsort((-raw[i, cand], -calibrated[i, cand], -g[cand]))

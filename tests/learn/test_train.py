@@ -1,0 +1,151 @@
+"""Training and querying end to end on a crawled synthetic city."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from perloc.cli import main
+from perloc.learn.database import read_matrix
+from perloc.learn.model import ModelError, load_model
+from perloc.learn.train import load_tune_queries, train
+from perloc.learn.tune import recall_at_k
+from tests.learn.conftest import SMALL_TRAIN
+
+
+def _queries(dataset, name):
+    enc = dataset / "encodings" / name
+    return load_tune_queries(enc, dataset.parent / "city" / "queries.csv")
+
+
+def test_fv_training_is_identical_on_one_or_two_workers(city_dataset, tmp_path):
+    enc = city_dataset / "encodings" / "fv128"
+    one = train(enc, tmp_path / "one", SMALL_TRAIN, n_workers=1, progress=False)
+    two = train(enc, tmp_path / "two", SMALL_TRAIN, n_workers=2, progress=False)
+    for name in ("classifiers.npy", "biases.npy", "norms.npy", "pvalue.npz", "negatives.npy"):
+        assert (one / name).read_bytes() == (two / name).read_bytes(), name
+    model = load_model(two)
+    assert model.classifiers.shape == (len(model.database), 128)
+    np.testing.assert_allclose(np.linalg.norm(model.classifiers, axis=1), 1, atol=1e-5)
+    manifest = json.loads((two / "manifest.json").read_text())
+    assert manifest["parameters"]["calibration"] == "wnorm"
+    assert manifest["bytes_per_image"] > 128 * 4
+    q = _queries(city_dataset, "fv128")
+    for cal in ("none", "wnorm", "pvalue"):
+        idx, scores = model.query(q.matrix, top=5, calibration=cal)
+        assert idx.shape == (len(q.positions), 5)
+        assert np.all(np.diff(scores, axis=1) <= 1e-6) or cal == "pvalue"
+    # the learned classifiers find places: far better than chance on this city
+    idx, _ = model.query(q.matrix, top=10, calibration="wnorm")
+    r = recall_at_k(idx, model.database.positions, q.positions, (10,), 20.0)[10]
+    assert r > 0.3
+
+
+def test_bow_training_dual_form_and_verified_positives(city_dataset, tmp_path):
+    enc = city_dataset / "encodings" / "bow1k"
+    out = train(enc, tmp_path / "bow", SMALL_TRAIN, n_workers=2, progress=False)
+    model = load_model(out)
+    assert model.coefficients is not None and not (out / "classifiers.npy").exists()
+    manifest = json.loads((out / "manifest.json").read_text())
+    stats = manifest["positives"]
+    assert stats["pairs_verified"] > 0 and 0 < stats["edges"] <= stats["pairs_verified"]
+    with np.load(out / "positives.npz") as z:
+        assert len(z["pairs"]) == len(z["matches"]) == stats["pairs_verified"]
+    # dual scores (q X^T) A equal the primal scores with W = X^T A formed densely
+    q = read_matrix(enc / "queries")
+    x = model.database.matrix
+    w = (x.T @ model.coefficients).toarray()  # (words, N), normalised columns
+    np.testing.assert_allclose(np.linalg.norm(w, axis=0), 1, atol=1e-4)
+    primal = q.toarray() @ w
+    np.testing.assert_allclose(model.similarities(q), primal, atol=1e-5)
+    # compact: the coefficient matrix costs far less than dense W would
+    assert manifest["bytes_per_image"] < x.shape[1] * 4
+    assert manifest["parameters"]["calibration"] == "pvalue"
+
+
+def test_interrupted_training_resumes_and_gives_the_same_model(city_dataset, tmp_path):
+    enc = city_dataset / "encodings" / "fv128"
+    out = train(enc, tmp_path / "m", SMALL_TRAIN, n_workers=0, progress=False)
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    parts = sorted((out / "svm").glob("part-*.npz"))
+    assert len(parts) >= 2
+    kept = parts[0].stat().st_mtime_ns
+    # as if killed during the SVM stage: no manifest, the last chunk not written
+    (out / "manifest.json").unlink()
+    parts[-1].unlink()
+    again = train(enc, out, SMALL_TRAIN, n_workers=0, progress=False)
+    assert parts[0].stat().st_mtime_ns == kept  # done chunks were not recomputed
+    for name, data in before.items():
+        if name != "manifest.json":
+            assert (again / name).read_bytes() == data, name
+    # other parameters: the chunks of the old ones are not reused
+    other = train(enc, out, replace(SMALL_TRAIN, C2=0.5), n_workers=0, progress=False)
+    assert (other / "biases.npy").read_bytes() != before["biases.npy"]
+
+
+def test_tune_picks_the_best_grid_point(city_dataset, tmp_path):
+    enc = city_dataset / "encodings" / "fv128"
+    q = _queries(city_dataset, "fv128")
+    out = train(enc, tmp_path / "t", SMALL_TRAIN, n_workers=0, tune=q,
+                grid=((0.1, 10.0), (0.01, 1.0)), progress=False)
+    tuning = json.loads((out / "manifest.json").read_text())["tuning"]
+    assert len(tuning["grid"]) == 4
+    best = max(tuning["grid"], key=lambda g: g["recall@1"])
+    assert tuning["C1"] == best["C1"] and tuning["C2"] == best["C2"]
+    p = json.loads((out / "manifest.json").read_text())["parameters"]
+    assert (p["C1"], p["C2"]) == (best["C1"], best["C2"])
+
+
+def test_cli_train_and_query(city_dataset, tmp_path, capsys):
+    model = tmp_path / "cli-model"
+    assert main(["train", str(city_dataset), "--encoding", "fv128", "-o", str(model),
+                 "--negative-radius", "40", "--negatives", "100", "--pvalue-k", "100",
+                 "--workers", "1"]) == 0
+    assert "model ->" in capsys.readouterr().out
+    image = sorted((city_dataset.parent / "city" / "queries").glob("*.jpg"))[0]
+    assert main(["query", str(model), str(image), str(image), "--top", "3", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert len(result) == 2 and [m["rank"] for m in result[0]["matches"]] == [1, 2, 3]
+    assert result[0]["matches"] == result[1]["matches"]
+    assert all(m["lat"] is not None for m in result[0]["matches"])
+    assert main(["query", str(model), str(image), "--top", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 3 and lines[1].split()[0] == "1"
+
+
+def test_bad_inputs_give_one_line_errors(city_dataset, tmp_path, capsys):
+    def fails(argv, text):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and text in err, err
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    fails(["train", str(empty)], "no encodings")
+    fails(["train", str(city_dataset)], "several encodings")
+    fails(["train", str(city_dataset), "--encoding", "fv9"], "no encoding 'fv9'")
+    fails(["train", str(city_dataset), "--encoding", "fv128", "--C1", "0"], "positive")
+    fails(["query", str(empty), "x.jpg"], "not a model folder")
+    # a model whose encoding changed after training is refused
+    enc = tmp_path / "dataset" / "encodings" / "fv128"
+    shutil.copytree(city_dataset / "encodings" / "fv128", enc)
+    shutil.copy(city_dataset / "views.csv", tmp_path / "dataset" / "views.csv")
+    model = train(enc, tmp_path / "model", replace(SMALL_TRAIN, pvalue=False), n_workers=0,
+                  progress=False)
+    garbage = tmp_path / "garbage.jpg"
+    garbage.write_bytes(b"not a jpeg")
+    fails(["query", str(model), str(garbage)], "not a readable image")
+    fails(["query", str(model), str(tmp_path / "missing.jpg")], "no such file")
+    image = sorted((city_dataset.parent / "city" / "queries").glob("*.jpg"))[0]
+    fails(["query", str(model), str(image), "--calibration", "pvalue"], "without p-value")
+    x = np.load(enc / "database.npy")
+    np.save(enc / "database.npy", x[::-1].copy())
+    fails(["query", str(model), str(garbage)], "different encoding")
+    with pytest.raises(ModelError, match="different encoding"):
+        load_model(model)
+    assert not sp.issparse(x)
