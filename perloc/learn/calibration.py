@@ -43,23 +43,40 @@ class PValueCalibration:
         k = t.shape[1]
         lo, hi = t[:, 0], t[:, -1]
         floor = (m - k) / m
-        out = np.broadcast_to(floor, raw.shape).copy()
-        group = np.zeros(raw.shape, np.int8)
         above = raw > hi
-        out[above], group[above] = 1.0, 2
+        out = np.where(above, 1.0, floor)
+        group = above.view(np.int8) * np.int8(2)
         qi, ji = np.nonzero(~above & (raw >= lo))  # the few scores that need interpolation
         if len(ji):
-            rows, s = t[ji], raw[qi, ji][:, None]
-            n = (rows <= s).sum(axis=1)  # t_n <= s < t_{n+1}, 1 <= n <= K
-            lo_v = rows[np.arange(len(ji)), n - 1]
-            hi_v = rows[np.arange(len(ji)), np.minimum(n, k - 1)]
+            s = raw[qi, ji]
+            n = _count_at_most(t, ji, s)  # t_n <= s < t_{n+1}, 1 <= n <= K
+            lo_v = t[ji, n - 1]
+            hi_v = t[ji, np.minimum(n, k - 1)]
             span = hi_v - lo_v
-            frac = np.where(span > 0, (raw[qi, ji] - lo_v) / np.where(span > 0, span, 1), 0.0)
+            frac = np.where(span > 0, (s - lo_v) / np.where(span > 0, span, 1), 0.0)
             frac = np.where(n >= k, 0.0, frac)
             mj = m[ji]
             out[qi, ji] = (mj - k + n + frac) / mj
             group[qi, ji] = 1
         return out, group
+
+
+def _count_at_most(table: np.ndarray, rows: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Per selected row of an ascending table, how many entries are <= the value.
+
+    A binary search run on all rows at once: log2(K) gathers instead of reading K
+    entries per row.
+    """
+    lo = np.zeros(len(rows), np.int64)
+    hi = np.full(len(rows), table.shape[1], np.int64)
+    while True:
+        todo = lo < hi
+        if not todo.any():
+            return lo
+        mid = (lo + hi) // 2
+        go = todo & (table[rows, np.minimum(mid, table.shape[1] - 1)] <= values)
+        lo = np.where(go, mid + 1, lo)
+        hi = np.where(todo & ~go, mid, hi)
 
 
 def _at_least_kth(values: np.ndarray, k: int) -> np.ndarray:
@@ -88,13 +105,9 @@ def rank(calibrated: np.ndarray, raw: np.ndarray, group: np.ndarray | None,
             order = np.lexsort((-raw[i, cand], -key[cand]))
         else:
             g = group[i]
-            ahead = np.flatnonzero(g > 0)  # above or inside the range: usually few
-            rest = np.flatnonzero(g == 0)
-            if len(ahead) < top and len(rest):
-                need = min(top - len(ahead), len(rest))
-                cand = np.concatenate([ahead, rest[_at_least_kth(raw[i, rest], need)]])
-            else:
-                cand = ahead
+            # above or inside the range (usually few) come first whatever their raw score
+            key = np.where(g > 0, np.inf, raw[i])
+            cand = _at_least_kth(key, top)
             order = np.lexsort((-raw[i, cand], -calibrated[i, cand], -g[cand]))
         out[i] = cand[order[:top]]
     return out

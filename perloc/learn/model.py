@@ -93,16 +93,25 @@ class Model:
     def query(self, queries, top: int = 10, calibration: str | None = None
               ) -> tuple[np.ndarray, np.ndarray]:
         """(indices (Q, top) best first, their calibrated scores)."""
+        calibration = calibration or self.default_calibration
+        if calibration == "wnorm":  # no raw scores needed: ties are broken by index
+            sim = self.similarities(queries)
+            sim /= np.maximum(_row_norms(queries), 1e-12).astype(np.float32)[:, None]
+            idx = rank(sim, sim, None, top)
+            return idx, np.take_along_axis(sim, idx, axis=1)
         cal, raw, group = self.scores(queries, calibration)
         idx = rank(cal, raw, group, top)
         return idx, np.take_along_axis(cal, idx, axis=1)
 
 
 def dual_scores(q: sp.csr_matrix, xt: sp.csr_matrix, a: sp.csc_matrix) -> np.ndarray:
-    """(q X^T) A: dot products with the database images, then the dual coefficients."""
-    s = q @ xt  # (Q, N) sparse
-    out = s @ a
-    return (out.toarray() if sp.issparse(out) else np.asarray(out)).astype(np.float32)
+    """(q X^T) A: dot products with the database images, then the dual coefficients.
+
+    The first product is dense in practice (common words touch most images), so
+    it is densified and the second one runs as the sparse mat-vec A^T s.
+    """
+    s = (q @ xt).toarray().astype(np.float32)  # (Q, N)
+    return np.ascontiguousarray((a.T @ s.T).T, dtype=np.float32)
 
 
 def _row_norms(queries) -> np.ndarray:
