@@ -284,6 +284,21 @@ def _cmd_query(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from perloc.evaluate.evaluate import evaluate_models
+    from perloc.evaluate.recall import results_markdown
+
+    out = Path(args.output or Path(args.models[0]) / "evaluation")
+    ks = [int(k) for k in args.k]
+    results = evaluate_models(args.models, args.queries, out, ks=ks, threshold=args.threshold,
+                              lda=not args.no_lda)
+    print(results_markdown(results, sorted(set(ks))), end="")
+    missing = results[0].unanswerable
+    print(f"{len(results[0].first_rank)} queries ({missing} without a database image within "
+          f"{args.threshold:g} m); results -> {out}")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from perloc.demo import run_demo
 
@@ -413,6 +428,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibration", choices=["pvalue", "wnorm", "none"])
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=_cmd_query)
+
+    p = sub.add_parser("evaluate", help="recall@K of every method on a set of queries")
+    p.add_argument("models", nargs="+", metavar="MODEL", help="model folders from 'train'")
+    p.add_argument("--queries", required=True, metavar="CSV",
+                   help="query positions (file, lat/lng or x/y); their encodings come from "
+                        "'perloc encode --queries'")
+    p.add_argument("--k", type=_float_list, default=[1, 2, 5, 10, 20], help="e.g. 1,5,10")
+    p.add_argument("--threshold", type=float, default=20.0, help="metres for a correct match")
+    p.add_argument("--no-lda", action="store_true", help="skip the LDA baseline")
+    p.add_argument("-o", "--output", help="folder for the results (default MODEL/evaluation)")
+    p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("sim", help="the built-in synthetic city and its street-view server")
     simsub = p.add_subparsers(dest="sim_command", required=True, parser_class=_Parser)

@@ -1,0 +1,120 @@
+"""``perloc evaluate``: every method on one set of queries, in the layout of the thesis' tables.
+
+For each model (one per encoding) the methods are: the raw descriptors, the
+per-location classifiers without calibration, with w-norm and with p-value
+calibration (when the model has the tables), and for dense encodings PCA
+whitening and LDA with the calibrated LDA score. Outputs go to ``OUT/``:
+``results.md``, ``results.csv``, ``ranks/<method>.csv`` (per-query first
+correct rank and top matches) and ``recall.png``.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+from threadpoolctl import threadpool_limits
+
+from perloc.errors import PerlocError
+from perloc.evaluate.baselines import LdaClassifiers, PcaWhitening, raw_similarities
+from perloc.evaluate.recall import (
+    DEFAULT_KS,
+    MethodResult,
+    evaluate_ranking,
+    results_csv,
+    results_markdown,
+    write_ranks,
+)
+from perloc.io import atomic_write_text
+from perloc.learn.calibration import rank
+from perloc.learn.database import read_names
+from perloc.learn.model import load_model
+from perloc.learn.train import load_tune_queries
+
+
+class EvaluateError(PerlocError):
+    """Models or queries that cannot be evaluated."""
+
+
+def _timed(fn):
+    """Result of ``fn`` and its wall time in ms, on one BLAS thread (as the thesis reports)."""
+    with threadpool_limits(1):
+        t0 = time.perf_counter()
+        out = fn()
+        return out, (time.perf_counter() - t0) * 1000
+
+
+def slug(method: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "-", method.lower()).strip("-")
+
+
+def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, ks, threshold: float,
+                    lda: bool, depth: int) -> list[MethodResult]:
+    model = load_model(folder)
+    db = model.database
+    name = db.encoding.name.upper()
+    q = load_tune_queries(db.encoding, queries_csv, threshold)
+    qnames = read_names(db.encoding / "queries")
+    x = db.matrix
+    raw_bytes = ((x.data.nbytes + x.indices.nbytes + x.indptr.nbytes) / len(db)
+                 if sp.issparse(x) else x.shape[1] * 4)
+    table_bytes = model.pvalue.table_.shape[1] * 4 + 8 if model.pvalue is not None else 0
+    svm_bytes = model.manifest.get("bytes_per_image", float("nan")) - table_bytes
+    if sp.issparse(x):
+        svm_bytes += raw_bytes  # the dual form W = X A needs the database matrix too
+    results: list[MethodResult] = []
+
+    def add(method: str, fn, nbytes: float) -> None:
+        ranked, ms = _timed(fn)
+        r = evaluate_ranking(method, ranked, db.positions, q.positions, ks, threshold)
+        r.query_ms, r.bytes_per_image = ms / len(q.positions), nbytes
+        results.append(r)
+        write_ranks(out / "ranks" / f"{slug(method)}.csv", qnames, db.names, r)
+
+    def ranked_by(scores_fn):
+        def run():
+            s = scores_fn()
+            return rank(s, s, None, depth)
+        return run
+
+    add(f"{name} raw", ranked_by(lambda: raw_similarities(x, q.matrix)), raw_bytes)
+    for cal, label in (("none", "SVM no calib"), ("wnorm", "w-norm"), ("pvalue", "p-value")):
+        if cal == "pvalue" and model.pvalue is None:
+            continue
+        add(f"{name} {label}", lambda cal=cal: model.query(q.matrix, depth, cal)[0],
+            svm_bytes + (table_bytes if cal == "pvalue" else 0))
+    if not sp.issparse(x):
+        white = PcaWhitening().fit(np.asarray(x))
+        wx = white.transform(x)
+        add(f"{name} PCA whitening", ranked_by(lambda: white.transform(q.matrix) @ wx.T),
+            x.shape[1] * 4)
+        if lda:
+            classifiers = LdaClassifiers().fit(np.asarray(x))
+            add(f"{name} LDA", ranked_by(lambda: classifiers.scores(q.matrix)),
+                x.shape[1] * 4 + 4)
+    return results
+
+
+def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str | Path,
+                    ks=DEFAULT_KS, threshold: float = 20.0, lda: bool = True
+                    ) -> list[MethodResult]:
+    """Evaluate every method of every model; write the table, per-query ranks and figure."""
+    out = Path(out)
+    ks = tuple(sorted(set(int(k) for k in ks)))
+    if not ks or ks[0] < 1:
+        raise EvaluateError(f"recall@K: K must be positive integers, got {ks}")
+    results: list[MethodResult] = []
+    for folder in models:
+        results += _evaluate_model(folder, Path(queries_csv), out, ks, threshold, lda,
+                                   max(max(ks), 20))
+    if not results:
+        raise EvaluateError("no model to evaluate")
+    atomic_write_text(out / "results.md", results_markdown(results, ks))
+    atomic_write_text(out / "results.csv", results_csv(results, ks))
+    from perloc.evaluate.figures import recall_curves
+
+    recall_curves(results, out / "recall.png")
+    return results

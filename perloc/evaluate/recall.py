@@ -1,0 +1,84 @@
+"""Recall@K (thesis section 5.2): a query is correct at K when at least one of its
+top-K database images lies within the distance threshold of its true position.
+
+The denominator is all queries. Queries without any database image within the
+threshold cannot be answered by any method; they are counted and reported
+separately (and stay in the denominator, as in the thesis' tables).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from perloc.io import atomic_write_text
+from perloc.learn.tune import first_correct_rank
+
+DEFAULT_KS = (1, 2, 5, 10, 20)
+
+
+@dataclass
+class MethodResult:
+    method: str
+    recall: dict[int, float]
+    first_rank: np.ndarray  # 1-based rank of the first correct image, 0 if none in the list
+    unanswerable: int
+    query_ms: float = float("nan")
+    bytes_per_image: float = float("nan")
+    ranked: np.ndarray | None = field(default=None, repr=False)
+
+
+def answerable(db_positions: np.ndarray, query_positions: np.ndarray,
+               threshold: float) -> np.ndarray:
+    """True for the queries with at least one database image within the threshold."""
+    out = np.zeros(len(query_positions), bool)
+    for s in range(0, len(query_positions), 256):
+        d = query_positions[s:s + 256, None, :] - db_positions[None, :, :]
+        out[s:s + 256] = ((d ** 2).sum(axis=2) <= threshold ** 2).any(axis=1)
+    return out
+
+
+def evaluate_ranking(method: str, ranked: np.ndarray, db_positions: np.ndarray,
+                     query_positions: np.ndarray, ks=DEFAULT_KS, threshold: float = 20.0
+                     ) -> MethodResult:
+    first = first_correct_rank(ranked, db_positions, query_positions, threshold)
+    n = max(len(first), 1)
+    recall = {int(k): float(((first > 0) & (first <= k)).sum() / n) for k in ks}
+    missing = int((~answerable(db_positions, query_positions, threshold)).sum())
+    return MethodResult(method, recall, first, missing, ranked=ranked)
+
+
+def results_markdown(results: list[MethodResult], ks=DEFAULT_KS) -> str:
+    """The layout of the thesis' tables 5.1/5.2: methods x recall@K, plus time and memory."""
+    head = "| method | " + " | ".join(f"r@{k}" for k in ks) + " | ms/query | bytes/image |"
+    rows = [head, "|" + "---|" * (len(ks) + 3)]
+    for r in results:
+        cells = " | ".join(f"{100 * r.recall[k]:.1f}" for k in ks)
+        rows.append(f"| {r.method} | {cells} | {r.query_ms:.2f} | {r.bytes_per_image:.0f} |")
+    return "\n".join(rows) + "\n"
+
+
+def results_csv(results: list[MethodResult], ks=DEFAULT_KS) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["method", *[f"recall@{k}" for k in ks], "ms_per_query", "bytes_per_image",
+                "unanswerable"])
+    for r in results:
+        w.writerow([r.method, *[f"{r.recall[k]:.4f}" for k in ks], f"{r.query_ms:.3f}",
+                    f"{r.bytes_per_image:.0f}", r.unanswerable])
+    return buf.getvalue()
+
+
+def write_ranks(path: Path, query_names: list[str], db_names: list[str],
+                result: MethodResult, keep: int = 5) -> None:
+    """Per-query CSV: first correct rank (0: none in the list) and the top database images."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["query", "first_correct_rank", *[f"top{i + 1}" for i in range(keep)]])
+    for q, first, row in zip(query_names, result.first_rank, result.ranked, strict=True):
+        w.writerow([q, int(first), *[db_names[j] for j in row[:keep]]])
+    atomic_write_text(path, buf.getvalue())
