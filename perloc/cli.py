@@ -295,14 +295,26 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     print(results_markdown(results, sorted(set(ks))), end="")
     missing = results[0].unanswerable
     print(f"{len(results[0].first_rank)} queries ({missing} without a database image within "
-          f"{args.threshold:g} m); results -> {out}")
+          f"{args.threshold:g} m); results -> {out}; report -> {out / 'report.html'}")
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from perloc.evaluate.recall import load_results
+    from perloc.evaluate.report import write_report
+
+    results = load_results(Path(args.folder))
+    print(f"report -> {write_report(results, Path(args.folder), title=args.title)}")
     return 0
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from perloc.demo import run_demo
+    from perloc.demo import DEMO_QUERIES, run_demo, run_recognition
 
-    run_demo(Path(args.output))
+    out = Path(args.output)
+    dataset = run_demo(out, n_queries=DEMO_QUERIES)
+    if not args.collect_only:
+        run_recognition(dataset, out / "city" / "queries.csv")
     return 0
 
 
@@ -440,6 +452,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", help="folder for the results (default MODEL/evaluation)")
     p.set_defaults(func=_cmd_evaluate)
 
+    p = sub.add_parser("report", help="the HTML report of an evaluation folder")
+    p.add_argument("folder", help="a folder written by 'perloc evaluate'")
+    p.add_argument("--title", default="perloc report")
+    p.set_defaults(func=_cmd_report)
+
     p = sub.add_parser("sim", help="the built-in synthetic city and its street-view server")
     simsub = p.add_subparsers(dest="sim_command", required=True, parser_class=_Parser)
     b = simsub.add_parser("build", help="write a city's definition, ground truth and queries")
@@ -463,6 +480,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="run the main job on the built-in synthetic world")
     p.add_argument("-o", "--output", default="demo_output", help="output folder")
+    p.add_argument("--collect-only", action="store_true", help="stop after the crawl")
     p.set_defaults(func=_cmd_demo)
     return parser
 

@@ -1,10 +1,14 @@
 """``make demo``: the main job on the built-in synthetic world.
 
-Builds a small seeded city, serves it on loopback with the Street View
-protocol, and crawls it with ``perloc collect`` (with history) into a
-geo-referenced dataset of panoramas, depth models and perspective views.
+Builds a small seeded city with query photos, serves it on loopback with the
+Street View protocol, crawls it with ``perloc collect`` (with history) into a
+geo-referenced dataset of panoramas, depth models and perspective views, then
+runs the recognition half: rootSIFT features, BOW and FV128 encodings,
+per-location classifiers with both calibrations, the evaluation of every
+method on the city's query photos, and the report.
 Rerunning reuses what is done: the server's rendered tiles are cached in the
-city folder and the crawl resumes (a finished crawl only rewrites its tables).
+city folder, the crawl resumes, features already extracted are skipped, and
+encodings and models already written are kept.
 """
 
 from __future__ import annotations
@@ -21,7 +25,9 @@ from perloc.sim.city import CityConfig
 from perloc.sim.server import StreetViewServer
 
 DEMO_CITY = CityConfig(seed=0, blocks=(2, 2))
-DEMO_VIEWS = ViewConfig(size=(640, 480), depth=True)
+DEMO_VIEWS = ViewConfig(yaws=12, pitches=(8.0,), size=(640, 480), depth=True)
+DEMO_QUERIES = 120
+DEMO_ENCODINGS = ("bow10k", "fv128")
 
 
 def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = 2,
@@ -29,7 +35,10 @@ def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = 2,
     """Build, serve and crawl the demo city; return the dataset folder."""
     out = Path(out)
     city_dir = out / "city"
-    city = build_city(city_config, city_dir, n_queries=n_queries)
+    if (city_dir / "city.json").is_file() and n_queries and \
+            (city_dir / "queries.csv").is_file():
+        n_queries = 0  # the query photos are there already
+    city = build_city(city_config, city_dir, n_queries=n_queries, query_pano_width=2048)
     bx, by = city_config.blocks
     print(f"city:    {len(city.nodes)} panoramas in {len(city.config.captures)} captures "
           f"({bx}x{by} blocks, seed {city_config.seed}) -> {city_dir}")
@@ -49,3 +58,42 @@ def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = 2,
             summary = crawl(config, dataset)
     print(f"dataset: {summary}")
     return dataset
+
+
+def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
+                    negative_radius: float = 40.0) -> Path:
+    """Features, encodings, classifiers, evaluation and report; return the report path."""
+    from perloc.evaluate.evaluate import evaluate_models
+    from perloc.evaluate.recall import results_markdown
+    from perloc.evaluate.report import write_report
+    from perloc.features.encode import ENCODINGS, encode_dataset, encode_queries, parse_method
+    from perloc.features.extract import FEATURES_FILE, extract_features
+    from perloc.features.images import list_images
+    from perloc.learn.negatives import NegativeConfig
+    from perloc.learn.train import MODELS, TrainConfig, train
+
+    root, names = list_images(dataset)
+    summary = extract_features(root, names, dataset / FEATURES_FILE)
+    print(f"features: {summary}")
+    models = []
+    # the demo city spans ~150 m: the thesis' 200 m negative radius would leave none
+    config = TrainConfig(negatives=NegativeConfig(radius=negative_radius, count=300),
+                         pvalue_k=300)
+    for name in encodings:
+        method = parse_method(name)
+        enc = dataset / ENCODINGS / method.name
+        if not (enc / "manifest.json").is_file():
+            encode_dataset(dataset, method, sample_images=600, per_image=150)
+        if not (enc / "queries" / "manifest.json").is_file():
+            encode_queries(enc, queries_csv.parent / "queries")
+        model = dataset / MODELS / method.name
+        if not (model / "manifest.json").is_file():
+            train(enc, model, config)
+        models.append(model)
+        print(f"model:   {model}")
+    out = dataset.parent / "evaluation"
+    results = evaluate_models(models, queries_csv, out)
+    print(results_markdown(results), end="")
+    report = write_report(results, out, title="perloc demo: the synthetic city")
+    print(f"report:  {report}")
+    return report

@@ -48,6 +48,7 @@ def _timed(fn):
 
 
 def slug(method: str) -> str:
+    """File name of a method's per-query ranks (the same rule as in :func:`load_results`)."""
     return re.sub(r"[^a-z0-9]+", "-", method.lower()).strip("-")
 
 
@@ -114,7 +115,7 @@ def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str 
         raise EvaluateError("no model to evaluate")
     atomic_write_text(out / "results.md", results_markdown(results, ks))
     atomic_write_text(out / "results.csv", results_csv(results, ks))
-    from perloc.evaluate.figures import recall_curves
+    from perloc.evaluate.report import write_report
 
-    recall_curves(results, out / "recall.png")
+    write_report(results, out, ks=ks)
     return results

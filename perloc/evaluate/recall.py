@@ -82,3 +82,28 @@ def write_ranks(path: Path, query_names: list[str], db_names: list[str],
     for q, first, row in zip(query_names, result.first_rank, result.ranked, strict=True):
         w.writerow([q, int(first), *[db_names[j] for j in row[:keep]]])
     atomic_write_text(path, buf.getvalue())
+
+
+def load_results(folder: Path) -> list[MethodResult]:
+    """The results that ``perloc evaluate`` wrote into ``folder`` (table and per-query ranks)."""
+    import re
+
+    from perloc.errors import PerlocError
+
+    path = Path(folder) / "results.csv"
+    if not path.is_file():
+        raise PerlocError(f"{folder}: no results.csv; run 'perloc evaluate' first")
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    out = []
+    for row in rows:
+        ks = sorted(int(c.split("@")[1]) for c in row if c.startswith("recall@"))
+        slug = re.sub(r"[^a-z0-9]+", "-", row["method"].lower()).strip("-")
+        with open(Path(folder) / "ranks" / f"{slug}.csv", newline="") as f:
+            ranks = [r for r in csv.DictReader(f)]
+        first = np.array([int(r["first_correct_rank"]) for r in ranks])
+        out.append(MethodResult(row["method"], {k: float(row[f"recall@{k}"]) for k in ks},
+                                first, int(row["unanswerable"]), float(row["ms_per_query"]),
+                                float(row["bytes_per_image"]),
+                                ranked=np.zeros((len(first), max(20, max(ks))), np.int64)))
+    return out

@@ -29,5 +29,36 @@ def test_evaluate_all_methods(city_dataset, tmp_path, capsys):
     with open(out / "ranks" / "fv128-w-norm.csv", newline="") as f:
         ranks = list(csv.DictReader(f))
     assert len(ranks) == 24 and all(int(r["first_correct_rank"]) >= 0 for r in ranks)
-    assert (out / "recall.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for png in ("recall.png", "memory.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    check_report_in_browser(out / "report.html")
+    # the report is rebuilt from the saved results alone
+    (out / "report.html").unlink()
+    assert main(["report", str(out), "--title", "again"]) == 0
+    check_report_in_browser(out / "report.html")
     assert main(["evaluate", str(models[0]), "--queries", str(tmp_path / "none.csv")]) == 2
+
+
+def open_in_chromium(page) -> str:
+    """The DOM of ``page`` after its scripts ran, from headless Chromium."""
+    import shutil
+    import subprocess
+
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    assert browser, "Debian's chromium is needed (installed by .ci/run)"
+    run = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu",
+                          "--virtual-time-budget=10000", "--dump-dom", page.as_uri()],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+    return run.stdout
+
+
+def check_report_in_browser(page) -> None:
+    import re
+
+    dom = open_in_chromium(page)
+    body = re.search(r"<body[^>]*>", dom).group(0)
+    total = int(re.search(r'data-images="(\d+)"', body).group(1))
+    loaded = int(re.search(r'data-images-loaded="(\d+)"', body).group(1))
+    assert total >= 3 and loaded == total
+    assert '<table id="results">' in dom and dom.count("<tr>") >= 3
