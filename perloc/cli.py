@@ -299,6 +299,23 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_import_positions(args: argparse.Namespace) -> int:
+    from perloc.evaluate import importers
+
+    out = Path(args.output)
+    if args.format == "sequence":
+        rows = importers.sequence(args.source, step=args.step)
+        print(f"{len(rows)} frames -> {importers.write_positions(rows, out / 'positions.csv')}")
+        return 0
+    reader = importers.standard_layout if args.format == "layout" else importers.dbstruct
+    db, queries = reader(args.source)
+    importers.write_positions(db, out / "database.csv")
+    importers.write_positions(queries, out / "queries.csv")
+    print(f"{len(db)} database images -> {out / 'database.csv'}; {len(queries)} queries -> "
+          f"{out / 'queries.csv'}")
+    return 0
+
+
 def _cmd_report(args: argparse.Namespace) -> int:
     from perloc.evaluate.recall import load_results
     from perloc.evaluate.report import write_report
@@ -451,6 +468,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-lda", action="store_true", help="skip the LDA baseline")
     p.add_argument("-o", "--output", help="folder for the results (default MODEL/evaluation)")
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("import-positions",
+                       help="positions from a benchmark layout, as the CSV train/evaluate read")
+    p.add_argument("format", choices=["layout", "dbstruct", "sequence"])
+    p.add_argument("source", help="ROOT with database/ and queries/, a dbStruct .mat, or a "
+                                  "folder of frames")
+    p.add_argument("--step", type=float, help="sequence: frame-number step (default: smallest)")
+    p.add_argument("-o", "--output", required=True, help="folder for the CSV files")
+    p.set_defaults(func=_cmd_import_positions)
 
     p = sub.add_parser("report", help="the HTML report of an evaluation folder")
     p.add_argument("folder", help="a folder written by 'perloc evaluate'")

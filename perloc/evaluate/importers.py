@@ -1,0 +1,109 @@
+"""Positions of database and query images from the standard benchmark layouts.
+
+Each importer gives rows ``(file, x, y)`` in metres (UTM) or, for sequences, in
+frames; :func:`write_positions` writes them as the CSV that ``perloc train
+--positions`` and ``perloc evaluate --queries`` read.
+
+- ``layout``: ``ROOT/database/`` and ``ROOT/queries/`` with positions in
+  ``@UTM_east@UTM_north@...@`` file names (Pittsburgh 250k, Tokyo 24/7 style).
+- ``dbstruct``: the ``dbStruct`` ``.mat`` files of the Pittsburgh/Tokyo
+  benchmarks (NetVLAD's format: image names and 2 x N UTM coordinates).
+- ``sequence``: frames of a route (e.g. Nordland), place = frame number; the
+  threshold of ``perloc evaluate`` is then in frames.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import re
+from pathlib import Path
+
+from perloc.collect.naming import parse_file_name
+from perloc.errors import PerlocError
+from perloc.features.images import list_images
+from perloc.io import atomic_write_text
+
+Rows = list[tuple[str, float, float]]
+
+
+class BenchmarkFormatError(PerlocError):
+    """A benchmark file or folder that does not have the expected layout."""
+
+
+def write_positions(rows: Rows, path: str | Path) -> Path:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["file", "x", "y"])
+    w.writerows((f, f"{x:.3f}", f"{y:.3f}") for f, x, y in rows)
+    return atomic_write_text(path, buf.getvalue())
+
+
+def utm_names(folder: Path, prefix: str = "") -> Rows:
+    _, names = list_images(folder)
+    rows = []
+    for n in names:
+        try:
+            f = parse_file_name(Path(n).name)
+            rows.append((prefix + n, float(f["utm_east"]), float(f["utm_north"])))
+        except (ValueError, KeyError):
+            raise BenchmarkFormatError(
+                f"{folder / n}: not an @UTM_east@UTM_north@...@ file name") from None
+    return rows
+
+
+def standard_layout(root: str | Path) -> tuple[Rows, Rows]:
+    """(database rows, query rows) of ``ROOT/database`` and ``ROOT/queries``."""
+    root = Path(root)
+    for sub in ("database", "queries"):
+        if not (root / sub).is_dir():
+            raise BenchmarkFormatError(
+                f"{root}: no {sub}/ folder (expected ROOT/database and ROOT/queries)")
+    return utm_names(root / "database"), utm_names(root / "queries")
+
+
+def dbstruct(path: str | Path) -> tuple[Rows, Rows]:
+    """(database rows, query rows) of a ``dbStruct`` .mat file."""
+    from scipy.io import loadmat
+
+    path = Path(path)
+    try:
+        mat = loadmat(path)
+    except (OSError, ValueError, NotImplementedError) as exc:
+        raise BenchmarkFormatError(f"{path}: not a readable .mat file ({exc})") from None
+    if "dbStruct" not in mat:
+        raise BenchmarkFormatError(f"{path}: no dbStruct variable")
+    s = mat["dbStruct"][0, 0]
+    fields = s.dtype.names or ()
+    need = ("dbImage", "utmDb", "qImage", "utmQ")
+    if not all(f in fields for f in need):
+        raise BenchmarkFormatError(f"{path}: dbStruct lacks {[f for f in need if f not in fields]}")
+
+    def names(cell) -> list[str]:
+        return [str(c[0][0] if c.ndim and c.size and c[0].ndim else c[0]) for c in cell.ravel()]
+
+    def rows(cell, utm) -> Rows:
+        n = names(cell)
+        if utm.shape != (2, len(n)):
+            raise BenchmarkFormatError(
+                f"{path}: {len(n)} images but a UTM array of shape {utm.shape}")
+        return [(a, float(e), float(b)) for a, e, b in zip(n, utm[0], utm[1], strict=True)]
+
+    return rows(s["dbImage"], s["utmDb"]), rows(s["qImage"], s["utmQ"])
+
+
+def sequence(folder: str | Path, pattern: str = r"(\d+)", step: float | None = None) -> Rows:
+    """Rows of a frame sequence: x = the frame number in the file name (divided by ``step``,
+    by default the smallest gap between numbers, so consecutive frames are 1 apart)."""
+    _, names = list_images(folder)
+    numbers = []
+    for n in names:
+        m = re.findall(pattern, Path(n).stem)
+        if not m:
+            raise BenchmarkFormatError(f"{n}: no frame number in the name")
+        numbers.append(float(m[-1]))
+    if step is None:
+        ordered = sorted(set(numbers))
+        gaps = [b - a for a, b in zip(ordered, ordered[1:], strict=False)]
+        step = min(gaps) if gaps else 1.0
+    return [(n, v / step, 0.0) for n, v in zip(names, numbers, strict=True)]
