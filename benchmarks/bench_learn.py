@@ -28,6 +28,7 @@ import warnings
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("PYTHONUNBUFFERED", "1")
 
 import faiss  # noqa: E402
 import numpy as np  # noqa: E402
@@ -222,9 +223,11 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=25_000)
     ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--skip-queries", action="store_true")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
-    bench_queries(args.n, rng)
+    if not args.skip_queries:
+        bench_queries(args.n, rng)
     if not args.skip_train:
         bench_train([5000, args.n], rng)
 

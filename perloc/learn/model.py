@@ -137,6 +137,8 @@ def load_model(folder: str | Path, positions_csv: str | Path | None = None,
     if manifest.get("format") != FORMAT:
         raise ModelError(f"{path}: not a perloc model manifest")
     encoding = (folder / manifest["encoding"]["path"]).resolve()
+    if positions_csv is None and manifest.get("positions"):
+        positions_csv = (folder / manifest["positions"]).resolve()  # as in training
     database = load_database(encoding, positions_csv)
     if database.checksum != manifest["encoding"]["checksum"]:
         raise ModelError(f"{folder}: trained on a different encoding than {encoding} holds now "

@@ -414,6 +414,7 @@ def train(encoding: str | Path, out: str | Path | None = None,
     params = {**asdict(config), "calibration": calibration, "use_positives": bool(use_pos)}
     manifest = {
         "format": FORMAT, "version": 1, "versions": versions(), "parameters": params,
+        "positions": relative_path(Path(positions_csv), out) if positions_csv else None,
         "encoding": {"path": relative_path(db.encoding, out), "checksum": db.checksum,
                      "kind": db.kind, "images": len(db),
                      "dimension": int(db.matrix.shape[1])},

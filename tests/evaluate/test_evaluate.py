@@ -62,3 +62,18 @@ def check_report_in_browser(page) -> None:
     loaded = int(re.search(r'data-images-loaded="(\d+)"', body).group(1))
     assert total >= 3 and loaded == total
     assert '<table id="results">' in dom and dom.count("<tr>") >= 3
+
+
+def test_demo_recognition_half_reuses_what_is_done(city_dataset, capsys):
+    from perloc.demo import run_recognition
+
+    queries = city_dataset.parent / "city" / "queries.csv"
+    report = run_recognition(city_dataset, queries, encodings=("bow1k", "fv128"))
+    printed = capsys.readouterr().out
+    assert "| FV128 w-norm |" in printed and "| BOW1K p-value |" in printed
+    check_report_in_browser(report)
+    manifests = sorted((city_dataset / "models").glob("*/manifest.json"))
+    assert len(manifests) == 2
+    stamps = [m.stat().st_mtime_ns for m in manifests]
+    run_recognition(city_dataset, queries, encodings=("bow1k", "fv128"))
+    assert [m.stat().st_mtime_ns for m in manifests] == stamps  # nothing was retrained
