@@ -9,6 +9,7 @@ an interrupted run resumes. Unreadable images are reported and skipped.
 
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -67,8 +68,22 @@ def make_client(scheduler: str | None = None, n_workers: int | None = None):
     if scheduler:
         return Client(scheduler), None
     cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1, threads_per_worker=1,
-                           processes=True, dashboard_address=None, silence_logs=40)
+                           processes=True, dashboard_address=None,
+                           silence_logs=logging.CRITICAL)
     return Client(cluster), cluster
+
+
+def close_client(client, cluster) -> None:
+    """Close a client and its local cluster without the shutdown chatter of dying workers."""
+    quiet = logging.getLogger("distributed")
+    level = quiet.level
+    quiet.setLevel(logging.CRITICAL)
+    try:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    finally:
+        quiet.setLevel(level)
 
 
 def extract_features(root: str | Path, names: list[str], out: str | Path,
@@ -104,9 +119,7 @@ def extract_features(root: str | Path, names: list[str], out: str | Path,
                 future.release()
             bar.close()
         finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
+            close_client(client, cluster)
         summary.failed.sort()
         return summary
     finally:

@@ -192,9 +192,9 @@ class _Runner:
 
     def close(self) -> None:
         if self.client is not None:
-            self.client.close()
-        if self.cluster is not None:
-            self.cluster.close()
+            from perloc.features.extract import close_client
+
+            close_client(self.client, self.cluster)
 
 
 def _step_negatives(db: Database, out: Path, config: NegativeConfig, progress: bool
