@@ -162,7 +162,7 @@ def encode_dataset(dataset: str | Path, method: Method, features: str | Path | N
 
 def encode_images(model: dict, images: list[np.ndarray]) -> np.ndarray | sp.csr_matrix:
     """Encode images (BGR or gray arrays) with a fitted model."""
-    config = SiftConfig(**{**model["sift"], "dense_scales": tuple(model["sift"]["dense_scales"])})
+    config = SiftConfig.from_json(model["sift"])
     sift = cv2.SIFT_create()
     descs = [extract(im, config, sift)[1] for im in images]
     if model["method"] == "bow":

@@ -89,8 +89,12 @@ def close_client(client, cluster) -> None:
 def extract_features(root: str | Path, names: list[str], out: str | Path,
                      config: SiftConfig | None = None, scheduler: str | None = None,
                      n_workers: int | None = None, progress: bool = True) -> ExtractSummary:
-    config = config or SiftConfig()
+    """Extract what ``out`` lacks; ``config=None`` keeps the settings of an existing file."""
     out = Path(out)
+    if config is None and out.is_file():
+        with FeatureStore(out) as existing:
+            config = SiftConfig.from_json(existing.config)
+    config = config or SiftConfig()
     out.parent.mkdir(parents=True, exist_ok=True)
     store = FeatureStore(out, "a", config=config.to_json())
     try:

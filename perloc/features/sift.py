@@ -25,6 +25,10 @@ class SiftConfig:
     dense_scales: tuple[float, ...] = (4.0, 8.0)  # keypoint sizes on the grid
     upscale_small: int = 0  # upscale images whose longer side is below this (0: never)
 
+    @classmethod
+    def from_json(cls, d: dict) -> SiftConfig:
+        return cls(**{**d, "dense_scales": tuple(d["dense_scales"])})
+
     def to_json(self) -> dict:
         d = asdict(self)
         d["dense_scales"] = list(self.dense_scales)
