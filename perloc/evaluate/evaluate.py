@@ -53,7 +53,7 @@ def slug(method: str) -> str:
 
 
 def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, ks, threshold: float,
-                    lda: bool, depth: int) -> list[MethodResult]:
+                    lda: bool, depth: int, figures: list) -> list[MethodResult]:
     model = load_model(folder)
     db = model.database
     name = db.encoding.name.upper()
@@ -96,7 +96,36 @@ def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, ks, thresh
             classifiers = LdaClassifiers().fit(np.asarray(x))
             add(f"{name} LDA", ranked_by(lambda: classifiers.scores(q.matrix)),
                 x.shape[1] * 4 + 4)
+    figures.extend(_model_figures(model, q, out, name, threshold))
     return results
+
+
+def _model_figures(model, q, out: Path, name: str, threshold: float) -> list[tuple[Path, str]]:
+    """The calibration of one database image and the score map of one query."""
+    from perloc.evaluate.figures import calibration_functions, score_map
+    from perloc.learn.tune import correct_at
+
+    db = model.database
+    made = []
+    cal, raw, group = model.scores(q.matrix, "pvalue" if model.pvalue is not None else "wnorm")
+    top = rank(cal, raw, group, 4)
+    ok = correct_at(top, db.positions, q.positions, threshold)
+    qi = int(np.argmax(ok[:, 0])) if ok[:, 0].any() else 0  # a query found at rank 1
+    made.append((score_map(db.positions, cal[qi], q.positions[qi], top[qi], ok[qi],
+                           out / f"map-{slug(name)}.png", f"{name}: query {qi}"),
+                 f"{name}: calibrated scores of every database image for query {qi} over the "
+                 "map (metres from the query); its top 4 framed green (correct) or red "
+                 "(thesis fig. 1.2)."))
+    if model.pvalue is not None:
+        j = int(top[qi, 0])
+        others = [i for i in range(len(q.positions)) if i != qi][:2]
+        marks = [(f"query {i}", float(raw[i, j])) for i in [qi, *others]]
+        made.append((calibration_functions(model.pvalue.table_, model.pvalue.counts_, raw, j,
+                                           marks, out / f"calibration-{slug(name)}.png",
+                                           f"{name}: database image {j}"),
+                     f"{name}: the p-value calibration of database image {j} with the raw "
+                     "scores of three queries (thesis figs. 4.1, 5.5)."))
+    return made
 
 
 def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str | Path,
@@ -108,14 +137,15 @@ def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str 
     if not ks or ks[0] < 1:
         raise EvaluateError(f"recall@K: K must be positive integers, got {ks}")
     results: list[MethodResult] = []
+    figures: list[tuple[Path, str]] = []
     for folder in models:
         results += _evaluate_model(folder, Path(queries_csv), out, ks, threshold, lda,
-                                   max(max(ks), 20))
+                                   max(max(ks), 20), figures)
     if not results:
         raise EvaluateError("no model to evaluate")
     atomic_write_text(out / "results.md", results_markdown(results, ks))
     atomic_write_text(out / "results.csv", results_csv(results, ks))
     from perloc.evaluate.report import write_report
 
-    write_report(results, out, ks=ks)
+    write_report(results, out, ks=ks, extra_figures=figures)
     return results

@@ -73,3 +73,57 @@ def rank_changes(base: MethodResult, ours: MethodResult, path: Path) -> Path:
     ax.set_ylabel(f"rank with {ours.method}")
     ax.legend(fontsize=7)
     return save_figure(fig, path)
+
+
+def calibration_functions(table, counts, raw, j: int, query_scores, path: Path,
+                          title: str = "") -> Path:
+    """The p-value calibration of database image j (its stored negative scores and their
+    CDF values) with the raw scores of a few queries marked (thesis figs. 4.1, 5.5)."""
+    import numpy as np
+
+    t = np.sort(np.asarray(table[j], np.float64))
+    k, m = len(t), float(counts[j])
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    ax.plot(t, (m - k + np.arange(1, k + 1)) / m, "-", color="tab:blue",
+            label=f"empirical CDF of negative scores (top {k} of {int(m)})")
+    from perloc.learn.calibration import PValueCalibration
+
+    cal = PValueCalibration(k)
+    cal.table_, cal.counts_ = t[None], np.array([m])
+    for name, s in query_scores:
+        v = cal.transform(np.array([[s]]))[0][0, 0]
+        ax.plot([s], [v], "o", color="tab:red", ms=7)
+        ax.annotate(name, (s, v), xytext=(5, -12), textcoords="offset points", fontsize=8)
+    ax.set_xlabel("raw SVM score")
+    ax.set_ylabel("calibrated score (CDF)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    return save_figure(fig, path)
+
+
+def score_map(db_positions, scores, query_position, top, correct, path: Path,
+              title: str = "") -> Path:
+    """Calibrated scores of every database place over the map, the query's true position
+    (star) and its top matches framed green (correct) or red (thesis fig. 1.2). Positions are
+    metric; no map tiles are needed."""
+    import numpy as np
+
+    p = np.asarray(db_positions) - np.asarray(query_position)[None]
+    fig, ax = plt.subplots(figsize=(6.0, 5.0))
+    order = np.argsort(scores)
+    sc = ax.scatter(p[order, 0], p[order, 1], c=np.asarray(scores)[order], s=9, cmap="viridis")
+    fig.colorbar(sc, ax=ax, label="calibrated score")
+    for rank, (j, ok) in enumerate(zip(top, correct, strict=True)):
+        ax.scatter(p[j, 0], p[j, 1], s=140, facecolors="none", linewidths=2,
+                   edgecolors="tab:green" if ok else "tab:red")
+        ax.annotate(str(rank + 1), (p[j, 0], p[j, 1]), xytext=(6, 6), textcoords="offset points",
+                    fontsize=8)
+    ax.scatter([0], [0], marker="*", s=220, c="gold", edgecolors="k", zorder=5,
+               label="true position")
+    ax.set_aspect("equal")
+    ax.set_xlabel("east (m, from the query)")
+    ax.set_ylabel("north (m)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc="upper right")
+    return save_figure(fig, path)

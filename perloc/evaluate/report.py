@@ -59,9 +59,20 @@ def results_html(results: list[MethodResult], ks=DEFAULT_KS) -> str:
 
 
 def write_report(results: list[MethodResult], out: str | Path, title: str = "perloc report",
-                 ks=DEFAULT_KS, extra_figures: list[tuple[Path, str]] = ()) -> Path:
-    """Draw the figures into ``out`` and write ``out/report.html``."""
+                 ks=DEFAULT_KS, extra_figures: list[tuple[Path, str]] | None = None) -> Path:
+    """Draw the figures into ``out`` and write ``out/report.html``.
+
+    Without ``extra_figures``, the score maps and calibration figures already in
+    ``out`` (from ``perloc evaluate``) are included.
+    """
     out = Path(out)
+    if extra_figures is None:
+        extra_figures = [(f, f"{f.stem.split('-', 1)[1].upper()}: "
+                             + ("calibrated scores over the map for one query (thesis fig. 1.2)."
+                                if f.name.startswith("map-") else
+                                "p-value calibration of one database image (figs. 4.1, 5.5)."))
+                         for pattern in ("map-*.png", "calibration-*.png")
+                         for f in sorted(out.glob(pattern))]
     ks = tuple(k for k in ks if k in results[0].recall)
     figures = [(recall_curves(results, out / "recall.png"),
                 "Recall@K of every method (thesis figs. 5.4, 5.12).")]
