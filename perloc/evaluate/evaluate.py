@@ -23,7 +23,9 @@ from perloc.evaluate.baselines import LdaClassifiers, PcaWhitening, raw_similari
 from perloc.evaluate.recall import (
     DEFAULT_KS,
     MethodResult,
+    best_per_panorama,
     evaluate_ranking,
+    panorama_ids,
     results_csv,
     results_markdown,
     write_ranks,
@@ -53,7 +55,8 @@ def slug(method: str) -> str:
 
 
 def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, ks, threshold: float,
-                    lda: bool, depth: int, figures: list) -> list[MethodResult]:
+                    lda: bool, depth: int, figures: list, per_panorama: bool = False
+                    ) -> list[MethodResult]:
     model = load_model(folder)
     db = model.database
     name = db.encoding.name.upper()
@@ -68,12 +71,19 @@ def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, ks, thresh
         svm_bytes += raw_bytes  # the dual form W = X A needs the database matrix too
     results: list[MethodResult] = []
 
+    panorama = panorama_ids(db.dataset, db.names) if per_panorama else None
+
     def add(method: str, fn, nbytes: float) -> None:
         ranked, ms = _timed(fn)
+        if panorama is not None:
+            ranked = best_per_panorama(ranked, panorama)
         r = evaluate_ranking(method, ranked, db.positions, q.positions, ks, threshold)
         r.query_ms, r.bytes_per_image = ms / len(q.positions), nbytes
         results.append(r)
         write_ranks(out / "ranks" / f"{slug(method)}.csv", qnames, db.names, r)
+
+    # with one view per panorama kept, a deeper list still fills the first ranks
+    depth = depth * 24 if per_panorama else depth
 
     def ranked_by(scores_fn):
         def run():
@@ -129,8 +139,8 @@ def _model_figures(model, q, out: Path, name: str, threshold: float) -> list[tup
 
 
 def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str | Path,
-                    ks=DEFAULT_KS, threshold: float = 20.0, lda: bool = True
-                    ) -> list[MethodResult]:
+                    ks=DEFAULT_KS, threshold: float = 20.0, lda: bool = True,
+                    per_panorama: bool = False) -> list[MethodResult]:
     """Evaluate every method of every model; write the table, per-query ranks and figure."""
     out = Path(out)
     ks = tuple(sorted(set(int(k) for k in ks)))
@@ -140,7 +150,7 @@ def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str 
     figures: list[tuple[Path, str]] = []
     for folder in models:
         results += _evaluate_model(folder, Path(queries_csv), out, ks, threshold, lda,
-                                   max(max(ks), 20), figures)
+                                   max(max(ks), 20), figures, per_panorama)
     if not results:
         raise EvaluateError("no model to evaluate")
     atomic_write_text(out / "results.md", results_markdown(results, ks))

@@ -32,6 +32,39 @@ class MethodResult:
     ranked: np.ndarray | None = field(default=None, repr=False)
 
 
+def best_per_panorama(ranked: np.ndarray, panorama: np.ndarray) -> np.ndarray:
+    """Keep, in each ranked list, only the best-ranked view of every panorama (the Tokyo 24/7
+    protocol); lists are padded with -1 where fewer panoramas than ranks remain."""
+    out = np.full_like(ranked, -1)
+    for i, row in enumerate(ranked):
+        _, first = np.unique(panorama[row], return_index=True)
+        keep = row[np.sort(first)]
+        out[i, :len(keep)] = keep
+    return out
+
+
+def panorama_ids(root: Path, names: list[str]) -> np.ndarray:
+    """Panorama of each database image: views.csv's pano_id, else the @...@ name's field,
+    else the image itself."""
+    from perloc.collect.naming import parse_file_name
+
+    table = {}
+    if (Path(root) / "views.csv").is_file():
+        with open(Path(root) / "views.csv", newline="") as f:
+            table = {r["file"]: r["pano_id"] for r in csv.DictReader(f)}
+    out = []
+    for n in names:
+        if n in table:
+            out.append(table[n])
+            continue
+        try:
+            out.append(parse_file_name(Path(n).name)["pano_id"] or n)
+        except ValueError:
+            out.append(n)
+    _, codes = np.unique(np.array(out), return_inverse=True)
+    return codes
+
+
 def answerable(db_positions: np.ndarray, query_positions: np.ndarray,
                threshold: float) -> np.ndarray:
     """True for the queries with at least one database image within the threshold."""

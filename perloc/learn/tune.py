@@ -11,8 +11,8 @@ DEFAULT_GRID_C2 = (0.01, 0.1, 1.0)
 def correct_at(ranked: np.ndarray, db_positions: np.ndarray, query_positions: np.ndarray,
                threshold: float) -> np.ndarray:
     """(Q, K) bool: the database image at rank k is within ``threshold`` of the query."""
-    d = db_positions[ranked] - query_positions[:, None, :]
-    return (d ** 2).sum(axis=2) <= threshold ** 2
+    d = db_positions[np.maximum(ranked, 0)] - query_positions[:, None, :]
+    return ((d ** 2).sum(axis=2) <= threshold ** 2) & (ranked >= 0)  # -1 pads a short list
 
 
 def first_correct_rank(ranked: np.ndarray, db_positions: np.ndarray,

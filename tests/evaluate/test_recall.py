@@ -35,3 +35,19 @@ def test_tables_have_every_method_and_k():
     assert "| raw | 50.0 |" in md and "| w-norm | 100.0 |" in md
     rows = results_csv([a, b], (1,)).splitlines()
     assert rows[0].startswith("method,recall@1") and rows[2].startswith("w-norm,1.0000")
+
+
+def test_best_view_per_panorama():
+    from perloc.evaluate.recall import best_per_panorama
+
+    panorama = np.array([0, 0, 0, 1, 1, 2])
+    ranked = np.array([[1, 0, 4, 2, 5, 3], [5, 4, 3, 2, 1, 0]])
+    got = best_per_panorama(ranked, panorama)
+    assert got.tolist() == [[1, 4, 5, -1, -1, -1], [5, 4, 2, -1, -1, -1]]
+    # padded lists still evaluate: -1 is never correct
+    queries = np.array([[0.0, 0.0], [0.0, 0.0]])
+    pos = np.array([[500.0, 0], [0, 0], [500, 0], [500, 0], [500, 0], [500, 0]])
+    r = evaluate_ranking("m", got, pos, queries, (1, 3), 20.0)
+    assert r.recall == {1: 0.5, 3: 0.5}  # query 1: panorama 0 is represented by image 2
+    r = evaluate_ranking("m", ranked, pos, queries, (1, 6), 20.0)
+    assert r.recall == {1: 0.5, 6: 1.0}
