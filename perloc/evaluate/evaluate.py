@@ -126,6 +126,8 @@ def _model_figures(model, q, out: Path, name: str, threshold: float) -> list[tup
                  f"{name}: calibrated scores of every database image for query {qi} over the "
                  "map (metres from the query); its top 4 framed green (correct) or red "
                  "(thesis fig. 1.2)."))
+    if model.coefficients is not None:
+        made += _contribution_figures(model, q, out, name, qi, int(top[qi, 0]))
     if model.pvalue is not None:
         j = int(top[qi, 0])
         others = [i for i in range(len(q.positions)) if i != qi][:2]
@@ -136,6 +138,42 @@ def _model_figures(model, q, out: Path, name: str, threshold: float) -> list[tup
                      f"{name}: the p-value calibration of database image {j} with the raw "
                      "scores of three queries (thesis figs. 4.1, 5.5)."))
     return made
+
+
+def _contribution_figures(model, q, out: Path, name: str, qi: int, j: int
+                          ) -> list[tuple[Path, str]]:
+    """Feature contributions to classifier j on the database image and on query qi."""
+    import json
+
+    import cv2
+
+    from perloc.evaluate.contributions import contribution_figure, feature_contributions
+    from perloc.features.encode import load_model as load_encoder
+    from perloc.features.extract import FEATURES_FILE
+    from perloc.features.sift import SiftConfig, extract
+    from perloc.features.store import FeatureStore
+
+    db = model.database
+    encoder_model = load_encoder(db.encoding / "model.pkl")
+    encoder = encoder_model["encoder"]
+    qfolder = Path(json.loads((db.encoding / "queries" / "manifest.json").read_text())["folder"])
+    qname = read_names(db.encoding / "queries")[qi]
+    query_image = cv2.imread(str(qfolder / qname), cv2.IMREAD_COLOR)
+    db_image = cv2.imread(str(db.dataset / db.names[j]), cv2.IMREAD_COLOR)
+    features = db.dataset / FEATURES_FILE
+    if query_image is None or db_image is None or not features.is_file():
+        return []  # the images are not where the encodings say: no figure, not an error
+    w = np.asarray((db.matrix.T @ model.coefficients[:, j]).todense()).ravel()
+    with FeatureStore(features) as store:
+        db_kp, db_desc = store.get(db.names[j])
+    q_kp, q_desc = extract(query_image, SiftConfig.from_json(encoder_model["sift"]))
+    panels = [(db_image, db_kp, feature_contributions(encoder, db_desc, w),
+               f"database image {j}"),
+              (query_image, q_kp, feature_contributions(encoder, q_desc, w), f"query {qi}")]
+    path = contribution_figure(panels, out / f"contributions-{slug(name)}.png")
+    return [(path, f"{name}: contribution of each local feature to the classifier of database "
+                   f"image {j}, on that image and on query {qi}; green positive, red negative, "
+                   "area proportional to the contribution (thesis fig. 5.5).")]
 
 
 def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str | Path,

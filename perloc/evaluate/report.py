@@ -67,12 +67,12 @@ def write_report(results: list[MethodResult], out: str | Path, title: str = "per
     """
     out = Path(out)
     if extra_figures is None:
-        extra_figures = [(f, f"{f.stem.split('-', 1)[1].upper()}: "
-                             + ("calibrated scores over the map for one query (thesis fig. 1.2)."
-                                if f.name.startswith("map-") else
-                                "p-value calibration of one database image (figs. 4.1, 5.5)."))
-                         for pattern in ("map-*.png", "calibration-*.png")
-                         for f in sorted(out.glob(pattern))]
+        captions = {"map": "calibrated scores over the map for one query (thesis fig. 1.2).",
+                    "calibration": "p-value calibration of one database image (figs. 4.1, 5.5).",
+                    "contributions": "feature contributions to one classifier (fig. 5.5)."}
+        extra_figures = [(f, f"{f.stem.split('-', 1)[1].upper()}: {caption}")
+                         for kind, caption in captions.items()
+                         for f in sorted(out.glob(f"{kind}-*.png"))]
     ks = tuple(k for k in ks if k in results[0].recall)
     figures = [(recall_curves(results, out / "recall.png"),
                 "Recall@K of every method (thesis figs. 5.4, 5.12).")]

@@ -30,7 +30,7 @@ def test_evaluate_all_methods(city_dataset, tmp_path, capsys):
         ranks = list(csv.DictReader(f))
     assert len(ranks) == 24 and all(int(r["first_correct_rank"]) >= 0 for r in ranks)
     for png in ("recall.png", "memory.png", "map-fv128.png", "map-bow1k.png",
-                "calibration-fv128.png", "calibration-bow1k.png"):
+                "calibration-fv128.png", "calibration-bow1k.png", "contributions-bow1k.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     check_report_in_browser(out / "report.html")
     # the report is rebuilt from the saved results alone
@@ -61,7 +61,7 @@ def check_report_in_browser(page) -> None:
     body = re.search(r"<body[^>]*>", dom).group(0)
     total = int(re.search(r'data-images="(\d+)"', body).group(1))
     loaded = int(re.search(r'data-images-loaded="(\d+)"', body).group(1))
-    assert total >= 7 and loaded == total
+    assert total >= 8 and loaded == total
     assert '<table id="results">' in dom and dom.count("<tr>") >= 3
 
 
