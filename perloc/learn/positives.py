@@ -20,7 +20,7 @@ import numpy as np
 
 from perloc.features.store import FeatureStore
 from perloc.io import write_npz
-from perloc.learn.negatives import similarities
+from perloc.learn.negatives import far_mask, similarities
 
 
 @dataclass(frozen=True)
@@ -65,9 +65,7 @@ def candidate_pairs(matrix, positions: np.ndarray, config: PositiveConfig) -> np
     for start in range(0, n, config.block):
         rows = slice(start, min(start + config.block, n))
         sim = similarities(matrix, rows)
-        p = positions[rows]
-        d2 = ((p[:, None, :] - positions[None, :, :]) ** 2).sum(axis=2)
-        sim[d2 > config.radius ** 2] = -np.inf
+        sim[far_mask(positions, rows, config.radius)] = -np.inf
         sim[np.arange(sim.shape[0]), np.arange(rows.start, rows.stop)] = -np.inf
         k = min(config.candidates, n - 1)
         if k <= 0:

@@ -73,7 +73,7 @@ def objective(w: np.ndarray, b: float, x: np.ndarray, y: np.ndarray, c: np.ndarr
     return float(w @ w + np.sum(c * penalty))
 
 
-def _gram_factors(matrix, examples: np.ndarray) -> np.ndarray:
+def gram_factors(matrix, examples: np.ndarray) -> np.ndarray:
     """Z (B, n, r) with Z Z^T = Gram matrix of each problem's examples (zero rows for pads)."""
     b, n = examples.shape
     safe = np.where(examples >= 0, examples, 0)
@@ -232,7 +232,7 @@ class ExemplarSVM:
             if self.loss == "hinge":
                 sol = solve_hinge(matrix, part, cp)
             else:
-                z = _gram_factors(matrix, part.examples)
+                z = gram_factors(matrix, part.examples)
                 sol = solve_squared_hinge(z, part.labels.astype(np.float64), cp)
             alphas.append(sol.alpha)
             biases.append(sol.bias)
@@ -243,9 +243,15 @@ class ExemplarSVM:
 
     def coefficients(self, n_database: int) -> sp.csc_matrix:
         """A (N_database x problems), W = X^T A: column j holds alpha_i y_i of problem j."""
-        ex, lab = self.problems_.examples, self.problems_.labels
-        keep = (ex >= 0) & (self.alpha_ > 0)
-        cols = np.broadcast_to(np.arange(len(ex))[:, None], ex.shape)
-        a = sp.coo_matrix(((self.alpha_ * lab)[keep], (ex[keep], cols[keep])),
-                          shape=(n_database, len(ex)))
-        return a.tocsc()
+        return dual_coefficients(self.problems_, self.alpha_, n_database)
+
+
+def dual_coefficients(problems: Problems, alpha: np.ndarray, n_database: int,
+                      scale: np.ndarray | None = None) -> sp.csc_matrix:
+    """Sparse A with column j = alpha_i y_i (/ scale_j) at the rows of problem j's examples."""
+    ex, lab = problems.examples, problems.labels
+    keep = (ex >= 0) & (alpha > 0)
+    cols = np.broadcast_to(np.arange(len(ex))[:, None], ex.shape)
+    coef = alpha * lab if scale is None else alpha * lab / scale[:, None]
+    return sp.coo_matrix((coef[keep].astype(np.float32), (ex[keep], cols[keep])),
+                         shape=(n_database, len(ex))).tocsc()

@@ -41,7 +41,7 @@ from perloc.learn.positives import (
     save_graph,
     verify_batch,
 )
-from perloc.learn.svm import LOSSES, ExemplarSVM, Problems, _gram_factors
+from perloc.learn.svm import LOSSES, ExemplarSVM, Problems, dual_coefficients, gram_factors
 from perloc.learn.tune import DEFAULT_GRID_C1, DEFAULT_GRID_C2, recall_at_k
 
 MODELS = "models"
@@ -96,7 +96,7 @@ def svm_chunk(matrix, examples: np.ndarray, labels: np.ndarray, C1: float, C2: f
         svm = ExemplarSVM(C1, C2, loss=loss).fit(matrix, Problems(examples, labels))
         coef = svm.alpha_ * labels  # alpha_i y_i
         if sp.issparse(matrix):
-            z = _gram_factors(matrix, examples)  # ||w||^2 = ||Z^T (alpha y)||^2
+            z = gram_factors(matrix, examples)  # ||w||^2 = ||Z^T (alpha y)||^2
             norms = np.linalg.norm(np.einsum("bnr,bn->br", z, coef), axis=1)
             w = None
         else:  # dense: keep w itself, N x d is the compact form
@@ -277,16 +277,6 @@ def _step_svm(db: Database, problems: Problems, config: TrainConfig, folder: Pat
     return out
 
 
-def _coefficients(problems: Problems, alpha: np.ndarray, scale: np.ndarray, n: int
-                  ) -> sp.csc_matrix:
-    """A (N x N): column j holds alpha_i y_i / ||w_j|| at the rows of problem j's examples."""
-    ex, lab = problems.examples, problems.labels
-    keep = (ex >= 0) & (alpha > 0)
-    cols = np.broadcast_to(np.arange(len(ex))[:, None], ex.shape)
-    vals = (alpha * lab / scale[:, None])[keep].astype(np.float32)
-    return sp.coo_matrix((vals, (ex[keep], cols[keep])), shape=(n, len(ex))).tocsc()
-
-
 def _pvalue_tables(db: Database, weights, norms: np.ndarray, biases: np.ndarray,
                    config: TrainConfig, runner: _Runner, matrix_ref, xt_ref,
                    progress: bool) -> PValueCalibration:
@@ -305,7 +295,7 @@ def _classifiers(db: Database, problems: Problems, svm: dict):
     norms = np.maximum(svm["norms"], 1e-12)
     if "w" in svm:
         return (svm["w"] / norms[:, None].astype(np.float32)).astype(np.float32), norms
-    return _coefficients(problems, svm["alpha"], norms, len(db)), norms
+    return dual_coefficients(problems, svm["alpha"], len(db), norms), norms
 
 
 def _score(db: Database, weights, norms, biases, queries, calibration: str,
