@@ -72,12 +72,14 @@ def test_squared_hinge_objective_at_most_sklearn(kind, c1, c2):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
             ref = LinearSVC(C=1.0, loss="squared_hinge", dual=True, tol=1e-12, max_iter=100000,
-                            intercept_scaling=100.0).fit(xs, y, sample_weight=c / 2)
+                            intercept_scaling=100.0, random_state=0
+                            ).fit(xs, y, sample_weight=c / 2)
         theirs = objective(ref.coef_[0], ref.intercept_[0], xs, y, c)
         assert ours <= theirs * (1 + 1e-6)
         ours_dec = xs @ w_all[k] + svm.bias_[k]
-        # liblinear's regularised bias shifts its decisions a little...
-        np.testing.assert_allclose(ours_dec, ref.decision_function(xs), atol=1e-2)
+        # liblinear's regularised bias (and its stopping short at this scaling) shifts its
+        # decisions by up to a few hundredths of the margin...
+        np.testing.assert_allclose(ours_dec, ref.decision_function(xs), atol=5e-2)
         # ... an exact solver of eq. 4.3 (smooth for the squared hinge) agrees closely
         exact = _lbfgs(xs, y, c)
         np.testing.assert_allclose(ours_dec, xs @ exact[:-1] + exact[-1], atol=1e-4)
