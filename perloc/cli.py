@@ -291,7 +291,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     out = Path(args.output or Path(args.models[0]) / "evaluation")
     ks = [int(k) for k in args.k]
     results = evaluate_models(args.models, args.queries, out, ks=ks, threshold=args.threshold,
-                              lda=not args.no_lda, per_panorama=args.best_per_panorama)
+                              lda=not args.no_lda, per_panorama=args.best_per_panorama,
+                              streets=args.streets)
     print(results_markdown(results, sorted(set(ks))), end="")
     missing = results[0].unanswerable
     print(f"{len(results[0].first_rank)} queries ({missing} without a database image within "
@@ -468,6 +469,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-lda", action="store_true", help="skip the LDA baseline")
     p.add_argument("--best-per-panorama", action="store_true",
                    help="keep only the best view of each panorama (Tokyo 24/7 protocol)")
+    p.add_argument("--streets", metavar="GEOJSON",
+                   help="street lines to draw under the score maps (default: the synthetic "
+                        "city's streets.geojson beside the query CSV)")
     p.add_argument("-o", "--output", help="folder for the results (default MODEL/evaluation)")
     p.set_defaults(func=_cmd_evaluate)
 

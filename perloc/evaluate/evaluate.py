@@ -24,6 +24,7 @@ from perloc.evaluate.recall import (
     DEFAULT_KS,
     MethodResult,
     best_per_panorama,
+    disagreements,
     evaluate_ranking,
     panorama_ids,
     results_csv,
@@ -55,8 +56,8 @@ def slug(method: str) -> str:
 
 
 def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, ks, threshold: float,
-                    lda: bool, depth: int, figures: list, per_panorama: bool = False
-                    ) -> list[MethodResult]:
+                    lda: bool, depth: int, figures: list, per_panorama: bool = False,
+                    streets: list | None = None) -> list[MethodResult]:
     model = load_model(folder)
     db = model.database
     name = db.encoding.name.upper()
@@ -106,11 +107,64 @@ def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, ks, thresh
             classifiers = LdaClassifiers().fit(np.asarray(x))
             add(f"{name} LDA", ranked_by(lambda: classifiers.scores(q.matrix)),
                 x.shape[1] * 4 + 4)
-    figures.extend(_model_figures(model, q, out, name, threshold))
+    figures.extend(_model_figures(model, q, out, name, threshold, streets))
+    figures.extend(_example_figure(model, results, q, out, name))
     return results
 
 
-def _model_figures(model, q, out: Path, name: str, threshold: float) -> list[tuple[Path, str]]:
+def _query_folder(db) -> Path:
+    """Where the query photos of an encoding's ``queries/`` were read from."""
+    import json
+
+    return Path(json.loads((db.encoding / "queries" / "manifest.json").read_text())["folder"])
+
+
+def _example_figure(model, results: list[MethodResult], q, out: Path, name: str
+                    ) -> list[tuple[Path, str]]:
+    """Queries where the raw descriptor and the model's calibrated classifiers disagree."""
+    import cv2
+
+    from perloc.evaluate.figures import ExampleRow, example_queries
+    from perloc.learn.tune import correct_at
+
+    db = model.database
+    proposed = {"pvalue": "p-value", "wnorm": "w-norm", "none": "SVM no calib"}
+    by_method = {r.method: r for r in results}
+    base = by_method.get(f"{name} raw")
+    ours = by_method.get(f"{name} {proposed[model.default_calibration]}")
+    if base is None or ours is None:
+        return []
+    qfolder, qnames = _query_folder(db), read_names(db.encoding / "queries")
+
+    def read(path: Path):
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:  # the images are not where the encodings say: no figure
+            raise FileNotFoundError(path)
+        return image
+
+    rows = []
+    try:
+        for qi, what in disagreements(base, ours):
+            matches = {}
+            for r in (base, ours):
+                top = r.ranked[qi, :3]
+                ok = correct_at(top[None], db.positions, q.positions[qi:qi + 1], q.threshold)[0]
+                matches[r.method] = [(read(db.dataset / db.names[j]), bool(c))
+                                     for j, c in zip(top, ok, strict=True) if j >= 0]
+            rows.append(ExampleRow(read(qfolder / qnames[qi]), f"query {qi}\n{what}", matches))
+    except FileNotFoundError:
+        return []
+    if not rows:
+        return []
+    path = example_queries(rows, out / f"examples-{slug(name)}.png")
+    return [(path, f"{name}: example queries and the top 3 of {base.method} and {ours.method}, "
+                   "framed green when within the distance threshold, else red; first the "
+                   "queries only the calibrated classifiers find at rank 1 (thesis figs. "
+                   "5.9-5.11).")]
+
+
+def _model_figures(model, q, out: Path, name: str, threshold: float, streets: list | None
+                   ) -> list[tuple[Path, str]]:
     """The calibration of one database image and the score map of one query."""
     from perloc.evaluate.figures import calibration_functions, score_map
     from perloc.learn.tune import correct_at
@@ -122,7 +176,7 @@ def _model_figures(model, q, out: Path, name: str, threshold: float) -> list[tup
     ok = correct_at(top, db.positions, q.positions, threshold)
     qi = int(np.argmax(ok[:, 0])) if ok[:, 0].any() else 0  # a query found at rank 1
     made.append((score_map(db.positions, cal[qi], q.positions[qi], top[qi], ok[qi],
-                           out / f"map-{slug(name)}.png", f"{name}: query {qi}"),
+                           out / f"map-{slug(name)}.png", f"{name}: query {qi}", streets),
                  f"{name}: calibrated scores of every database image for query {qi} over the "
                  "map (metres from the query); its top 4 framed green (correct) or red "
                  "(thesis fig. 1.2)."))
@@ -143,8 +197,6 @@ def _model_figures(model, q, out: Path, name: str, threshold: float) -> list[tup
 def _contribution_figures(model, q, out: Path, name: str, qi: int, j: int
                           ) -> list[tuple[Path, str]]:
     """Feature contributions to classifier j on the database image and on query qi."""
-    import json
-
     import cv2
 
     from perloc.evaluate.contributions import contribution_figure, feature_contributions
@@ -156,7 +208,7 @@ def _contribution_figures(model, q, out: Path, name: str, qi: int, j: int
     db = model.database
     encoder_model = load_encoder(db.encoding / "model.pkl")
     encoder = encoder_model["encoder"]
-    qfolder = Path(json.loads((db.encoding / "queries" / "manifest.json").read_text())["folder"])
+    qfolder = _query_folder(db)
     qname = read_names(db.encoding / "queries")[qi]
     query_image = cv2.imread(str(qfolder / qname), cv2.IMREAD_COLOR)
     db_image = cv2.imread(str(db.dataset / db.names[j]), cv2.IMREAD_COLOR)
@@ -178,9 +230,17 @@ def _contribution_figures(model, q, out: Path, name: str, qi: int, j: int
 
 def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str | Path,
                     ks=DEFAULT_KS, threshold: float = 20.0, lda: bool = True,
-                    per_panorama: bool = False) -> list[MethodResult]:
-    """Evaluate every method of every model; write the table, per-query ranks and figure."""
+                    per_panorama: bool = False, streets: str | Path | None = None
+                    ) -> list[MethodResult]:
+    """Evaluate every method of every model; write the table, per-query ranks and figures.
+
+    ``streets``: a GeoJSON file of street lines drawn under the score maps; by default the
+    synthetic city's ``streets.geojson`` beside the query list, if it is there."""
+    from perloc.evaluate.streets import default_streets, read_streets
+
     out = Path(out)
+    streets = streets or default_streets(Path(queries_csv))
+    lines = read_streets(streets) if streets else None
     ks = tuple(sorted(set(int(k) for k in ks)))
     if not ks or ks[0] < 1:
         raise EvaluateError(f"recall@K: K must be positive integers, got {ks}")
@@ -188,7 +248,7 @@ def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str 
     figures: list[tuple[Path, str]] = []
     for folder in models:
         results += _evaluate_model(folder, Path(queries_csv), out, ks, threshold, lda,
-                                   max(max(ks), 20), figures, per_panorama)
+                                   max(max(ks), 20), figures, per_panorama, lines)
     if not results:
         raise EvaluateError("no model to evaluate")
     atomic_write_text(out / "results.md", results_markdown(results, ks))

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import io
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 
 from perloc.evaluate.recall import MethodResult  # noqa: E402
 from perloc.io import atomic_write_bytes  # noqa: E402
@@ -55,7 +57,6 @@ def memory_vs_recall(results: list[MethodResult], path: Path) -> Path:
 def rank_changes(base: MethodResult, ours: MethodResult, path: Path) -> Path:
     """Rank of the first correct image per query under two methods (thesis figs. 5.14, 5.15);
     queries without a correct image in the list are drawn beyond the last rank."""
-    import numpy as np
 
     depth = int(max(base.ranked.shape[1], ours.ranked.shape[1])) + 1
     a = np.where(base.first_rank > 0, base.first_rank, depth)
@@ -79,7 +80,6 @@ def calibration_functions(table, counts, raw, j: int, query_scores, path: Path,
                           title: str = "") -> Path:
     """The p-value calibration of database image j (its stored negative scores and their
     CDF values) with the raw scores of a few queries marked (thesis figs. 4.1, 5.5)."""
-    import numpy as np
 
     t = np.sort(np.asarray(table[j], np.float64))
     k, m = len(t), float(counts[j])
@@ -103,14 +103,24 @@ def calibration_functions(table, counts, raw, j: int, query_scores, path: Path,
 
 
 def score_map(db_positions, scores, query_position, top, correct, path: Path,
-              title: str = "") -> Path:
+              title: str = "", streets=None) -> Path:
     """Calibrated scores of every database place over the map, the query's true position
     (star) and its top matches framed green (correct) or red (thesis fig. 1.2). Positions are
-    metric; no map tiles are needed."""
-    import numpy as np
+    metric; no map tiles are needed. ``streets``: polylines in the positions' frame, drawn
+    underneath."""
 
-    p = np.asarray(db_positions) - np.asarray(query_position)[None]
+    origin = np.asarray(query_position, np.float64)
+    p = np.asarray(db_positions) - origin[None]
     fig, ax = plt.subplots(figsize=(6.0, 5.0))
+    if streets:
+        pad = 15.0  # metres of street shown beyond the outermost image
+        lo, hi = p.min(axis=0) - pad, p.max(axis=0) + pad
+        for line in streets:
+            xy = np.asarray(line) - origin[None]
+            ax.plot(xy[:, 0], xy[:, 1], "-", color="0.82", lw=5, solid_capstyle="round",
+                    zorder=0)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
     order = np.argsort(scores)
     sc = ax.scatter(p[order, 0], p[order, 1], c=np.asarray(scores)[order], s=9, cmap="viridis")
     fig.colorbar(sc, ax=ax, label="calibrated score")
@@ -126,4 +136,55 @@ def score_map(db_positions, scores, query_position, top, correct, path: Path,
     ax.set_ylabel("north (m)")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7, loc="upper right")
+    return save_figure(fig, path)
+
+
+@dataclass
+class ExampleRow:
+    """One query of the examples figure and each method's top matches: (image, correct)."""
+
+    query: np.ndarray  # BGR, as OpenCV reads it
+    caption: str
+    matches: dict[str, list[tuple[np.ndarray, bool]]]
+
+
+def example_queries(rows: list[ExampleRow], path: Path, width: int = 200) -> Path:
+    """Queries (left) and the top matches of each method, framed green (correct, within the
+    threshold) or red (thesis figs. 5.9-5.11)."""
+    import cv2
+
+    methods = list(rows[0].matches)
+    per = max(len(m) for r in rows for m in r.matches.values())
+    cols = 1 + per * len(methods)
+    fig, axes = plt.subplots(len(rows), cols, figsize=(1.45 * cols, 1.35 * len(rows) + 0.4),
+                             squeeze=False)
+
+    def show(ax, image, colour=None):
+        h, w = image.shape[:2]
+        small = cv2.resize(image, (width, max(1, round(h * width / w))),
+                           interpolation=cv2.INTER_AREA)
+        ax.imshow(small[..., ::-1] if small.ndim == 3 else small, cmap="gray")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        for spine in ax.spines.values():
+            spine.set_visible(colour is not None)
+            if colour is not None:
+                spine.set_edgecolor(colour)
+                spine.set_linewidth(3.5)
+
+    for r, row in enumerate(rows):
+        show(axes[r, 0], row.query)
+        axes[r, 0].set_ylabel(row.caption, fontsize=6.5)
+        for m, method in enumerate(methods):
+            for k in range(per):
+                ax = axes[r, 1 + m * per + k]
+                if k < len(row.matches[method]):
+                    image, ok = row.matches[method][k]
+                    show(ax, image, "tab:green" if ok else "tab:red")
+                else:
+                    ax.axis("off")
+                if r == 0:
+                    ax.set_title(f"{method} #{k + 1}", fontsize=6.5)
+    axes[0, 0].set_title("query", fontsize=6.5)
+    fig.tight_layout(pad=0.3)
     return save_figure(fig, path)

@@ -32,6 +32,24 @@ class MethodResult:
     ranked: np.ndarray | None = field(default=None, repr=False)
 
 
+def disagreements(base: MethodResult, ours: MethodResult, limit: int = 4
+                  ) -> list[tuple[int, str]]:
+    """Queries worth showing side by side (thesis figs. 5.9-5.11): first those ``ours``
+    finds at rank 1 and ``base`` does not, then one the other way round, then one both
+    find; (query index, what happened) in that order, at most ``limit``."""
+    a, b = base.first_rank == 1, ours.first_rank == 1
+    groups = [(np.flatnonzero(b & ~a), f"only {ours.method}"),
+              (np.flatnonzero(a & ~b), f"only {base.method}"),
+              (np.flatnonzero(a & b), "both")]
+    quota = [max(limit - 2, 1), 1, 1]
+    picked: list[tuple[int, str]] = []
+    for (idx, label), n in zip(groups, quota, strict=True):
+        picked += [(int(i), label) for i in idx[:n]]
+    for idx, label in groups:  # fill from any group when one ran short
+        picked += [(int(i), label) for i in idx if (int(i), label) not in picked]
+    return picked[:limit]
+
+
 def best_per_panorama(ranked: np.ndarray, panorama: np.ndarray) -> np.ndarray:
     """Keep, in each ranked list, only the best-ranked view of every panorama (the Tokyo 24/7
     protocol); lists are padded with -1 where fewer panoramas than ranks remain."""

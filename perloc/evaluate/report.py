@@ -24,6 +24,7 @@ td.best { font-weight: bold; background: #eef7ee; }
 figure { display: inline-block; margin: 1em; vertical-align: top; }
 figcaption { font-size: 0.9em; max-width: 36em; }
 img { max-width: 36em; }
+figure.wide img, figure.wide figcaption { max-width: 100%; }
 """
 
 _CHECK = """
@@ -69,7 +70,10 @@ def write_report(results: list[MethodResult], out: str | Path, title: str = "per
     if extra_figures is None:
         captions = {"map": "calibrated scores over the map for one query (thesis fig. 1.2).",
                     "calibration": "p-value calibration of one database image (figs. 4.1, 5.5).",
-                    "contributions": "feature contributions to one classifier (fig. 5.5)."}
+                    "contributions": "feature contributions to one classifier (fig. 5.5).",
+                    "examples": "example queries and the top matches of the raw descriptor and "
+                                "of the classifiers, framed green (correct) or red (figs. "
+                                "5.9-5.11)."}
         extra_figures = [(f, f"{f.stem.split('-', 1)[1].upper()}: {caption}")
                          for kind, caption in captions.items()
                          for f in sorted(out.glob(f"{kind}-*.png"))]
@@ -89,7 +93,8 @@ def write_report(results: list[MethodResult], out: str | Path, title: str = "per
             "image within the distance threshold and count as failures for every method.</p>",
             results_html(results, ks)]
     for path, caption in figures:
-        body.append(f'<figure><img src="{_data_uri(Path(path))}" alt="{caption}">'
+        wide = ' class="wide"' if Path(path).name.startswith("examples-") else ""
+        body.append(f'<figure{wide}><img src="{_data_uri(Path(path))}" alt="{caption}">'
                     f"<figcaption>{caption}</figcaption></figure>")
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}"
             f"</title><style>{_STYLE}</style></head><body>{''.join(body)}{_CHECK}"

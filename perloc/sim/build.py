@@ -8,6 +8,7 @@ under ``DIR/cache``).
     panoramas.csv     every panorama: id, capture date, position, heading, links
     queries.csv       query photos: file, true position, yaw, pitch, roll, fov, condition
     queries/*.jpg     the query photos
+    streets.geojson   the street centre lines (LineStrings), drawn under score maps
     preview.png       one rendered panorama, to look at
 """
 
@@ -25,6 +26,7 @@ from perloc.io import atomic_write_json, atomic_write_text, write_image
 from perloc.sim.city import City, CityConfig
 
 CITY_FILE = "city.json"
+STREETS_FILE = "streets.geojson"
 
 
 class CityError(PerlocError):
@@ -51,12 +53,24 @@ def panorama_table(city: City) -> list[dict]:
     return rows
 
 
+def streets_geojson(city: City) -> dict:
+    """The city's street centre lines as a GeoJSON FeatureCollection of LineStrings."""
+    features = []
+    for a, b in city.streets():
+        coords = [[round(lng, 8), round(lat, 8)] for lat, lng in
+                  (city.to_latlng(*a), city.to_latlng(*b))]
+        features.append({"type": "Feature", "properties": {},
+                         "geometry": {"type": "LineString", "coordinates": coords}})
+    return {"type": "FeatureCollection", "features": features}
+
+
 def build_city(config: CityConfig, out: str | Path, n_queries: int = 0,
                query_pano_width: int = 4096, progress: bool = True) -> City:
     out = Path(out)
     city = City(config)
     atomic_write_json(out / CITY_FILE, config.to_json())
     atomic_write_text(out / "panoramas.csv", _csv(panorama_table(city)))
+    atomic_write_json(out / STREETS_FILE, streets_geojson(city))
     first = min(city.nodes, key=lambda p: (city.nodes[p].capture, p))
     write_image(out / "preview.png", city.render(first, 2))
     if n_queries:

@@ -216,6 +216,14 @@ class City:
         length = math.hypot(x1 - x0, y1 - y0)
         return x0, y0, length, (x1 - x0) / length, (y1 - y0) / length
 
+    def streets(self) -> list[tuple[tuple[float, float], tuple[float, float]]]:
+        """Centre line of every street segment, ((x0, y0), (x1, y1)) in local metres."""
+        out = []
+        for seg in self._segments():
+            x0, y0, length, ux, uy = self._segment_frame(seg)
+            out.append(((x0, y0), (x0 + length * ux, y0 + length * uy)))
+        return out
+
     @cached_property
     def nodes(self) -> dict[str, PanoNode]:
         """Every panorama of every capture, with spatial and temporal links."""

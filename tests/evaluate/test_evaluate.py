@@ -30,7 +30,8 @@ def test_evaluate_all_methods(city_dataset, tmp_path, capsys):
         ranks = list(csv.DictReader(f))
     assert len(ranks) == 24 and all(int(r["first_correct_rank"]) >= 0 for r in ranks)
     for png in ("recall.png", "memory.png", "map-fv128.png", "map-bow1k.png",
-                "calibration-fv128.png", "calibration-bow1k.png", "contributions-bow1k.png"):
+                "calibration-fv128.png", "calibration-bow1k.png", "contributions-bow1k.png",
+                "examples-fv128.png", "examples-bow1k.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     check_report_in_browser(out / "report.html")
     # the report is rebuilt from the saved results alone
@@ -38,6 +39,8 @@ def test_evaluate_all_methods(city_dataset, tmp_path, capsys):
     assert main(["report", str(out), "--title", "again"]) == 0
     check_report_in_browser(out / "report.html")
     assert main(["evaluate", str(models[0]), "--queries", str(tmp_path / "none.csv")]) == 2
+    assert main(["evaluate", str(models[0]), "--queries", str(queries), "--streets",
+                 str(tmp_path / "none.geojson"), "-o", str(out)]) == 2
 
 
 def open_in_chromium(page) -> str:

@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from perloc.evaluate.recall import evaluate_ranking, results_csv, results_markdown
+from perloc.evaluate.recall import (
+    MethodResult,
+    disagreements,
+    evaluate_ranking,
+    results_csv,
+    results_markdown,
+)
 
 DB = np.array([[0.0, 0.0], [100.0, 0.0], [200.0, 0.0], [300.0, 0.0]])
 
@@ -51,3 +57,17 @@ def test_best_view_per_panorama():
     assert r.recall == {1: 0.5, 3: 0.5}  # query 1: panorama 0 is represented by image 2
     r = evaluate_ranking("m", ranked, pos, queries, (1, 6), 20.0)
     assert r.recall == {1: 0.5, 6: 1.0}
+
+
+def test_disagreements_first_show_what_only_ours_finds():
+    def result(name, first):
+        return MethodResult(name, {1: 0.0}, np.array(first), 0)
+
+    base = result("raw", [1, 2, 1, 0, 3, 1, 5])
+    ours = result("ours", [1, 1, 2, 1, 1, 1, 1])
+    # only ours at rank 1: queries 1, 3, 4, 6; only raw: 2; both: 0, 5
+    assert disagreements(base, ours, 4) == [(1, "only ours"), (3, "only ours"), (2, "only raw"),
+                                            (0, "both")]
+    # with fewer than the quota in one group the others fill the figure
+    ours = result("ours", [1, 2, 2, 0, 3, 1, 5])
+    assert disagreements(base, ours, 4) == [(2, "only raw"), (0, "both"), (5, "both")]
