@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
+from tqdm import tqdm
 
 from perloc.errors import PerlocError
 from perloc.evaluate.baselines import LdaClassifiers, PcaWhitening, raw_similarities
@@ -98,6 +99,12 @@ def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, ks, thresh
             continue
         add(f"{name} {label}", lambda cal=cal: model.query(q.matrix, depth, cal)[0],
             svm_bytes + (table_bytes if cal == "pvalue" else 0))
+    if sp.issparse(x):
+        suppressed = _confuser_suppression(model)
+        if suppressed is not None:
+            cs = suppressed.matrix_
+            add(f"{name} conf. supp.", ranked_by(lambda: raw_similarities(cs, q.matrix)),
+                (cs.data.nbytes + cs.indices.nbytes + cs.indptr.nbytes) / len(db))
     if not sp.issparse(x):
         white = PcaWhitening().fit(np.asarray(x))
         wx = white.transform(x)
@@ -110,6 +117,33 @@ def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, ks, thresh
     figures.extend(_model_figures(model, q, out, name, threshold, streets))
     figures.extend(_example_figure(model, results, q, out, name))
     return results
+
+
+def _confuser_suppression(model):
+    """Knopp et al.'s baseline on the model's database, "far" as in its negatives; None
+    without the local features or a BOW encoder."""
+    from perloc.evaluate.confusers import ConfuserSuppression
+    from perloc.features.bow import BowEncoder
+    from perloc.features.encode import load_model as load_encoder
+    from perloc.features.extract import FEATURES_FILE
+    from perloc.features.store import FeatureStore
+
+    db = model.database
+    features, pickled = db.dataset / FEATURES_FILE, db.encoding / "model.pkl"
+    if not features.is_file() or not pickled.is_file():
+        return None
+    encoder = load_encoder(pickled)["encoder"]
+    if not isinstance(encoder, BowEncoder):
+        return None
+    words, keypoints = [], []
+    with FeatureStore(features) as store:
+        for name in tqdm(db.names, desc="confuser suppression", unit="image", leave=False):
+            kp, desc = store.get(name)
+            words.append(encoder.vocabulary.assign(desc))
+            keypoints.append(kp)
+    radius = model.manifest["parameters"]["negatives"]["radius"]
+    return ConfuserSuppression(radius=radius).fit(encoder, words, keypoints, db.matrix,
+                                                  db.positions)
 
 
 def _query_folder(db) -> Path:

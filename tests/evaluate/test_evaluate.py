@@ -17,12 +17,13 @@ def test_evaluate_all_methods(city_dataset, tmp_path, capsys):
     assert main(["evaluate", *map(str, models), "--queries", str(queries), "-o", str(out)]) == 0
     printed = capsys.readouterr().out
     for method in ("BOW1K raw", "BOW1K SVM no calib", "BOW1K w-norm", "BOW1K p-value",
+                   "BOW1K conf. supp.",
                    "FV128 raw", "FV128 w-norm", "FV128 p-value", "FV128 PCA whitening",
                    "FV128 LDA"):
         assert f"| {method} |" in printed
     with open(out / "results.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 10
+    assert len(rows) == 11
     for r in rows:
         recalls = [float(r[f"recall@{k}"]) for k in (1, 2, 5, 10, 20)]
         assert recalls == sorted(recalls) and 0 <= recalls[0] and recalls[-1] <= 1
