@@ -197,9 +197,15 @@ def _cmd_encode(args: argparse.Namespace) -> int:
         encode_dataset,
         encode_queries,
         import_descriptors,
+        import_query_descriptors,
         parse_method,
     )
 
+    if args.import_file and args.queries:
+        encoding = Path(args.dataset) / ENCODINGS / (args.name or "imported")
+        out = import_query_descriptors(encoding, args.queries, args.import_file, args.names)
+        print(f"imported query descriptors -> {out}")
+        return 0
     if args.import_file:
         out = import_descriptors(args.dataset, args.import_file, args.names,
                                  name=args.name or "imported")
@@ -414,7 +420,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dim", type=int, help="final dimension for fv")
     p.add_argument("--sample-images", type=int, default=5000,
                    help="database images whose descriptors train the models")
-    p.add_argument("--queries", metavar="FOLDER", help="encode query images with the model")
+    p.add_argument("--queries", metavar="FOLDER",
+                   help="encode query images with the model (with --import: the query "
+                        "images FILE describes)")
     p.add_argument("--import", dest="import_file", metavar="FILE",
                    help="global descriptors from elsewhere (.npy with --names, or .h5)")
     p.add_argument("--names", metavar="FILE", help="image names of an imported .npy")

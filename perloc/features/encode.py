@@ -15,6 +15,7 @@ Methods and presets: ``bow`` (``--words N``; presets ``bow1k``, ``bow10k``,
 from __future__ import annotations
 
 import io
+import json
 import pickle
 import re
 from dataclasses import dataclass
@@ -194,19 +195,18 @@ def encode_queries(encoding: str | Path, folder: str | Path, progress: bool = Tr
     return out
 
 
-def import_descriptors(dataset: str | Path, file: str | Path,
-                       names_file: str | Path | None = None, name: str = "imported") -> Path:
-    """Store global descriptors computed elsewhere (``.npy`` + names, or HDF5 by image name)."""
-    dataset, file = Path(dataset), Path(file)
-    _, names = list_images(dataset)
+def _read_descriptors(file: Path, names_file: str | Path | None, names: list[str]
+                      ) -> np.ndarray:
+    """Rows of ``file`` (``.npy`` + names, or HDF5 by image name) in the order of ``names``,
+    L2-normalised."""
     if file.suffix in (".h5", ".hdf5"):
         try:
             with h5py.File(file, "r") as h5:
-                keys = set(h5.keys())
-                absent = [n for n in names if n not in keys]
+                # "views/x.jpg" is the path of a nested dataset: look names up as paths
+                absent = [n for n in names if not isinstance(h5.get(n), h5py.Dataset)]
                 if absent:
                     raise EncodeError(f"{file}: no descriptor for {len(absent)} of the "
-                                      f"dataset's images (e.g. {absent[0]!r})")
+                                      f"{len(names)} images (e.g. {absent[0]!r})")
                 matrix = np.stack([np.asarray(h5[n][()], np.float32).ravel() for n in names])
         except OSError as exc:
             raise EncodeError(f"{file}: not a readable HDF5 file ({exc})") from None
@@ -222,16 +222,25 @@ def import_descriptors(dataset: str | Path, file: str | Path,
         if matrix.ndim != 2 or len(given) != matrix.shape[0]:
             raise EncodeError(f"{file}: {matrix.shape[0] if matrix.ndim else 0} rows but "
                               f"{len(given)} names in {names_file}")
-        if sorted(given) != names:
+        if sorted(given) != sorted(names):
             extra = sorted(set(given) - set(names))[:1]
             absent = sorted(set(names) - set(given))[:1]
-            raise EncodeError(f"{names_file}: names do not match the dataset's images "
+            raise EncodeError(f"{names_file}: names do not match the images "
                               f"(unknown {extra}, missing {absent})")
         order = {n: i for i, n in enumerate(given)}
         matrix = matrix[[order[n] for n in names]]
     if not np.isfinite(matrix).all():
         raise EncodeError(f"{file}: descriptors contain NaN or infinity")
     matrix /= np.maximum(np.linalg.norm(matrix, axis=1, keepdims=True), 1e-12)
+    return matrix
+
+
+def import_descriptors(dataset: str | Path, file: str | Path,
+                       names_file: str | Path | None = None, name: str = "imported") -> Path:
+    """Store global descriptors computed elsewhere (``.npy`` + names, or HDF5 by image name)."""
+    dataset, file = Path(dataset), Path(file)
+    _, names = list_images(dataset)
+    matrix = _read_descriptors(file, names_file, names)
     out = dataset / ENCODINGS / name
     save_model(out / "model.pkl", {"method": "import", "source": str(file)})
     _write_matrix(out, matrix, names)
@@ -239,4 +248,30 @@ def import_descriptors(dataset: str | Path, file: str | Path,
                                               "images": len(names),
                                               "dimension": int(matrix.shape[1]),
                                               "perloc_version": __version__})
+    return out
+
+
+def import_query_descriptors(encoding: str | Path, folder: str | Path, file: str | Path,
+                             names_file: str | Path | None = None) -> Path:
+    """The query photos in ``folder`` described elsewhere, beside an imported encoding (the
+    way ``encode_queries`` is for perloc's own encodings); writes ``queries/``."""
+    encoding, file = Path(encoding), Path(file)
+    try:
+        info = json.loads((encoding / "manifest.json").read_text())
+    except (OSError, ValueError):
+        raise EncodeError(f"{encoding}: no imported encoding; import the database first"
+                          ) from None
+    if info.get("kind") != "import":
+        raise EncodeError(f"{encoding}: a {info.get('method')} encoding encodes its queries "
+                          "itself ('perloc encode DATASET --queries FOLDER')")
+    root, names = list_images(folder)
+    matrix = _read_descriptors(file, names_file, names)
+    dimension = int(info["dimension"])
+    if matrix.shape[1] != dimension:
+        raise EncodeError(f"{file}: {matrix.shape[1]}-dimensional descriptors for a "
+                          f"{dimension}-dimensional encoding ({encoding})")
+    out = encoding / "queries"
+    _write_matrix(out, matrix, names)
+    atomic_write_json(out / "manifest.json", {"folder": str(root), "images": len(names),
+                                              "unreadable": [], "source": str(file)})
     return out

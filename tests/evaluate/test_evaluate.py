@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import csv
 
+import cv2
+import h5py
+import numpy as np
+
 from perloc.cli import main
 from perloc.learn.train import train
 from tests.learn.conftest import SMALL_TRAIN
@@ -82,3 +86,49 @@ def test_demo_recognition_half_reuses_what_is_done(city_dataset, capsys):
     stamps = [m.stat().st_mtime_ns for m in manifests]
     run_recognition(city_dataset, queries, encodings=("bow1k", "fv128"))
     assert [m.stat().st_mtime_ns for m in manifests] == stamps  # nothing was retrained
+
+
+def _tiny_image(path) -> np.ndarray:
+    """A descriptor computed outside perloc: the zero-mean 16x12 grey thumbnail."""
+    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    tiny = cv2.resize(image, (16, 12), interpolation=cv2.INTER_AREA).astype(np.float32)
+    return (tiny - tiny.mean()).ravel()
+
+
+def test_imported_descriptor_with_and_without_classifiers(city_dataset, tmp_path, capsys):
+    from perloc.features.images import list_images
+
+    city = city_dataset.parent / "city"
+    root, names = list_images(city_dataset)
+    with h5py.File(tmp_path / "tiny.h5", "w") as h5:  # database: HDF5 keyed by image name
+        for n in names:
+            h5[n] = _tiny_image(root / n)
+    qroot, qnames = list_images(city / "queries")  # queries: .npy and a names file
+    np.save(tmp_path / "tiny-queries.npy", np.stack([_tiny_image(qroot / n) for n in qnames]))
+    (tmp_path / "tiny-queries.txt").write_text("\n".join(reversed(qnames)))
+    assert main(["encode", str(city_dataset), "--import", str(tmp_path / "tiny.h5"),
+                 "--name", "tiny"]) == 0
+    # rows in another order than the folder's: matched by name
+    q = np.load(tmp_path / "tiny-queries.npy")[::-1]
+    np.save(tmp_path / "tiny-queries.npy", q)
+    assert main(["encode", str(city_dataset), "--import", str(tmp_path / "tiny-queries.npy"),
+                 "--names", str(tmp_path / "tiny-queries.txt"), "--queries",
+                 str(city / "queries"), "--name", "tiny"]) == 0
+    imported = np.load(city_dataset / "encodings/tiny/queries/database.npy")
+    assert np.allclose(imported[0], q[-1] / np.linalg.norm(q[-1]), atol=1e-6)
+    model = train(city_dataset / "encodings" / "tiny", tmp_path / "tiny", SMALL_TRAIN,
+                  n_workers=0, progress=False)
+    capsys.readouterr()
+    out = tmp_path / "eval"
+    assert main(["evaluate", str(model), "--queries", str(city / "queries.csv"), "-o",
+                 str(out)]) == 0
+    printed = capsys.readouterr().out
+    for method in ("TINY raw", "TINY SVM no calib", "TINY w-norm", "TINY p-value"):
+        assert f"| {method} |" in printed
+    assert (out / "examples-tiny.png").is_file()
+    # a descriptor of another dimension is refused, in one line
+    np.save(tmp_path / "short.npy", q[:, :10])
+    assert main(["encode", str(city_dataset), "--import", str(tmp_path / "short.npy"),
+                 "--names", str(tmp_path / "tiny-queries.txt"), "--queries",
+                 str(city / "queries"), "--name", "tiny"]) == 2
+    assert "10-dimensional descriptors for a 192-dimensional" in capsys.readouterr().err
