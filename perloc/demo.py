@@ -60,6 +60,20 @@ def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = 2,
     return dataset
 
 
+def _trained_with(model: Path, config) -> bool:
+    """Whether ``model`` holds classifiers trained with ``config``'s SVM and negatives."""
+    import json
+    from dataclasses import asdict
+
+    try:
+        done = json.loads((model / "manifest.json").read_text())["parameters"]
+    except (OSError, ValueError, KeyError):
+        return False
+    wanted = asdict(config)
+    return all(done.get(k) == wanted[k] for k in ("C1", "C2", "loss", "negatives", "pvalue_k",
+                                                  "use_positives"))
+
+
 def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
                     negative_radius: float = 40.0) -> Path:
     """Features, encodings, classifiers, evaluation and report; return the report path."""
@@ -76,9 +90,14 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
     summary = extract_features(root, names, dataset / FEATURES_FILE)
     print(f"features: {summary}")
     models = []
-    # the demo city spans ~150 m: the thesis' 200 m negative radius would leave none
-    config = TrainConfig(negatives=NegativeConfig(radius=negative_radius, count=300),
-                         pvalue_k=300)
+    # The demo city spans ~150 m: the thesis' 200 m negative radius would leave none.
+    # 50 hard negatives are ~2.5% of an image's ~1,900 far-away images, the thesis' share
+    # (500 of 25k); with 300 (16%) the classifiers lose to raw BOW. Extra verified
+    # positives hurt here (p-value recall@1 20.8 with them, 29.2 without): half are other
+    # views of the same panorama, the rest the same place in the other captures.
+    # experiments/demo_study.py measures both on held-out halves of the queries.
+    config = TrainConfig(negatives=NegativeConfig(radius=negative_radius, count=50),
+                         pvalue_k=300, use_positives=False)
     for name in encodings:
         method = parse_method(name)
         enc = dataset / ENCODINGS / method.name
@@ -87,7 +106,7 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
         if not (enc / "queries" / "manifest.json").is_file():
             encode_queries(enc, queries_csv.parent / "queries")
         model = dataset / MODELS / method.name
-        if not (model / "manifest.json").is_file():
+        if not _trained_with(model, config):
             train(enc, model, config)
         models.append(model)
         print(f"model:   {model}")

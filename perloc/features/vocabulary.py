@@ -70,6 +70,9 @@ class Vocabulary:
             nlist = int(4 * np.sqrt(k))
             index = faiss.IndexIVFFlat(faiss.IndexFlatL2(d), d, nlist)
             index.cp.seed = self.seed
+            # k centroids are few points for the coarse k-means: faiss warns, needlessly (the
+            # result is the same; only its subsampling above 256 points per list would differ)
+            index.cp.min_points_per_centroid = 1
             index.train(self.centroids_)
             index.add(self.centroids_)
             index.nprobe = self.nprobe
