@@ -298,7 +298,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     ks = [int(k) for k in args.k]
     results = evaluate_models(args.models, args.queries, out, ks=ks, threshold=args.threshold,
                               lda=not args.no_lda, per_panorama=args.best_per_panorama,
-                              streets=args.streets)
+                              streets=args.streets, confusers=not args.no_confusers)
     print(results_markdown(results, sorted(set(ks))), end="")
     missing = results[0].unanswerable
     print(f"{len(results[0].first_rank)} queries ({missing} without a database image within "
@@ -475,6 +475,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k", type=_float_list, default=[1, 2, 5, 10, 20], help="e.g. 1,5,10")
     p.add_argument("--threshold", type=float, default=20.0, help="metres for a correct match")
     p.add_argument("--no-lda", action="store_true", help="skip the LDA baseline")
+    p.add_argument("--no-confusers", action="store_true",
+                   help="skip the confuser suppression baseline (BOW)")
     p.add_argument("--best-per-panorama", action="store_true",
                    help="keep only the best view of each panorama (Tokyo 24/7 protocol)")
     p.add_argument("--streets", metavar="GEOJSON",

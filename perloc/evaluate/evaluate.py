@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import re
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,11 +33,13 @@ from perloc.evaluate.recall import (
     results_markdown,
     write_ranks,
 )
-from perloc.io import atomic_write_text
+from perloc.io import atomic_write_json, atomic_write_text, write_sparse
 from perloc.learn.calibration import rank
 from perloc.learn.database import read_names
 from perloc.learn.model import load_model
 from perloc.learn.train import load_tune_queries
+
+CACHE = "cache"  # work a later run reuses (confuser suppression)
 
 
 class EvaluateError(PerlocError):
@@ -56,9 +59,27 @@ def slug(method: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", method.lower()).strip("-")
 
 
-def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, ks, threshold: float,
-                    lda: bool, depth: int, figures: list, per_panorama: bool = False,
-                    streets: list | None = None) -> list[MethodResult]:
+@dataclass(frozen=True)
+class EvaluateOptions:
+    """What ``evaluate_models`` measures and draws."""
+
+    ks: tuple[int, ...] = DEFAULT_KS
+    threshold: float = 20.0  # metres (or frames) for a correct match
+    lda: bool = True  # the LDA baseline (dense encodings)
+    confusers: bool = True  # Knopp et al.'s confuser suppression (BOW)
+    per_panorama: bool = False  # keep the best view of each panorama (Tokyo 24/7)
+    streets: tuple = ()  # polylines drawn under the score maps
+
+    @property
+    def depth(self) -> int:
+        """Length of the saved ranked lists; with one view per panorama kept, a deeper list
+        still fills the first ranks."""
+        return max(max(self.ks), 20) * (24 if self.per_panorama else 1)
+
+
+def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, options: EvaluateOptions,
+                    figures: list) -> list[MethodResult]:
+    ks, threshold, depth = options.ks, options.threshold, options.depth
     model = load_model(folder)
     db = model.database
     name = db.encoding.name.upper()
@@ -73,7 +94,7 @@ def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, ks, thresh
         svm_bytes += raw_bytes  # the dual form W = X A needs the database matrix too
     results: list[MethodResult] = []
 
-    panorama = panorama_ids(db.dataset, db.names) if per_panorama else None
+    panorama = panorama_ids(db.dataset, db.names) if options.per_panorama else None
 
     def add(method: str, fn, nbytes: float) -> None:
         ranked, ms = _timed(fn)
@@ -83,9 +104,6 @@ def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, ks, thresh
         r.query_ms, r.bytes_per_image = ms / len(q.positions), nbytes
         results.append(r)
         write_ranks(out / "ranks" / f"{slug(method)}.csv", qnames, db.names, r)
-
-    # with one view per panorama kept, a deeper list still fills the first ranks
-    depth = depth * 24 if per_panorama else depth
 
     def ranked_by(scores_fn):
         def run():
@@ -99,10 +117,9 @@ def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, ks, thresh
             continue
         add(f"{name} {label}", lambda cal=cal: model.query(q.matrix, depth, cal)[0],
             svm_bytes + (table_bytes if cal == "pvalue" else 0))
-    if sp.issparse(x):
-        suppressed = _confuser_suppression(model)
-        if suppressed is not None:
-            cs = suppressed.matrix_
+    if sp.issparse(x) and options.confusers:
+        cs = _confuser_suppression(model, out / CACHE)
+        if cs is not None:
             add(f"{name} conf. supp.", ranked_by(lambda: raw_similarities(cs, q.matrix)),
                 (cs.data.nbytes + cs.indices.nbytes + cs.indptr.nbytes) / len(db))
     if not sp.issparse(x):
@@ -110,18 +127,20 @@ def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, ks, thresh
         wx = white.transform(x)
         add(f"{name} PCA whitening", ranked_by(lambda: white.transform(q.matrix) @ wx.T),
             x.shape[1] * 4)
-        if lda:
+        if options.lda:
             classifiers = LdaClassifiers().fit(np.asarray(x))
             add(f"{name} LDA", ranked_by(lambda: classifiers.scores(q.matrix)),
                 x.shape[1] * 4 + 4)
-    figures.extend(_model_figures(model, q, out, name, threshold, streets))
+    figures.extend(_model_figures(model, q, out, name, threshold, list(options.streets)))
     figures.extend(_example_figure(model, results, q, out, name))
     return results
 
 
-def _confuser_suppression(model):
-    """Knopp et al.'s baseline on the model's database, "far" as in its negatives; None
-    without the local features or a BOW encoder."""
+def _confuser_suppression(model, cache: Path) -> sp.csr_matrix | None:
+    """The model's database after Knopp et al.'s suppression, "far" as in its negatives;
+    None without the local features or a BOW encoder. Kept in ``cache`` for the next run."""
+    import json
+
     from perloc.evaluate.confusers import ConfuserSuppression
     from perloc.features.bow import BowEncoder
     from perloc.features.encode import load_model as load_encoder
@@ -132,6 +151,13 @@ def _confuser_suppression(model):
     features, pickled = db.dataset / FEATURES_FILE, db.encoding / "model.pkl"
     if not features.is_file() or not pickled.is_file():
         return None
+    suppression = ConfuserSuppression(radius=model.manifest["parameters"]["negatives"]["radius"])
+    stamp = {"encoding": db.checksum, "parameters": asdict(suppression),
+             "features": features.stat().st_mtime_ns}
+    path = cache / f"confusers-{slug(db.encoding.name)}.npz"
+    stamp_path = path.with_suffix(".json")
+    if path.is_file() and stamp_path.is_file() and json.loads(stamp_path.read_text()) == stamp:
+        return sp.load_npz(path).tocsr()
     encoder = load_encoder(pickled)["encoder"]
     if not isinstance(encoder, BowEncoder):
         return None
@@ -141,9 +167,10 @@ def _confuser_suppression(model):
             kp, desc = store.get(name)
             words.append(encoder.vocabulary.assign(desc))
             keypoints.append(kp)
-    radius = model.manifest["parameters"]["negatives"]["radius"]
-    return ConfuserSuppression(radius=radius).fit(encoder, words, keypoints, db.matrix,
-                                                  db.positions)
+    matrix = suppression.fit(encoder, words, keypoints, db.matrix, db.positions).matrix_
+    write_sparse(path, matrix)
+    atomic_write_json(stamp_path, stamp)
+    return matrix
 
 
 def _query_folder(db) -> Path:
@@ -264,8 +291,8 @@ def _contribution_figures(model, q, out: Path, name: str, qi: int, j: int
 
 def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str | Path,
                     ks=DEFAULT_KS, threshold: float = 20.0, lda: bool = True,
-                    per_panorama: bool = False, streets: str | Path | None = None
-                    ) -> list[MethodResult]:
+                    per_panorama: bool = False, streets: str | Path | None = None,
+                    confusers: bool = True) -> list[MethodResult]:
     """Evaluate every method of every model; write the table, per-query ranks and figures.
 
     ``streets``: a GeoJSON file of street lines drawn under the score maps; by default the
@@ -274,15 +301,15 @@ def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str 
 
     out = Path(out)
     streets = streets or default_streets(Path(queries_csv))
-    lines = read_streets(streets) if streets else None
     ks = tuple(sorted(set(int(k) for k in ks)))
     if not ks or ks[0] < 1:
         raise EvaluateError(f"recall@K: K must be positive integers, got {ks}")
+    options = EvaluateOptions(ks, threshold, lda, confusers, per_panorama,
+                              tuple(read_streets(streets)) if streets else ())
     results: list[MethodResult] = []
     figures: list[tuple[Path, str]] = []
     for folder in models:
-        results += _evaluate_model(folder, Path(queries_csv), out, ks, threshold, lda,
-                                   max(max(ks), 20), figures, per_panorama, lines)
+        results += _evaluate_model(folder, Path(queries_csv), out, options, figures)
     if not results:
         raise EvaluateError("no model to evaluate")
     atomic_write_text(out / "results.md", results_markdown(results, ks))

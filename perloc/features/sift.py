@@ -57,13 +57,21 @@ def _resize(gray: np.ndarray, config: SiftConfig) -> tuple[np.ndarray, float]:
     return gray, scale
 
 
+def keypoint_order(points: np.ndarray) -> np.ndarray:
+    """Order of (x, y, size, angle, response) rows: strongest first, then x, y, size, angle;
+    the same for any permutation of the rows that differ."""
+    p = np.asarray(points)
+    return np.lexsort((p[:, 3], p[:, 2], p[:, 1], p[:, 0], -p[:, 4]))
+
+
 def extract(image: np.ndarray, config: SiftConfig | None = None,
             sift: cv2.SIFT | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Keypoints (N, 4: x, y, scale, orientation in the original image) and descriptors.
 
     Descriptors are float32 rootSIFT (or raw SIFT with ``root=False``).
-    Keypoints are sorted by response (strongest first), then by position, so
-    the result does not depend on the detector's internal order.
+    Keypoints are sorted by response (strongest first), then by position, size and
+    orientation (one point can have several orientations of equal response), so the
+    result does not depend on the detector's internal, thread-dependent order.
     """
     config = config or SiftConfig()
     gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
@@ -82,7 +90,7 @@ def extract(image: np.ndarray, config: SiftConfig | None = None,
     if desc is None or not kps:
         return np.zeros((0, 4), np.float32), np.zeros((0, 128), np.float32)
     pts = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response) for k in kps], np.float32)
-    order = np.lexsort((pts[:, 1], pts[:, 0], -pts[:, 4]))
+    order = keypoint_order(pts)
     if config.max_keypoints and not config.dense:
         order = order[: config.max_keypoints]
     pts, desc = pts[order], desc[order]

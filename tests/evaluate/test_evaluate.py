@@ -43,6 +43,19 @@ def test_evaluate_all_methods(city_dataset, tmp_path, capsys):
     (out / "report.html").unlink()
     assert main(["report", str(out), "--title", "again"]) == 0
     check_report_in_browser(out / "report.html")
+    # a second run reuses the suppressed database; --no-confusers leaves the baseline out
+    cache = out / "cache" / "confusers-bow1k.npz"
+    stamp = cache.stat().st_mtime_ns
+    capsys.readouterr()
+    assert main(["evaluate", str(models[0]), "--queries", str(queries), "-o", str(out)]) == 0
+    again = capsys.readouterr().out
+    row = next(line for line in printed.splitlines() if "| BOW1K conf. supp. |" in line)
+    assert row.split("|")[2:7] == next(
+        line for line in again.splitlines() if "| BOW1K conf. supp. |" in line).split("|")[2:7]
+    assert cache.stat().st_mtime_ns == stamp
+    assert main(["evaluate", str(models[0]), "--queries", str(queries), "--no-confusers",
+                 "-o", str(tmp_path / "eval2")]) == 0
+    assert "conf. supp." not in capsys.readouterr().out
     assert main(["evaluate", str(models[0]), "--queries", str(tmp_path / "none.csv")]) == 2
     assert main(["evaluate", str(models[0]), "--queries", str(queries), "--streets",
                  str(tmp_path / "none.geojson"), "-o", str(out)]) == 2

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from perloc.features.extract import extract_features
-from perloc.features.sift import SiftConfig, extract
+from perloc.features.sift import SiftConfig, extract, keypoint_order
 from perloc.features.store import FeatureStore
 from tests.features.conftest import nordland
 
@@ -21,6 +21,21 @@ def test_rootsift_on_real_views(real_views):
     assert len(few) == 100
     small = extract(real_views[3], SiftConfig(max_side=320))[0]
     assert small[:, 0].max() > 400  # keypoints in the original image's coordinates
+
+
+@pytest.mark.shared
+def test_keypoint_order_ignores_the_detectors_order(real_views):
+    import cv2
+
+    kps = cv2.SIFT_create().detect(cv2.cvtColor(real_views[3], cv2.COLOR_BGR2GRAY), None)
+    pts = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response) for k in kps], np.float32)
+    # one point often has two orientations of the same response: ties to break
+    _, counts = np.unique(pts[:, [0, 1, 4]], axis=0, return_counts=True)
+    assert (counts > 1).any()
+    expected = pts[keypoint_order(pts)]
+    for seed in range(3):  # the detector's threads may hand them over in any order
+        shuffled = pts[np.random.default_rng(seed).permutation(len(pts))]
+        assert np.array_equal(shuffled[keypoint_order(shuffled)], expected)
 
 
 @pytest.mark.shared
