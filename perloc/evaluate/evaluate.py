@@ -40,6 +40,8 @@ from perloc.learn.model import load_model
 from perloc.learn.train import load_tune_queries
 
 CACHE = "cache"  # work a later run reuses (confuser suppression)
+_SCORE_LABELS = {"pvalue": "p-value calibrated score", "wnorm": "w-norm score",
+                 "none": "raw SVM score"}
 
 
 class EvaluateError(PerlocError):
@@ -232,13 +234,15 @@ def _model_figures(model, q, out: Path, name: str, threshold: float, streets: li
 
     db = model.database
     made = []
-    cal, raw, group = model.scores(q.matrix, "pvalue" if model.pvalue is not None else "wnorm")
+    shown = model.default_calibration  # the map shows what the examples and the table rank by
+    cal, raw, group = model.scores(q.matrix, shown)
     top = rank(cal, raw, group, 4)
     ok = correct_at(top, db.positions, q.positions, threshold)
     qi = int(np.argmax(ok[:, 0])) if ok[:, 0].any() else 0  # a query found at rank 1
     made.append((score_map(db.positions, cal[qi], q.positions[qi], top[qi], ok[qi],
-                           out / f"map-{slug(name)}.png", f"{name}: query {qi}", streets),
-                 f"{name}: calibrated scores of every database image for query {qi} over the "
+                           out / f"map-{slug(name)}.png", f"{name}: query {qi}", streets,
+                           label=_SCORE_LABELS[shown]),
+                 f"{name}: {_SCORE_LABELS[shown]} of every database image for query {qi} over the "
                  "map (metres from the query); its top 4 framed green (correct) or red "
                  "(thesis fig. 1.2)."))
     if model.coefficients is not None:

@@ -103,7 +103,7 @@ def calibration_functions(table, counts, raw, j: int, query_scores, path: Path,
 
 
 def score_map(db_positions, scores, query_position, top, correct, path: Path,
-              title: str = "", streets=None) -> Path:
+              title: str = "", streets=None, label: str = "calibrated score") -> Path:
     """Calibrated scores of every database place over the map, the query's true position
     (star) and its top matches framed green (correct) or red (thesis fig. 1.2). Positions are
     metric; no map tiles are needed. ``streets``: polylines in the positions' frame, drawn
@@ -123,7 +123,7 @@ def score_map(db_positions, scores, query_position, top, correct, path: Path,
         ax.set_ylim(lo[1], hi[1])
     order = np.argsort(scores)
     sc = ax.scatter(p[order, 0], p[order, 1], c=np.asarray(scores)[order], s=9, cmap="viridis")
-    fig.colorbar(sc, ax=ax, label="calibrated score")
+    fig.colorbar(sc, ax=ax, label=label)
     for rank, (j, ok) in enumerate(zip(top, correct, strict=True)):
         ax.scatter(p[j, 0], p[j, 1], s=140, facecolors="none", linewidths=2,
                    edgecolors="tab:green" if ok else "tab:red")
