@@ -8,7 +8,7 @@ split in two halves (even and odd query numbers): C1, C2 are chosen on the first
 ("tune") and reported on the second ("test"), so that the choice is not fitted
 to the numbers it is judged by (thesis 5.1.3). Prints a Markdown table.
 
-    python experiments/demo_study.py [--demo build/demo] [--encoding bow10k]
+    python experiments/demo_study.py [--demo demo_output] [--encoding bow10k]
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def main() -> None:
     from perloc.learn.tune import recall_at_k
 
     ap = argparse.ArgumentParser()
-    ap.add_argument("--demo", default="build/demo", help="output folder of 'perloc demo'")
+    ap.add_argument("--demo", default="demo_output", help="output folder of 'make demo'")
     ap.add_argument("--encoding", default="bow10k")
     ap.add_argument("--C1", default="0.1,1,10")
     ap.add_argument("--C2", default="0.01,0.1,1")
@@ -126,4 +126,9 @@ def _table(rows, header: bool = True) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    from perloc.errors import PerlocError
+
+    try:
+        main()
+    except PerlocError as exc:  # a missing or unfinished demo folder: one line, no traceback
+        raise SystemExit(f"demo_study: {exc}") from None
