@@ -205,11 +205,12 @@ def _example_figure(model, results: list[MethodResult], q, out: Path, name: str
             raise FileNotFoundError(path)
         return image
 
+    shown = [r for r in (base, by_method.get(f"{name} conf. supp."), ours) if r is not None]
     rows = []
     try:
         for qi, what in disagreements(base, ours):
             matches = {}
-            for r in (base, ours):
+            for r in shown:
                 top = r.ranked[qi, :3]
                 ok = correct_at(top[None], db.positions, q.positions[qi:qi + 1], q.threshold)[0]
                 matches[r.method] = [(read(db.dataset / db.names[j]), bool(c))
@@ -220,7 +221,8 @@ def _example_figure(model, results: list[MethodResult], q, out: Path, name: str
     if not rows:
         return []
     path = example_queries(rows, out / f"examples-{slug(name)}.png")
-    return [(path, f"{name}: example queries and the top 3 of {base.method} and {ours.method}, "
+    methods = ", ".join(r.method for r in shown)
+    return [(path, f"{name}: example queries and the top 3 of {methods}, "
                    "framed green when within the distance threshold, else red; first the "
                    "queries only the calibrated classifiers find at rank 1 (thesis figs. "
                    "5.9-5.11).")]
