@@ -294,9 +294,15 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from perloc.evaluate.evaluate import evaluate_models
     from perloc.evaluate.recall import results_markdown
 
-    out = Path(args.output or Path(args.models[0]) / "evaluation")
+    models, queries = list(args.models), args.queries
+    if queries is None and len(models) > 1 and models[-1].lower().endswith(".csv"):
+        queries = models.pop()  # the issue's form: perloc evaluate MODEL... QUERIES.csv
+    if queries is None:
+        raise UsageError("evaluate: which queries? give their positions as QUERIES.csv after "
+                         "the models, or --queries CSV")
+    out = Path(args.output or Path(models[0]) / "evaluation")
     ks = [int(k) for k in args.k]
-    results = evaluate_models(args.models, args.queries, out, ks=ks, threshold=args.threshold,
+    results = evaluate_models(models, queries, out, ks=ks, threshold=args.threshold,
                               lda=not args.no_lda, per_panorama=args.best_per_panorama,
                               streets=args.streets, confusers=not args.no_confusers)
     print(results_markdown(results, sorted(set(ks))), end="")
@@ -468,8 +474,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_query)
 
     p = sub.add_parser("evaluate", help="recall@K of every method on a set of queries")
-    p.add_argument("models", nargs="+", metavar="MODEL", help="model folders from 'train'")
-    p.add_argument("--queries", required=True, metavar="CSV",
+    p.add_argument("models", nargs="+", metavar="MODEL",
+                   help="model folders from 'train', then optionally the queries' CSV")
+    p.add_argument("--queries", metavar="CSV",
                    help="query positions (file, lat/lng or x/y); their encodings come from "
                         "'perloc encode --queries'")
     p.add_argument("--k", type=_float_list, default=[1, 2, 5, 10, 20], help="e.g. 1,5,10")

@@ -47,7 +47,7 @@ def test_evaluate_all_methods(city_dataset, tmp_path, capsys):
     cache = out / "cache" / "confusers-bow1k.npz"
     stamp = cache.stat().st_mtime_ns
     capsys.readouterr()
-    assert main(["evaluate", str(models[0]), "--queries", str(queries), "-o", str(out)]) == 0
+    assert main(["evaluate", str(models[0]), str(queries), "-o", str(out)]) == 0  # QUERIES.csv
     again = capsys.readouterr().out
     row = next(line for line in printed.splitlines() if "| BOW1K conf. supp. |" in line)
     assert row.split("|")[2:7] == next(
@@ -57,6 +57,8 @@ def test_evaluate_all_methods(city_dataset, tmp_path, capsys):
                  "-o", str(tmp_path / "eval2")]) == 0
     assert "conf. supp." not in capsys.readouterr().out
     assert main(["evaluate", str(models[0]), "--queries", str(tmp_path / "none.csv")]) == 2
+    assert main(["evaluate", str(models[0])]) == 2
+    assert "which queries?" in capsys.readouterr().err
     assert main(["evaluate", str(models[0]), "--queries", str(queries), "--streets",
                  str(tmp_path / "none.geojson"), "-o", str(out)]) == 2
 
