@@ -471,6 +471,10 @@ class City:
             else:
                 rng = np.random.default_rng([self.config.seed, 3000 + sum(map(ord, key))])
                 season = 0.5
+            # each scene adds its textures to its own copy of the static book: with a shared
+            # one the atlas (and so the rendered pixels) would depend on which scene a
+            # multi-threaded server happened to build first
+            book = book.copy()
             extra = self._capture_walls(key, rng, season, book)
             tex = self._static[2]["tex"]
             self._scenes[key] = Scene(Walls.from_rows(rows + extra), book.atlas(),

@@ -222,6 +222,12 @@ class TextureBook:
     def __len__(self) -> int:
         return len(self._images)
 
+    def copy(self) -> TextureBook:
+        """A book with the same textures, to which more can be added independently."""
+        other = TextureBook()
+        other._images, other._emission = list(self._images), list(self._emission)
+        return other
+
     def atlas(self) -> np.ndarray:
         return _grid(self._images)
 

@@ -27,6 +27,16 @@ def test_same_seed_same_city_byte_for_byte(small_city):
     assert not set(other.nodes) & set(small_city.nodes)
 
 
+def test_pixels_do_not_depend_on_which_capture_was_built_first(small_city):
+    # the server renders several panoramas at once: scenes get built in any order
+    pid = next(p for p, n in small_city.nodes.items() if n.capture == 0)
+    fresh = City(CityConfig(seed=11, blocks=(2, 2)))
+    later = City(CityConfig(seed=11, blocks=(2, 2)))
+    for key in (2, 1):
+        later.scene(key)
+    assert np.array_equal(fresh.render(pid, 2), later.render(pid, 2))  # (zoom 1 hides it)
+
+
 def test_pano_ids_look_like_street_view_ids(small_city):
     ids = list(small_city.nodes)
     assert len(set(ids)) == len(ids)
