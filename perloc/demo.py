@@ -92,10 +92,11 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
     models = []
     # The demo city spans ~150 m: the thesis' 200 m negative radius would leave none.
     # 50 hard negatives are ~2.5% of an image's ~1,900 far-away images, the thesis' share
-    # (500 of 25k); with 300 (16%) the classifiers lose to raw BOW. Extra verified
+    # (500 of 25k); with 300 (16%) the classifiers lost to raw BOW. Extra verified
     # positives hurt here (BOW p-value recall@1 23.3 / 20.0 on the two query halves with
-    # them, 31.7 / 26.7 without): half are other views of the same panorama, the rest the
-    # same place in the other captures. experiments/demo_study.py measures all of this.
+    # them, 31.7 / 26.7 without, on an earlier build of the city): half are other views of
+    # the same panorama, the rest the same place in the other captures.
+    # experiments/demo_study.py measures all of this (README, "perloc demo").
     config = TrainConfig(negatives=NegativeConfig(radius=negative_radius, count=50),
                          pvalue_k=300, use_positives=False)
     for name in encodings:
