@@ -27,3 +27,9 @@ def test_demo_command_line_help(capsys):
     except SystemExit as exc:
         assert exc.code == 0
     assert "--output" in capsys.readouterr().out
+
+
+def test_demo_refuses_no_query_photos(tmp_path, capsys):
+    assert main(["demo", "--queries", "0", "-o", str(tmp_path / "out")]) == 2
+    assert "--queries 0" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # refused before anything was built
