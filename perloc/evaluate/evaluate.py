@@ -10,6 +10,7 @@ correct rank and top matches) and ``recall.png``.
 
 from __future__ import annotations
 
+import json
 import re
 import time
 from dataclasses import asdict, dataclass
@@ -40,6 +41,7 @@ from perloc.learn.model import load_model
 from perloc.learn.train import load_tune_queries
 
 CACHE = "cache"  # work a later run reuses (confuser suppression)
+_METHOD_LABELS = {"none": "SVM no calib", "wnorm": "w-norm", "pvalue": "p-value"}
 _SCORE_LABELS = {"pvalue": "p-value calibrated score", "wnorm": "w-norm score",
                  "none": "raw SVM score"}
 
@@ -114,7 +116,7 @@ def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, options: E
         return run
 
     add(f"{name} raw", ranked_by(lambda: raw_similarities(x, q.matrix)), raw_bytes)
-    for cal, label in (("none", "SVM no calib"), ("wnorm", "w-norm"), ("pvalue", "p-value")):
+    for cal, label in _METHOD_LABELS.items():
         if cal == "pvalue" and model.pvalue is None:
             continue
         add(f"{name} {label}", lambda cal=cal: model.query(q.matrix, depth, cal)[0],
@@ -141,8 +143,6 @@ def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, options: E
 def _confuser_suppression(model, cache: Path) -> sp.csr_matrix | None:
     """The model's database after Knopp et al.'s suppression, "far" as in its negatives;
     None without the local features or a BOW encoder. Kept in ``cache`` for the next run."""
-    import json
-
     from perloc.evaluate.confusers import ConfuserSuppression
     from perloc.features.bow import BowEncoder
     from perloc.features.encode import load_model as load_encoder
@@ -177,8 +177,6 @@ def _confuser_suppression(model, cache: Path) -> sp.csr_matrix | None:
 
 def _query_folder(db) -> Path:
     """Where the query photos of an encoding's ``queries/`` were read from."""
-    import json
-
     return Path(json.loads((db.encoding / "queries" / "manifest.json").read_text())["folder"])
 
 
@@ -191,10 +189,9 @@ def _example_figure(model, results: list[MethodResult], q, out: Path, name: str
     from perloc.learn.tune import correct_at
 
     db = model.database
-    proposed = {"pvalue": "p-value", "wnorm": "w-norm", "none": "SVM no calib"}
     by_method = {r.method: r for r in results}
     base = by_method.get(f"{name} raw")
-    ours = by_method.get(f"{name} {proposed[model.default_calibration]}")
+    ours = by_method.get(f"{name} {_METHOD_LABELS[model.default_calibration]}")
     if base is None or ours is None:
         return []
     qfolder, qnames = _query_folder(db), read_names(db.encoding / "queries")
