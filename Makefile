@@ -4,7 +4,18 @@ VENV := .venv
 BIN := $(VENV)/bin
 DEMO_DIR ?= demo_output
 
-.PHONY: demo test lint bench clean
+# `make bench` runs every benchmarks/bench_*.py; `make bench NAME=learn` only bench_learn.py.
+BENCHES := $(sort $(wildcard benchmarks/bench_*.py))
+ifdef NAME
+ifneq ($(filter bench,$(MAKECMDGOALS)),)
+ifeq ($(wildcard benchmarks/bench_$(NAME).py),)
+$(error no benchmark benchmarks/bench_$(NAME).py; NAME is one of: $(patsubst benchmarks/bench_%.py,%,$(BENCHES)))
+endif
+endif
+BENCHES := benchmarks/bench_$(NAME).py
+endif
+
+.PHONY: demo test browser lint bench clean
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -21,7 +32,19 @@ $(VENV)/.installed-test: $(BIN)/activate pyproject.toml
 demo: $(VENV)/.installed
 	$(BIN)/perloc demo -o $(DEMO_DIR)
 
-test: $(VENV)/.installed-test
+# the HTML report is tested in a real browser: Debian's headless Chromium
+browser:
+	@command -v chromium > /dev/null || { \
+	    SUDO=""; \
+	    [ "$$(id -u)" = 0 ] || SUDO="sudo"; \
+	    echo "installing Debian's chromium (apt-get) for the HTML report tests"; \
+	    $$SUDO apt-get install -y -q chromium > /dev/null 2>&1 || { \
+	        $$SUDO apt-get update -q > /dev/null && \
+	        $$SUDO apt-get install -y -q chromium > /dev/null; \
+	    }; \
+	}
+
+test: $(VENV)/.installed-test browser
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
@@ -29,7 +52,10 @@ lint: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 
 bench: $(VENV)/.installed-test
-	$(BIN)/python benchmarks/bench_cutouts.py
+	@for f in $(BENCHES); do \
+	    echo "=== $$f"; \
+	    $(BIN)/python $$f || exit 1; \
+	done
 
 clean:
 	rm -rf $(VENV) $(DEMO_DIR) build *.egg-info

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import SHARED, median_time  # noqa: E402
+from common import SHARED, median_time  # noqa: E402
 
 from perloc.collect.cutouts import CutoutPlan, default_views  # noqa: E402
 

@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import SHARED, median_time  # noqa: E402
+from common import SHARED, median_time  # noqa: E402
 
 from perloc.features.fisher import GmmTerms, fisher_gradients  # noqa: E402
 from perloc.features.sift import SiftConfig, extract  # noqa: E402

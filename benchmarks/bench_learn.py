@@ -36,10 +36,12 @@ import scipy.sparse as sp  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import median_time  # noqa: E402
+from common import median_time  # noqa: E402
 
-from perloc.learn.calibration import PValueCalibration  # noqa: E402
-from perloc.learn.model import Model  # noqa: E402
+from perloc.features.encoding import Encoding  # noqa: E402
+from perloc.learn.calibration import PValueCalibration, pvalue_chunk  # noqa: E402
+from perloc.learn.database import Database  # noqa: E402
+from perloc.learn.model import Classifiers, Model  # noqa: E402
 
 TOP = 10
 
@@ -91,8 +93,6 @@ def numpy_top(matrix: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 def pvalue_table(matrix, xt, weights, norms, biases, pos) -> PValueCalibration:
     """The real offline stage (Algorithm 2): every classifier on its far-away images."""
-    from perloc.learn.train import pvalue_chunk
-
     n, parts = len(norms), []
     with threadpool_limits(2):
         for s in range(0, n, 2048):
@@ -103,6 +103,12 @@ def pvalue_table(matrix, xt, weights, norms, biases, pos) -> PValueCalibration:
                                        np.concatenate([p["counts"] for p in parts]))
 
 
+def _database(matrix, positions: np.ndarray) -> Database:
+    """An in-memory database of synthetic descriptors (no files behind it)."""
+    names = [f"img{i:06d}.jpg" for i in range(matrix.shape[0])]
+    return Database(Encoding(Path(".")), matrix, names, positions, "bench", "in-memory")
+
+
 def bench_queries(n: int, rng) -> None:
     pos = city_positions(n, rng)
     x = fv_descriptors(pos, 128, rng)
@@ -111,9 +117,8 @@ def bench_queries(n: int, rng) -> None:
     w /= np.linalg.norm(w, axis=1, keepdims=True)
     norms = rng.uniform(1.5, 2.5, n)
     biases = (-norms * 0.6).astype(np.float32)
-    fake_db = type("Db", (), {"matrix": x, "__len__": lambda self: n})()
-    model = Model(Path("."), fake_db, {"parameters": {"calibration": "wnorm"}}, biases, norms,
-                  classifiers=w, pvalue=pvalue_table(x, None, w, norms, biases, pos))
+    model = Model.from_parts(_database(x, pos), Classifiers(w, norms, biases),
+                             {"pvalue": pvalue_table(x, None, w, norms, biases, pos)}, "wnorm")
     q1 = x[:1] + 0.3 * rng.normal(size=(1, 128)).astype(np.float32)
     with threadpool_limits(1):
         t_np = median_time(lambda: numpy_top(w, q1[0]), 200, 10)
@@ -139,10 +144,9 @@ def bench_queries(n: int, rng) -> None:
     rows = np.concatenate([np.r_[j, rng.choice(n, 500, replace=False)] for j in range(n)])
     vals = np.where(rows == cols, 1.0, -rng.exponential(0.002, len(rows))).astype(np.float32)
     a = sp.csc_matrix((vals, (rows, cols)), shape=(n, n))
-    bow = Model(Path("."), type("Db", (), {"matrix": xb, "__len__": lambda self: n})(),
-                {"parameters": {"calibration": "pvalue"}}, biases, norms, coefficients=a)
+    bow = Model.from_parts(_database(xb, pos), Classifiers(a, norms, biases))
     xt = bow.database_t
-    bow.pvalue = pvalue_table(xb, xt, a, norms, biases, pos)
+    bow.calibrations["pvalue"] = pvalue_table(xb, xt, a, norms, biases, pos)
     qb = xb[:1]
     from perloc.features.bow import InvertedFile
 
@@ -180,6 +184,7 @@ def bench_train(sizes: list[int], rng) -> None:
         enc = cache / f"n{n}" / "encodings" / "fv128"
         write_npy(enc / "database.npy", x)
         (enc / "names.txt").write_text("".join(f"img{i:06d}.jpg\n" for i in range(n)))
+        (enc / "model.pkl").unlink(missing_ok=True)  # from an older run of this benchmark
         import csv
 
         with open(cache / f"n{n}" / "positions.csv", "w", newline="") as f:
@@ -187,8 +192,7 @@ def bench_train(sizes: list[int], rng) -> None:
             wr.writerow(["file", "x", "y"])
             wr.writerows([f"img{i:06d}.jpg", f"{p[0]:.2f}", f"{p[1]:.2f}"]
                          for i, p in enumerate(pos))
-        atomic_write_json(enc / "manifest.json", {"kind": "fv"})
-        (enc / "model.pkl").write_bytes(b"")
+        atomic_write_json(enc / "manifest.json", {"kind": "fv", "method": "fv128"})
         out = cache / f"n{n}" / "model"
         import shutil
 

@@ -24,7 +24,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import cv2  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import median_time  # noqa: E402
+from common import median_time  # noqa: E402
 
 from perloc.sim.city import City, CityConfig  # noqa: E402
 

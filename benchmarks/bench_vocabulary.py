@@ -22,7 +22,7 @@ import faiss
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import SHARED  # noqa: E402
+from common import SHARED  # noqa: E402
 
 from perloc.collect.cutouts import CutoutPlan, default_views  # noqa: E402
 from perloc.features.sift import extract  # noqa: E402

@@ -20,16 +20,19 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse as sp
 
 
 def main() -> None:
     from perloc.evaluate.baselines import raw_similarities
-    from perloc.learn import train as tr
-    from perloc.learn.calibration import rank
+    from perloc.evaluate.recall import recall_at_k
+    from perloc.features.encoding import Encoding
+    from perloc.learn.calibration import PValueCalibration, rank
     from perloc.learn.database import load_database
-    from perloc.learn.negatives import NegativeConfig
-    from perloc.learn.tune import recall_at_k
+    from perloc.learn.model import Model
+    from perloc.learn.negatives import NegativeConfig, mine_negatives
+    from perloc.learn.positives import positives_from_graph
+    from perloc.learn.train import TrainConfig, build_problems, fit_classifiers, mine_positives
+    from perloc.parallel import Runner
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--demo", default="demo_output", help="output folder of 'make demo'")
@@ -41,72 +44,64 @@ def main() -> None:
     ap.add_argument("--negatives", type=int, default=300)
     ap.add_argument("--pvalue-k", type=int, default=300)
     ap.add_argument("--workers", type=int, default=None)
-    ap.add_argument("--out", default=None, help="scratch folder (default DEMO/study)")
     args = ap.parse_args()
 
     demo = Path(args.demo)
-    encoding = demo / "dataset" / "encodings" / args.encoding
+    encoding = Encoding.of(demo / "dataset", args.encoding)
     db = load_database(encoding)
-    queries = tr.load_tune_queries(encoding, demo / "city" / "queries.csv")
-    halves = {"tune": np.arange(0, len(queries.positions), 2),
-              "test": np.arange(1, len(queries.positions), 2)}
+    queries = encoding.load_queries(demo / "city" / "queries.csv")
+    threshold = 20.0
+    halves = {"tune": np.arange(0, len(queries), 2), "test": np.arange(1, len(queries), 2)}
     if not db.sparse:
         db.matrix = np.ascontiguousarray(db.matrix, dtype=np.float32)
-    out = Path(args.out) if args.out else demo / "study" / args.encoding
-    out.mkdir(parents=True, exist_ok=True)
-    models = demo / "dataset" / "models" / args.encoding
-    for name in ("positives.npz", "positives.json"):  # reuse the demo's verified graph
-        if (models / name).is_file() and not (out / name).is_file():
-            (out / name).write_bytes((models / name).read_bytes())
+    base = TrainConfig(negatives=NegativeConfig(radius=args.negative_radius,
+                                                count=args.negatives),
+                       pvalue_k=args.pvalue_k)
+    graph = demo / "dataset" / "models" / args.encoding / "positives.npz"
 
     def recalls(calibrated, raw, group) -> dict[str, tuple[float, float]]:
         ranked = rank(calibrated, raw, group, 5)
         res = {}
         for half, idx in halves.items():
             r = recall_at_k(ranked[idx], db.positions, queries.positions[idx], (1, 5),
-                            queries.threshold)
+                            threshold)
             res[half] = (100 * r[1], 100 * r[5])
         return res
 
     rows = []
     raw = raw_similarities(db.matrix, queries.matrix)
     rows.append(("raw", "-", "-", "-", recalls(raw, raw, None)))
-    base = tr.TrainConfig(negatives=NegativeConfig(radius=args.negative_radius,
-                                                   count=args.negatives),
-                          pvalue_k=args.pvalue_k)
-    runner = tr._Runner(None, args.workers)
-    try:
-        negatives = tr._step_negatives(db, out, base.negatives, True)
-        matrix_ref = runner.scatter(db.matrix)
-        xt = sp.csr_matrix(db.matrix.T) if db.sparse else None
-        xt_ref = runner.scatter(xt) if xt is not None else None
+    negatives = mine_negatives(db.matrix, db.positions, base.negatives, progress=True)
+    with Runner(None, args.workers) as runner:
+        extra = None
         grid = itertools.product([float(c) for c in args.C1.split(",")],
                                  [float(c) for c in args.C2.split(",")])
         settings = [(p, c1, c2) for (c1, c2) in grid for p in args.positives.split(",")]
         for positives, c1, c2 in settings:
-            extra = None
+            extra_now = None
             if positives == "yes":
-                extra, _ = tr._step_positives(db, out, base.positives, runner, True)
-            problems = tr._problems(db, negatives, extra)
+                if extra is None:  # the demo's verified graph, else verify now
+                    if graph.is_file():
+                        with np.load(graph) as z:
+                            pairs, matches = z["pairs"], z["matches"]
+                    else:
+                        pairs, matches = mine_positives(db, base.positives, runner, True)
+                    extra = positives_from_graph(len(db), pairs, matches, base.positives)
+                extra_now = extra
+            problems = build_problems(len(db), negatives, extra_now)
             cfg = replace(base, C1=c1, C2=c2)
-            svm = tr._step_svm(db, problems, cfg, out / "svm", runner, matrix_ref, True,
-                               keep_parts=False)
-            weights, norms = tr._classifiers(db, problems, svm)
-            biases = svm["bias"].astype(np.float32)
+            classifiers = fit_classifiers(db, problems, cfg, runner, progress=True)
             for name, all_images in (("p-value", False), ("p-value all", True)):
-                pv = tr._pvalue_tables(db, weights, norms, biases,
-                                       replace(cfg, pvalue_all=all_images), runner,
-                                       matrix_ref, xt_ref, False)
-                cal, raw_s, group = tr._score(db, weights, norms, biases, queries.matrix,
-                                              "pvalue", pv)
-                rows.append((name, positives, c1, c2, recalls(cal, raw_s, group)))
+                pv = PValueCalibration().train(classifiers, db,
+                                               replace(cfg, pvalue_all=all_images), runner)
+                model = Model.from_parts(db, classifiers, {"pvalue": pv})
+                rows.append((name, positives, c1, c2,
+                             recalls(*model.scores(queries.matrix, "pvalue"))))
+            model = Model.from_parts(db, classifiers)
             for name, calibration in (("SVM no calib", "none"), ("w-norm", "wnorm")):
-                cal, raw_s, group = tr._score(db, weights, norms, biases, queries.matrix,
-                                              calibration, None)
-                rows.append((name, positives, c1, c2, recalls(cal, raw_s, group)))
+                rows.append((name, positives, c1, c2,
+                             recalls(*model.scores(queries.matrix, calibration))))
             print(_table(rows[-4:], header=False), file=sys.stderr, flush=True)
-    finally:
-        runner.close()
     print(_table(rows))
     best = {}
     for r in rows:  # the setting a user would choose: best recall@1 on the tune half

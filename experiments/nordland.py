@@ -32,12 +32,14 @@ def link_frames(season: str, dest: Path, frames: int) -> list[str]:
 
 def main() -> None:
     from perloc.evaluate import importers
-    from perloc.evaluate.evaluate import evaluate_models
+    from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
     from perloc.evaluate.recall import results_markdown
-    from perloc.features.encode import encode_dataset, encode_queries, parse_method
-    from perloc.features.extract import FEATURES_FILE, extract_features
+    from perloc.features.encode import encode_dataset, encode_queries
+    from perloc.features.encoders import parse_method
+    from perloc.features.extract import extract_features
     from perloc.features.images import list_images
     from perloc.features.sift import SiftConfig
+    from perloc.layout import FEATURES
     from perloc.learn.negatives import NegativeConfig
     from perloc.learn.train import TrainConfig, train
 
@@ -57,7 +59,7 @@ def main() -> None:
     importers.write_positions(importers.sequence(queries), out / "queries.csv")
     root, names = list_images(db)
     config = SiftConfig(dense=True, dense_step=4, upscale_small=128)
-    print(extract_features(root, names, db / FEATURES_FILE, config))
+    print(extract_features(root, names, db / FEATURES, config))
     enc = db / "encodings" / "fv128"
     if not (enc / "manifest.json").is_file():
         enc = encode_dataset(db, parse_method("fv128"), sample_images=800, per_image=200)
@@ -68,7 +70,7 @@ def main() -> None:
         train(enc, model, TrainConfig(negatives=NegativeConfig(radius=args.negative_radius)),
               positions_csv=out / "database.csv")
     results = evaluate_models([model], out / "queries.csv", out / "evaluation",
-                              threshold=args.threshold)
+                              EvaluateOptions(threshold=args.threshold))
     print(results_markdown(results), end="")
     print(f"report: {out / 'evaluation' / 'report.html'}")
 

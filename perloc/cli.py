@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from perloc import __version__
-from perloc.errors import PerlocError
+from perloc.errors import ConfigError, PerlocError
 
 
 class UsageError(PerlocError):
@@ -177,15 +177,16 @@ def _views(args: argparse.Namespace):
 
 
 def _cmd_features(args: argparse.Namespace) -> int:
-    from perloc.features.extract import FEATURES_FILE, extract_features
+    from perloc.features.extract import extract_features
     from perloc.features.images import list_images
     from perloc.features.sift import SiftConfig
+    from perloc.layout import FEATURES
 
     root, names = list_images(args.dataset, args.csv)
     config = SiftConfig(root=not args.raw, max_side=args.max_side,
                         max_keypoints=args.max_keypoints, dense=args.dense,
                         dense_step=args.dense_step, upscale_small=args.upscale_small)
-    out = Path(args.output) if args.output else Path(args.dataset) / FEATURES_FILE
+    out = Path(args.output) if args.output else Path(args.dataset) / FEATURES
     print(extract_features(root, names, out, config, scheduler=args.scheduler,
                            n_workers=args.workers))
     return 0
@@ -193,16 +194,16 @@ def _cmd_features(args: argparse.Namespace) -> int:
 
 def _cmd_encode(args: argparse.Namespace) -> int:
     from perloc.features.encode import (
-        ENCODINGS,
         encode_dataset,
         encode_queries,
         import_descriptors,
         import_query_descriptors,
-        parse_method,
     )
+    from perloc.features.encoders import parse_method
+    from perloc.features.encoding import Encoding
 
     if args.import_file and args.queries:
-        encoding = Path(args.dataset) / ENCODINGS / (args.name or "imported")
+        encoding = Encoding.of(args.dataset, args.name or "imported")
         out = import_query_descriptors(encoding, args.queries, args.import_file, args.names)
         print(f"imported query descriptors -> {out}")
         return 0
@@ -212,10 +213,11 @@ def _cmd_encode(args: argparse.Namespace) -> int:
         print(f"imported descriptors -> {out}")
         return 0
     method = parse_method(args.method, args.words, args.dim)
-    encoding = Path(args.dataset) / ENCODINGS / method.name
+    encoding = Encoding.of(args.dataset, method.name)
     if args.queries:
-        if not (encoding / "model.pkl").is_file():
-            raise UsageError(f"{encoding}: no fitted {method.name}; encode the dataset first")
+        if not encoding.exists:
+            raise UsageError(f"{encoding.folder}: no fitted {method.name}; encode the dataset "
+                             "first")
         print(f"queries -> {encode_queries(encoding, args.queries)}")
         return 0
     out = encode_dataset(args.dataset, method, sample_images=args.sample_images)
@@ -223,48 +225,29 @@ def _cmd_encode(args: argparse.Namespace) -> int:
     return 0
 
 
-def _encoding_folder(path: str, name: str | None) -> Path:
-    """An encoding folder, given itself or a dataset plus ``--encoding NAME``."""
-    from perloc.features.encode import ENCODINGS
-
-    folder = Path(path)
-    if (folder / "model.pkl").is_file() and (folder / "names.txt").is_file():
-        return folder
-    root = folder / ENCODINGS
-    found = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
-    if name:
-        if name not in found:
-            listed = ", ".join(found) or "none"
-            listed = ", ".join(found) or "none"
-            raise UsageError(f"{folder}: no encoding {name!r} (found: {listed})")
-        return root / name
-    if len(found) == 1:
-        return root / found[0]
-    if not found:
-        raise UsageError(f"{folder}: no encodings; run 'perloc encode {folder}' first")
-    raise UsageError(f"{folder}: several encodings ({', '.join(found)}); pick one with --encoding")
-
-
 def _cmd_train(args: argparse.Namespace) -> int:
+    from perloc.features.encoding import Encoding
     from perloc.learn.negatives import NegativeConfig
     from perloc.learn.positives import PositiveConfig
-    from perloc.learn.train import TrainConfig, load_tune_queries, train
+    from perloc.learn.train import TrainConfig, train
 
-    encoding = _encoding_folder(args.dataset, args.encoding)
+    encoding = Encoding.resolve(args.dataset, args.encoding)
     config = TrainConfig(
         C1=args.C1, C2=args.C2, loss=args.loss,
         negatives=NegativeConfig(radius=args.negative_radius, count=args.negatives),
         positives=PositiveConfig(radius=args.positive_radius, min_matches=args.min_matches),
         use_positives=args.positives, pvalue=not args.no_pvalue, pvalue_k=args.pvalue_k,
-        pvalue_all=args.pvalue_all, calibration=args.calibration)
-    tune = None
+        pvalue_all=args.pvalue_all, calibration=args.calibration).validate()
+    select = None
     if args.tune:
+        from perloc.evaluate.tune import grid_search
+
         if not args.tune_queries:
             raise UsageError("--tune needs --tune-queries CSV (held-out queries with positions)")
-        tune = load_tune_queries(encoding, Path(args.tune_queries), args.threshold)
+        select = grid_search(encoding.load_queries(args.tune_queries), args.threshold,
+                             (tuple(args.grid_C1), tuple(args.grid_C2)))
     out = train(encoding, args.output, config, positions_csv=args.positions,
-                scheduler=args.scheduler, n_workers=args.workers, tune=tune,
-                grid=(tuple(args.grid_C1), tuple(args.grid_C2)))
+                scheduler=args.scheduler, n_workers=args.workers, select=select)
     import json
 
     manifest = json.loads((out / "manifest.json").read_text())
@@ -291,7 +274,7 @@ def _cmd_query(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from perloc.evaluate.evaluate import evaluate_models
+    from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
     from perloc.evaluate.recall import results_markdown
 
     models, queries = list(args.models), args.queries
@@ -301,11 +284,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise UsageError("evaluate: which queries? give their positions as QUERIES.csv after "
                          "the models, or --queries CSV")
     out = Path(args.output or Path(models[0]) / "evaluation")
-    ks = [int(k) for k in args.k]
-    results = evaluate_models(models, queries, out, ks=ks, threshold=args.threshold,
-                              lda=not args.no_lda, per_panorama=args.best_per_panorama,
-                              streets=args.streets, confusers=not args.no_confusers)
-    print(results_markdown(results, sorted(set(ks))), end="")
+    options = EvaluateOptions(ks=tuple(int(k) for k in args.k), threshold=args.threshold,
+                              lda=not args.no_lda, confusers=not args.no_confusers,
+                              per_panorama=args.best_per_panorama,
+                              streets=args.streets).validate()
+    results = evaluate_models(models, queries, out, options)
+    print(results_markdown(results, options.ks), end="")
     missing = results[0].unanswerable
     print(f"{len(results[0].first_rank)} queries ({missing} without a database image within "
           f"{args.threshold:g} m); results -> {out}; report -> {out / 'report.html'}")
@@ -350,11 +334,31 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="perloc", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"perloc {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+def _calibrations() -> list[str]:
+    from perloc.learn.calibration import CALIBRATIONS
 
+    return list(CALIBRATIONS)
+
+
+def _losses() -> list[str]:
+    from perloc.learn.svm import LOSSES
+
+    return list(LOSSES)
+
+
+def _encoders() -> list[str]:
+    from perloc.features.encoders import ENCODERS
+
+    return list(ENCODERS)
+
+
+# library fields (ConfigError.field) -> the flags that set them
+FLAGS = {"C1": "--C1", "C2": "--C2", "loss": "--loss", "negatives.count": "--negatives",
+         "negatives.radius": "--negative-radius", "pvalue_k": "--pvalue-k",
+         "calibration": "--calibration"}
+
+
+def _parser_cutout(sub) -> None:
     p = sub.add_parser("cutout", help="cut perspective views (and depth) out of a panorama")
     p.add_argument("panorama", help="equirectangular panorama image (width = 2 x height)")
     p.add_argument("--heading", type=float, required=True,
@@ -371,6 +375,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output folder (or file name when one yaw and one pitch are given)")
     p.set_defaults(func=_cmd_cutout)
 
+
+def _parser_collect(sub) -> None:
     p = sub.add_parser("collect", help="crawl a street-view area into a dataset")
     p.add_argument("--seed", action="append", metavar="LAT,LNG|PANO_ID",
                    help="where to start (repeatable)")
@@ -406,6 +412,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", help="output folder")
     p.set_defaults(func=_cmd_collect)
 
+
+def _parser_features(sub) -> None:
     p = sub.add_parser("features", help="extract rootSIFT features of a dataset's images")
     p.add_argument("dataset", help="a perloc dataset, or a folder of images")
     p.add_argument("--csv", help="list of images (column 'file') instead of all in the folder")
@@ -421,9 +429,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="local Dask workers (default: cores)")
     p.set_defaults(func=_cmd_features)
 
+
+def _parser_encode(sub) -> None:
     p = sub.add_parser("encode", help="fit BOW or Fisher vectors and encode images")
     p.add_argument("dataset")
-    p.add_argument("--method", default="bow", help="bow, fv, or a preset: bow100k, fv128, ...")
+    p.add_argument("--method", default="bow",
+                   help=f"one of {', '.join(k for k in _encoders() if k != 'import')}, or a "
+                        "preset: bow100k, fv128, ...")
     p.add_argument("--words", type=int, help="vocabulary size for bow")
     p.add_argument("--dim", type=int, help="final dimension for fv")
     p.add_argument("--sample-images", type=int, default=5000,
@@ -437,13 +449,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", help="name of the imported encoding")
     p.set_defaults(func=_cmd_encode)
 
+
+def _parser_train(sub) -> None:
     p = sub.add_parser("train", help="train per-location classifiers on an encoding")
     p.add_argument("dataset", metavar="DATASET_OR_ENCODING")
     p.add_argument("--encoding", help="encoding name under DATASET/encodings (e.g. fv128)")
     p.add_argument("-o", "--output", help="model folder (default DATASET/models/ENCODING)")
     p.add_argument("--C1", type=float, default=1.0, help="weight of the positives' loss")
     p.add_argument("--C2", type=float, default=0.1, help="weight of the negatives' loss")
-    p.add_argument("--loss", default="squared_hinge", choices=["squared_hinge", "hinge"])
+    p.add_argument("--loss", default="squared_hinge", choices=_losses())
     p.add_argument("--negative-radius", type=float, default=200.0, metavar="M")
     p.add_argument("--negatives", type=int, default=500, help="hard negatives per image")
     p.add_argument("--positives", action=argparse.BooleanOptionalAction, default=None,
@@ -454,7 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pvalue-k", type=int, default=1000, help="negative scores kept per image")
     p.add_argument("--pvalue-all", action="store_true",
                    help="calibrate on all other images (the paper), not only far ones")
-    p.add_argument("--calibration", choices=["pvalue", "wnorm", "none"],
+    p.add_argument("--calibration", choices=_calibrations(),
                    help="default at query time (pvalue for BOW, wnorm otherwise)")
     p.add_argument("--positions", metavar="CSV", help="image positions (file, x/y or lat/lng)")
     p.add_argument("--tune", action="store_true", help="choose C1, C2 by recall@1")
@@ -467,14 +481,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="local Dask workers (default: cores)")
     p.set_defaults(func=_cmd_train)
 
+
+def _parser_query(sub) -> None:
     p = sub.add_parser("query", help="rank the database places for query photos")
     p.add_argument("model", help="a model folder from 'perloc train'")
     p.add_argument("images", nargs="+", metavar="IMAGE")
     p.add_argument("--top", type=int, default=10)
-    p.add_argument("--calibration", choices=["pvalue", "wnorm", "none"])
+    p.add_argument("--calibration", choices=_calibrations())
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=_cmd_query)
 
+
+def _parser_evaluate(sub) -> None:
     p = sub.add_parser("evaluate", help="recall@K of every method on a set of queries")
     p.add_argument("models", nargs="+", metavar="MODEL",
                    help="model folders from 'train', then optionally the queries' CSV")
@@ -494,6 +512,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", help="folder for the results (default MODEL/evaluation)")
     p.set_defaults(func=_cmd_evaluate)
 
+
+def _parser_import_positions(sub) -> None:
     p = sub.add_parser("import-positions",
                        help="positions from a benchmark layout, as the CSV train/evaluate read")
     p.add_argument("format", choices=["layout", "dbstruct", "sequence"])
@@ -503,11 +523,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help="folder for the CSV files")
     p.set_defaults(func=_cmd_import_positions)
 
+
+def _parser_report(sub) -> None:
     p = sub.add_parser("report", help="the HTML report of an evaluation folder")
     p.add_argument("folder", help="a folder written by 'perloc evaluate'")
     p.add_argument("--title", default="perloc report")
     p.set_defaults(func=_cmd_report)
 
+
+def _parser_sim(sub) -> None:
     p = sub.add_parser("sim", help="the built-in synthetic city and its street-view server")
     simsub = p.add_subparsers(dest="sim_command", required=True, parser_class=_Parser)
     b = simsub.add_parser("build", help="write a city's definition, ground truth and queries")
@@ -529,12 +553,31 @@ def build_parser() -> argparse.ArgumentParser:
                    help="captcha page above this many requests per second (0: off)")
     s.set_defaults(func=_cmd_sim_serve)
 
+
+def _parser_demo(sub) -> None:
     p = sub.add_parser("demo", help="run the main job on the built-in synthetic world")
     p.add_argument("-o", "--output", default="demo_output", help="output folder")
     p.add_argument("--collect-only", action="store_true", help="stop after the crawl")
     p.add_argument("--queries", type=int, metavar="N",
                    help="query photos of a new city (default 120; an existing city keeps its)")
     p.set_defaults(func=_cmd_demo)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="perloc", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"perloc {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    _parser_cutout(sub)
+    _parser_collect(sub)
+    _parser_features(sub)
+    _parser_encode(sub)
+    _parser_train(sub)
+    _parser_query(sub)
+    _parser_evaluate(sub)
+    _parser_import_positions(sub)
+    _parser_report(sub)
+    _parser_sim(sub)
+    _parser_demo(sub)
     return parser
 
 
@@ -543,6 +586,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = parser.parse_args(argv)
         return int(args.func(args) or 0)
+    except ConfigError as exc:
+        flag = FLAGS.get(exc.field, exc.field)
+        print(f"perloc: error: {flag} {exc.value}: {exc.reason}", file=sys.stderr)
+        return exc.exit_code
     except PerlocError as exc:
         print(f"perloc: error: {exc}", file=sys.stderr)
         return exc.exit_code

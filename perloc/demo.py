@@ -65,10 +65,15 @@ def _trained_with(model: Path, config) -> bool:
     import json
     from dataclasses import asdict
 
+    from perloc.learn.model import FORMAT_VERSION
+
     try:
-        done = json.loads((model / "manifest.json").read_text())["parameters"]
+        manifest = json.loads((model / "manifest.json").read_text())
+        done = manifest["parameters"]
     except (OSError, ValueError, KeyError):
         return False
+    if manifest.get("version") != FORMAT_VERSION:
+        return False  # a model of an older perloc: retrain
     wanted = asdict(config)
     return all(done.get(k) == wanted[k] for k in ("C1", "C2", "loss", "negatives", "pvalue_k",
                                                   "use_positives"))
@@ -80,14 +85,17 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
     from perloc.evaluate.evaluate import evaluate_models
     from perloc.evaluate.recall import results_markdown
     from perloc.evaluate.report import write_report
-    from perloc.features.encode import ENCODINGS, encode_dataset, encode_queries, parse_method
-    from perloc.features.extract import FEATURES_FILE, extract_features
+    from perloc.features.encode import encode_dataset, encode_queries
+    from perloc.features.encoders import parse_method
+    from perloc.features.encoding import Encoding
+    from perloc.features.extract import extract_features
     from perloc.features.images import list_images
+    from perloc.layout import FEATURES, MODELS
     from perloc.learn.negatives import NegativeConfig
-    from perloc.learn.train import MODELS, TrainConfig, train
+    from perloc.learn.train import TrainConfig, train
 
     root, names = list_images(dataset)
-    summary = extract_features(root, names, dataset / FEATURES_FILE)
+    summary = extract_features(root, names, dataset / FEATURES)
     print(f"features: {summary}")
     models = []
     # The demo city spans ~150 m: the thesis' 200 m negative radius would leave none.
@@ -101,10 +109,11 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
                          pvalue_k=300, use_positives=False)
     for name in encodings:
         method = parse_method(name)
-        enc = dataset / ENCODINGS / method.name
-        if not (enc / "manifest.json").is_file():
+        enc = Encoding.of(dataset, method.name)
+        if not (enc.exists and enc.has_encoder):  # none yet, or pickled by perloc 0.1
             encode_dataset(dataset, method, sample_images=600, per_image=150)
-        if not (enc / "queries" / "manifest.json").is_file():
+            enc = Encoding.of(dataset, method.name)
+        if not enc.has_queries:
             encode_queries(enc, queries_csv.parent / "queries")
         model = dataset / MODELS / method.name
         if not _trained_with(model, config):

@@ -87,3 +87,15 @@ def write_sparse(path: str | Path, matrix) -> Path:
     buf = io.BytesIO()
     sp.save_npz(buf, matrix, compressed=False)
     return atomic_write_bytes(path, buf.getvalue())
+
+
+def file_digest(*paths: str | Path) -> str:
+    """SHA-256 of the files' bytes, in order (checksums of encodings and models)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for path in paths:
+        with open(path, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()

@@ -17,7 +17,7 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 REQUIRE_SHARED = os.environ.get("PERLOC_REQUIRE_SHARED") == "1"
 
 
-def _shared_dir() -> Path:
+def shared_dir() -> Path:
     if not SHARED.is_dir():
         message = f"needs the shared test data at {SHARED}"
         if REQUIRE_SHARED:
@@ -28,7 +28,7 @@ def _shared_dir() -> Path:
 
 @pytest.fixture
 def shared() -> Path:
-    return _shared_dir()
+    return shared_dir()
 
 
 def CASSETTES(shared: Path) -> Path:  # noqa: N802 - reads like a constant
@@ -64,10 +64,12 @@ def city_dataset(tmp_path_factory) -> Path:
     and encoded query photos: the input of ``perloc train``."""
     from perloc.collect.dataset import ViewConfig
     from perloc.demo import run_demo
-    from perloc.features.encode import encode_dataset, encode_queries, parse_method
-    from perloc.features.extract import FEATURES_FILE, extract_features
+    from perloc.features.encode import encode_dataset, encode_queries
+    from perloc.features.encoders import parse_method
+    from perloc.features.extract import extract_features
     from perloc.features.images import list_images
     from perloc.features.sift import SiftConfig
+    from perloc.layout import FEATURES
     from perloc.sim.city import DEFAULT_CAPTURES, CityConfig
 
     out = tmp_path_factory.mktemp("learn-city")
@@ -75,7 +77,7 @@ def city_dataset(tmp_path_factory) -> Path:
     dataset = run_demo(out, city, zoom=1, n_queries=24,
                        views=ViewConfig(yaws=6, pitches=(8.0,), size=(320, 240)))
     root, names = list_images(dataset)
-    extract_features(root, names, dataset / FEATURES_FILE, SiftConfig(max_keypoints=800),
+    extract_features(root, names, dataset / FEATURES, SiftConfig(max_keypoints=800),
                      n_workers=2, progress=False)
     for method in ("bow1k", "fv128"):
         enc = encode_dataset(dataset, parse_method(method), sample_images=120, per_image=200,

@@ -32,8 +32,12 @@ from perloc.collect.depth import DepthModel
 from perloc.collect.naming import to_utm, view_file_name
 from perloc.collect.streetview import PanoMetadata
 from perloc.io import atomic_write_bytes, atomic_write_json, atomic_write_text, write_image
-
-MANIFEST = "dataset.json"
+from perloc.layout import (
+    DATASET_MANIFEST,
+    PANORAMAS_GEOJSON,
+    PANORAMAS_TABLE,
+    VIEWS_TABLE,
+)
 
 
 @dataclass(frozen=True)
@@ -155,10 +159,25 @@ def write_tables(out: Path, panoramas: list[tuple[str, dict, list[str]]], params
                          "geometry": {"type": "Point", "coordinates": [rec["lng"], rec["lat"]]},
                          "properties": {"pano_id": pano_id, "date": date,
                                         "heading": rec["heading"]}})
-    atomic_write_text(out / "panoramas.csv", _csv(prow, PANO_FIELDS))
-    atomic_write_text(out / "views.csv", _csv(vrows, VIEW_FIELDS))
-    atomic_write_text(out / "panoramas.geojson", json.dumps(
+    atomic_write_text(out / PANORAMAS_TABLE, _csv(prow, PANO_FIELDS))
+    atomic_write_text(out / VIEWS_TABLE, _csv(vrows, VIEW_FIELDS))
+    atomic_write_text(out / PANORAMAS_GEOJSON, json.dumps(
         {"type": "FeatureCollection", "features": features}, sort_keys=True) + "\n")
-    atomic_write_json(out / MANIFEST, {"format": "perloc-dataset", "version": 1,
+    atomic_write_json(out / DATASET_MANIFEST, {"format": "perloc-dataset", "version": 1,
                                        "perloc_version": __version__, "parameters": params,
                                        "counts": {**counts, "views": len(vrows)}})
+
+
+def is_dataset(root: str | Path) -> bool:
+    """Whether ``root`` is a folder written by ``perloc collect`` (manifest and views table)."""
+    return (Path(root) / VIEWS_TABLE).is_file() and (Path(root) / DATASET_MANIFEST).is_file()
+
+
+def read_views(root: str | Path) -> list[dict[str, str]] | None:
+    """The rows of a dataset's ``views.csv`` (columns :data:`VIEW_FIELDS`), or None without
+    one: the one reader of that table."""
+    path = Path(root) / VIEWS_TABLE
+    if not path.is_file():
+        return None
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))

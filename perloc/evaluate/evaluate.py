@@ -11,9 +11,8 @@ correct rank and top matches) and ``recall.png``.
 from __future__ import annotations
 
 import json
-import re
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,23 +26,20 @@ from perloc.evaluate.recall import (
     DEFAULT_KS,
     MethodResult,
     best_per_panorama,
+    correct_at,
     disagreements,
     evaluate_ranking,
     panorama_ids,
     results_csv,
     results_markdown,
+    slug,
     write_ranks,
 )
+from perloc.features.encoding import QuerySet
 from perloc.io import atomic_write_json, atomic_write_text, write_sparse
-from perloc.learn.calibration import rank
-from perloc.learn.database import read_names
-from perloc.learn.model import load_model
-from perloc.learn.train import load_tune_queries
-
-CACHE = "cache"  # work a later run reuses (confuser suppression)
-_METHOD_LABELS = {"none": "SVM no calib", "wnorm": "w-norm", "pvalue": "p-value"}
-_SCORE_LABELS = {"pvalue": "p-value calibrated score", "wnorm": "w-norm score",
-                 "none": "raw SVM score"}
+from perloc.layout import CACHE, FEATURES, RANKS, RESULTS_CSV, RESULTS_TABLE
+from perloc.learn.calibration import CALIBRATIONS, rank
+from perloc.learn.model import Model, load_model
 
 
 class EvaluateError(PerlocError):
@@ -58,11 +54,6 @@ def _timed(fn):
         return out, (time.perf_counter() - t0) * 1000
 
 
-def slug(method: str) -> str:
-    """File name of a method's per-query ranks (the same rule as in :func:`load_results`)."""
-    return re.sub(r"[^a-z0-9]+", "-", method.lower()).strip("-")
-
-
 @dataclass(frozen=True)
 class EvaluateOptions:
     """What ``evaluate_models`` measures and draws."""
@@ -72,7 +63,14 @@ class EvaluateOptions:
     lda: bool = True  # the LDA baseline (dense encodings)
     confusers: bool = True  # Knopp et al.'s confuser suppression (BOW)
     per_panorama: bool = False  # keep the best view of each panorama (Tokyo 24/7)
-    streets: tuple = ()  # polylines drawn under the score maps
+    streets: str | Path | None = None  # GeoJSON street lines drawn under the score maps
+                                       # (None: the synthetic city's beside the queries)
+
+    def validate(self) -> EvaluateOptions:
+        ks = tuple(sorted(set(int(k) for k in self.ks)))
+        if not ks or ks[0] < 1:
+            raise EvaluateError(f"recall@K: K must be positive integers, got {self.ks}")
+        return replace(self, ks=ks)
 
     @property
     def depth(self) -> int:
@@ -81,14 +79,25 @@ class EvaluateOptions:
         return max(max(self.ks), 20) * (24 if self.per_panorama else 1)
 
 
+def queries_of(model: Model, queries_csv: str | Path) -> QuerySet:
+    """The encoded queries of the encoding a model was trained on, with their positions."""
+    source = model.database.source
+    if source is None:
+        recorded = model.manifest.get("encoding", {}).get("path", "?")
+        raise EvaluateError(f"{model.folder}: the encoding it was trained on ({recorded}, "
+                            "relative to the model) is gone or changed, and the encoded "
+                            "queries are read from there; retrain, or move the model back")
+    return source.load_queries(queries_csv)
+
+
 def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, options: EvaluateOptions,
-                    figures: list) -> list[MethodResult]:
+                    streets: list, figures: list) -> list[MethodResult]:
     ks, threshold, depth = options.ks, options.threshold, options.depth
     model = load_model(folder)
     db = model.database
-    name = db.encoding.name.upper()
-    q = load_tune_queries(db.encoding, queries_csv, threshold)
-    qnames = read_names(db.encoding / "queries")
+    name = db.name.upper()
+    q = queries_of(model, queries_csv)
+    qnames = q.names
     x = db.matrix
     raw_bytes = ((x.data.nbytes + x.indices.nbytes + x.indptr.nbytes) / len(db)
                  if sp.issparse(x) else x.shape[1] * 4)
@@ -107,7 +116,7 @@ def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, options: E
         r = evaluate_ranking(method, ranked, db.positions, q.positions, ks, threshold)
         r.query_ms, r.bytes_per_image = ms / len(q.positions), nbytes
         results.append(r)
-        write_ranks(out / "ranks" / f"{slug(method)}.csv", qnames, db.names, r)
+        write_ranks(out / RANKS / f"{slug(method)}.csv", qnames, db.names, r)
 
     def ranked_by(scores_fn):
         def run():
@@ -116,11 +125,11 @@ def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, options: E
         return run
 
     add(f"{name} raw", ranked_by(lambda: raw_similarities(x, q.matrix)), raw_bytes)
-    for cal, label in _METHOD_LABELS.items():
-        if cal == "pvalue" and model.pvalue is None:
+    for cal, kind in CALIBRATIONS.items():
+        if cal not in model.calibrations:
             continue
-        add(f"{name} {label}", lambda cal=cal: model.query(q.matrix, depth, cal)[0],
-            svm_bytes + (table_bytes if cal == "pvalue" else 0))
+        add(f"{name} {kind.label}", lambda cal=cal: model.query(q.matrix, depth, cal)[0],
+            svm_bytes + (table_bytes if kind.files else 0))
     if sp.issparse(x) and options.confusers:
         cs = _confuser_suppression(model, out / CACHE)
         if cs is not None:
@@ -135,8 +144,8 @@ def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, options: E
             classifiers = LdaClassifiers().fit(np.asarray(x))
             add(f"{name} LDA", ranked_by(lambda: classifiers.scores(q.matrix)),
                 x.shape[1] * 4 + 4)
-    figures.extend(_model_figures(model, q, out, name, threshold, list(options.streets)))
-    figures.extend(_example_figure(model, results, q, out, name))
+    figures.extend(_model_figures(model, q, out, name, threshold, streets))
+    figures.extend(_example_figure(model, results, q, out, name, threshold))
     return results
 
 
@@ -144,25 +153,25 @@ def _confuser_suppression(model, cache: Path) -> sp.csr_matrix | None:
     """The model's database after Knopp et al.'s suppression, "far" as in its negatives;
     None without the local features or a BOW encoder. Kept in ``cache`` for the next run."""
     from perloc.evaluate.confusers import ConfuserSuppression
-    from perloc.features.bow import BowEncoder
-    from perloc.features.encode import load_model as load_encoder
-    from perloc.features.extract import FEATURES_FILE
+    from perloc.features.encoders import BowImageEncoder
     from perloc.features.store import FeatureStore
 
     db = model.database
-    features, pickled = db.dataset / FEATURES_FILE, db.encoding / "model.pkl"
-    if not features.is_file() or not pickled.is_file():
+    if db.dataset is None or not (db.dataset / FEATURES).is_file() \
+            or not db.encoding.has_encoder:
         return None
+    features = db.dataset / FEATURES
     suppression = ConfuserSuppression(radius=model.manifest["parameters"]["negatives"]["radius"])
     stamp = {"encoding": db.checksum, "parameters": asdict(suppression),
              "features": features.stat().st_mtime_ns}
-    path = cache / f"confusers-{slug(db.encoding.name)}.npz"
+    path = cache / f"confusers-{slug(db.name)}.npz"
     stamp_path = path.with_suffix(".json")
     if path.is_file() and stamp_path.is_file() and json.loads(stamp_path.read_text()) == stamp:
         return sp.load_npz(path).tocsr()
-    encoder = load_encoder(pickled)["encoder"]
-    if not isinstance(encoder, BowEncoder):
+    image_encoder = db.encoding.encoder()
+    if not isinstance(image_encoder, BowImageEncoder):
         return None
+    encoder = image_encoder.bow_
     words, keypoints = [], []
     with FeatureStore(features) as store:
         for name in tqdm(db.names, desc="confuser suppression", unit="image", leave=False):
@@ -175,26 +184,20 @@ def _confuser_suppression(model, cache: Path) -> sp.csr_matrix | None:
     return matrix
 
 
-def _query_folder(db) -> Path:
-    """Where the query photos of an encoding's ``queries/`` were read from."""
-    return Path(json.loads((db.encoding / "queries" / "manifest.json").read_text())["folder"])
-
-
-def _example_figure(model, results: list[MethodResult], q, out: Path, name: str
-                    ) -> list[tuple[Path, str]]:
+def _example_figure(model, results: list[MethodResult], q: QuerySet, out: Path, name: str,
+                    threshold: float) -> list[tuple[Path, str]]:
     """Queries where the raw descriptor and the model's calibrated classifiers disagree."""
     import cv2
 
     from perloc.evaluate.figures import ExampleRow, example_queries
-    from perloc.learn.tune import correct_at
 
     db = model.database
     by_method = {r.method: r for r in results}
     base = by_method.get(f"{name} raw")
-    ours = by_method.get(f"{name} {_METHOD_LABELS[model.default_calibration]}")
-    if base is None or ours is None:
+    ours = by_method.get(f"{name} {CALIBRATIONS[model.default_calibration].label}")
+    if base is None or ours is None or q.folder is None or db.dataset is None:
         return []
-    qfolder, qnames = _query_folder(db), read_names(db.encoding / "queries")
+    qfolder, qnames = q.folder, q.names
 
     def read(path: Path):
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -209,7 +212,7 @@ def _example_figure(model, results: list[MethodResult], q, out: Path, name: str
             matches = {}
             for r in shown:
                 top = r.ranked[qi, :3]
-                ok = correct_at(top[None], db.positions, q.positions[qi:qi + 1], q.threshold)[0]
+                ok = correct_at(top[None], db.positions, q.positions[qi:qi + 1], threshold)[0]
                 matches[r.method] = [(read(db.dataset / db.names[j]), bool(c))
                                      for j, c in zip(top, ok, strict=True) if j >= 0]
             rows.append(ExampleRow(read(qfolder / qnames[qi]), f"query {qi}\n{what}", matches))
@@ -229,7 +232,6 @@ def _model_figures(model, q, out: Path, name: str, threshold: float, streets: li
                    ) -> list[tuple[Path, str]]:
     """The calibration of one database image and the score map of one query."""
     from perloc.evaluate.figures import calibration_functions, score_map
-    from perloc.learn.tune import correct_at
 
     db = model.database
     made = []
@@ -240,10 +242,10 @@ def _model_figures(model, q, out: Path, name: str, threshold: float, streets: li
     qi = int(np.argmax(ok[:, 0])) if ok[:, 0].any() else 0  # a query found at rank 1
     made.append((score_map(db.positions, cal[qi], q.positions[qi], top[qi], ok[qi],
                            out / f"map-{slug(name)}.png", f"{name}: query {qi}", streets,
-                           label=_SCORE_LABELS[shown]),
-                 f"{name}: {_SCORE_LABELS[shown]} of every database image for query {qi} over the "
-                 "map (metres from the query); its top 4 framed green (correct) or red "
-                 "(thesis fig. 1.2)."))
+                           label=CALIBRATIONS[shown].score_label),
+                 f"{name}: {CALIBRATIONS[shown].score_label} of every database image for "
+                 f"query {qi} over the map (metres from the query); its top 4 framed green "
+                 "(correct) or red (thesis fig. 1.2)."))
     if model.coefficients is not None:
         made += _contribution_figures(model, q, out, name, qi, int(top[qi, 0]))
     if model.pvalue is not None:
@@ -264,25 +266,23 @@ def _contribution_figures(model, q, out: Path, name: str, qi: int, j: int
     import cv2
 
     from perloc.evaluate.contributions import contribution_figure, feature_contributions
-    from perloc.features.encode import load_model as load_encoder
-    from perloc.features.extract import FEATURES_FILE
     from perloc.features.sift import SiftConfig, extract
     from perloc.features.store import FeatureStore
 
     db = model.database
-    encoder_model = load_encoder(db.encoding / "model.pkl")
-    encoder = encoder_model["encoder"]
-    qfolder = _query_folder(db)
-    qname = read_names(db.encoding / "queries")[qi]
-    query_image = cv2.imread(str(qfolder / qname), cv2.IMREAD_COLOR)
+    if q.folder is None or db.dataset is None or not db.encoding.has_encoder:
+        return []
+    image_encoder = db.encoding.encoder()
+    encoder = image_encoder.bow_
+    query_image = cv2.imread(str(q.folder / q.names[qi]), cv2.IMREAD_COLOR)
     db_image = cv2.imread(str(db.dataset / db.names[j]), cv2.IMREAD_COLOR)
-    features = db.dataset / FEATURES_FILE
+    features = db.dataset / FEATURES
     if query_image is None or db_image is None or not features.is_file():
         return []  # the images are not where the encodings say: no figure, not an error
     w = np.asarray((db.matrix.T @ model.coefficients[:, j]).todense()).ravel()
     with FeatureStore(features) as store:
         db_kp, db_desc = store.get(db.names[j])
-    q_kp, q_desc = extract(query_image, SiftConfig.from_json(encoder_model["sift"]))
+    q_kp, q_desc = extract(query_image, SiftConfig.from_json(image_encoder.sift_ or {}))
     panels = [(db_image, db_kp, feature_contributions(encoder, db_desc, w),
                f"database image {j}"),
               (query_image, q_kp, feature_contributions(encoder, q_desc, w), f"query {qi}")]
@@ -293,31 +293,25 @@ def _contribution_figures(model, q, out: Path, name: str, qi: int, j: int
 
 
 def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str | Path,
-                    ks=DEFAULT_KS, threshold: float = 20.0, lda: bool = True,
-                    per_panorama: bool = False, streets: str | Path | None = None,
-                    confusers: bool = True) -> list[MethodResult]:
+                    options: EvaluateOptions = EvaluateOptions()) -> list[MethodResult]:
     """Evaluate every method of every model; write the table, per-query ranks and figures.
 
-    ``streets``: a GeoJSON file of street lines drawn under the score maps; by default the
-    synthetic city's ``streets.geojson`` beside the query list, if it is there."""
+    ``options.streets``: a GeoJSON file of street lines drawn under the score maps; by
+    default the synthetic city's ``streets.geojson`` beside the query list, if it is there."""
+    from perloc.evaluate.report import write_report
     from perloc.evaluate.streets import default_streets, read_streets
 
     out = Path(out)
-    streets = streets or default_streets(Path(queries_csv))
-    ks = tuple(sorted(set(int(k) for k in ks)))
-    if not ks or ks[0] < 1:
-        raise EvaluateError(f"recall@K: K must be positive integers, got {ks}")
-    options = EvaluateOptions(ks, threshold, lda, confusers, per_panorama,
-                              tuple(read_streets(streets)) if streets else ())
+    options = options.validate()
+    streets_file = options.streets or default_streets(Path(queries_csv))
+    streets = list(read_streets(streets_file)) if streets_file else []
     results: list[MethodResult] = []
     figures: list[tuple[Path, str]] = []
     for folder in models:
-        results += _evaluate_model(folder, Path(queries_csv), out, options, figures)
+        results += _evaluate_model(folder, Path(queries_csv), out, options, streets, figures)
     if not results:
         raise EvaluateError("no model to evaluate")
-    atomic_write_text(out / "results.md", results_markdown(results, ks))
-    atomic_write_text(out / "results.csv", results_csv(results, ks))
-    from perloc.evaluate.report import write_report
-
-    write_report(results, out, ks=ks, extra_figures=figures)
+    atomic_write_text(out / RESULTS_TABLE, results_markdown(results, options.ks))
+    atomic_write_text(out / RESULTS_CSV, results_csv(results, options.ks))
+    write_report(results, out, ks=options.ks, extra_figures=figures)
     return results

@@ -10,15 +10,50 @@ from __future__ import annotations
 
 import csv
 import io
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from perloc.collect.dataset import read_views
+from perloc.errors import PerlocError
 from perloc.io import atomic_write_text
-from perloc.learn.tune import first_correct_rank
+from perloc.layout import RANKS, RESULTS_CSV
 
 DEFAULT_KS = (1, 2, 5, 10, 20)
+
+
+def slug(method: str) -> str:
+    """File name of a method's per-query ranks: ``FV128 w-norm`` -> ``fv128-w-norm``."""
+    return re.sub(r"[^a-z0-9]+", "-", method.lower()).strip("-")
+
+
+def correct_at(ranked: np.ndarray, db_positions: np.ndarray, query_positions: np.ndarray,
+               threshold: float) -> np.ndarray:
+    """(Q, K) bool: the database image at rank k is within ``threshold`` of the query."""
+    d = db_positions[np.maximum(ranked, 0)] - query_positions[:, None, :]
+    return ((d ** 2).sum(axis=2) <= threshold ** 2) & (ranked >= 0)  # -1 pads a short list
+
+
+def first_correct_rank(ranked: np.ndarray, db_positions: np.ndarray,
+                       query_positions: np.ndarray, threshold: float) -> np.ndarray:
+    """1-based rank of the first correct database image per query; 0 if none in the list."""
+    ok = correct_at(ranked, db_positions, query_positions, threshold)
+    return np.where(ok.any(axis=1), ok.argmax(axis=1) + 1, 0)
+
+
+def recall_from_ranks(first: np.ndarray, ks=DEFAULT_KS) -> dict[int, float]:
+    """Fraction of all queries whose first correct rank is at most k, for each k."""
+    n = max(len(first), 1)
+    return {int(k): float(((first > 0) & (first <= k)).sum() / n) for k in ks}
+
+
+def recall_at_k(ranked: np.ndarray, db_positions: np.ndarray, query_positions: np.ndarray,
+                ks=DEFAULT_KS, threshold: float = 20.0) -> dict[int, float]:
+    """Fraction of all queries with a correct image among their top k, for each k."""
+    return recall_from_ranks(
+        first_correct_rank(ranked, db_positions, query_positions, threshold), ks)
 
 
 @dataclass
@@ -66,10 +101,7 @@ def panorama_ids(root: Path, names: list[str]) -> np.ndarray:
     else the image itself."""
     from perloc.collect.naming import parse_file_name
 
-    table = {}
-    if (Path(root) / "views.csv").is_file():
-        with open(Path(root) / "views.csv", newline="") as f:
-            table = {r["file"]: r["pano_id"] for r in csv.DictReader(f)}
+    table = {r["file"]: r["pano_id"] for r in read_views(root) or []}
     out = []
     for n in names:
         if n in table:
@@ -97,8 +129,7 @@ def evaluate_ranking(method: str, ranked: np.ndarray, db_positions: np.ndarray,
                      query_positions: np.ndarray, ks=DEFAULT_KS, threshold: float = 20.0
                      ) -> MethodResult:
     first = first_correct_rank(ranked, db_positions, query_positions, threshold)
-    n = max(len(first), 1)
-    recall = {int(k): float(((first > 0) & (first <= k)).sum() / n) for k in ks}
+    recall = recall_from_ranks(first, ks)
     missing = int((~answerable(db_positions, query_positions, threshold)).sum())
     return MethodResult(method, recall, first, missing, ranked=ranked)
 
@@ -137,11 +168,7 @@ def write_ranks(path: Path, query_names: list[str], db_names: list[str],
 
 def load_results(folder: Path) -> list[MethodResult]:
     """The results that ``perloc evaluate`` wrote into ``folder`` (table and per-query ranks)."""
-    import re
-
-    from perloc.errors import PerlocError
-
-    path = Path(folder) / "results.csv"
+    path = Path(folder) / RESULTS_CSV
     if not path.is_file():
         raise PerlocError(f"{folder}: no results.csv; run 'perloc evaluate' first")
     with open(path, newline="") as f:
@@ -149,8 +176,7 @@ def load_results(folder: Path) -> list[MethodResult]:
     out = []
     for row in rows:
         ks = sorted(int(c.split("@")[1]) for c in row if c.startswith("recall@"))
-        slug = re.sub(r"[^a-z0-9]+", "-", row["method"].lower()).strip("-")
-        with open(Path(folder) / "ranks" / f"{slug}.csv", newline="") as f:
+        with open(Path(folder) / RANKS / f"{slug(row['method'])}.csv", newline="") as f:
             ranks = [r for r in csv.DictReader(f)]
         first = np.array([int(r["first_correct_rank"]) for r in ranks])
         out.append(MethodResult(row["method"], {k: float(row[f"recall@{k}"]) for k in ks},

@@ -1,89 +1,28 @@
 """``perloc encode``: fit a global representation on a dataset's features and encode images.
 
-Methods and presets: ``bow`` (``--words N``; presets ``bow1k``, ``bow10k``,
-``bow100k``) and ``fv`` (``--dim D``; presets ``fv128``, ``fv512``, ``fv2048``,
-``fv4096``). Written under ``DATASET/encodings/<name>/``:
-
-    model.pkl          the fitted estimators with their parameters and the perloc version
-    database.npz       BOW: sparse CSR (images x words), tf-idf, L2-normalised
-    database.npy       FV and imported descriptors: dense float32 (images x d), memory-mappable
-    names.txt          the image names, one per line, in row order
-    manifest.json      method, parameters, sizes, perloc version
-    queries/...        the same for query images (``--queries FOLDER``)
+Methods and presets come from the encoder registry (:mod:`perloc.features.encoders`):
+``bow`` (``--words N``; presets ``bow1k``, ``bow10k``, ``bow100k``) and ``fv``
+(``--dim D``; presets ``fv128``, ``fv512``, ``fv2048``, ``fv4096``), plus imported
+descriptors. What is written, and where, is :class:`perloc.features.encoding.Encoding`'s.
 """
 
 from __future__ import annotations
 
-import io
-import json
-import pickle
-import re
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import h5py
 import numpy as np
-import scipy.sparse as sp
 from tqdm import tqdm
 
-from perloc import __version__
-from perloc.errors import PerlocError
-from perloc.features.bow import BowEncoder
-from perloc.features.fisher import FisherEncoder, FisherProjection
+from perloc.features.encoders import EncodeError, ImageEncoder, ImportedDescriptors, Matrix
+from perloc.features.encoding import Encoding
 from perloc.features.images import list_images
-from perloc.features.sift import SiftConfig, extract
 from perloc.features.store import FeatureStore
-from perloc.features.vocabulary import Vocabulary
-from perloc.io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from perloc.layout import FEATURES
 
-ENCODINGS = "encodings"
-
-
-class EncodeError(PerlocError):
-    """Encodings that cannot be made or loaded."""
-
-
-@dataclass(frozen=True)
-class Method:
-    kind: str  # "bow", "fv" or "import"
-    words: int = 1000
-    dim: int = 128
-
-    @property
-    def name(self) -> str:
-        if self.kind == "bow":
-            return f"bow{self.words // 1000}k" if self.words % 1000 == 0 else f"bow{self.words}"
-        return f"fv{self.dim}" if self.kind == "fv" else "imported"
-
-
-def parse_method(text: str, words: int | None = None, dim: int | None = None) -> Method:
-    m = re.fullmatch(r"(bow|fv)(\d+)(k?)", text)
-    if m:
-        value = int(m.group(2)) * (1000 if m.group(3) else 1)
-        return Method("bow", words=value) if m.group(1) == "bow" else Method("fv", dim=value)
-    if text == "bow":
-        return Method("bow", words=words or 1000)
-    if text == "fv":
-        return Method("fv", dim=dim or 128)
-    raise EncodeError(f"--method {text!r}: use bow, fv or a preset like bow100k, fv128, fv512")
-
-
-def save_model(path: Path, model: dict) -> None:
-    buf = io.BytesIO()
-    pickle.dump({"perloc_version": __version__, **model}, buf, protocol=pickle.HIGHEST_PROTOCOL)
-    atomic_write_bytes(path, buf.getvalue())
-
-
-def load_model(path: Path) -> dict:
-    try:
-        with open(path, "rb") as f:
-            model = pickle.load(f)
-    except (OSError, pickle.UnpicklingError, EOFError) as exc:
-        raise EncodeError(f"{path}: not a perloc model ({exc})") from None
-    if not isinstance(model, dict) or "perloc_version" not in model:
-        raise EncodeError(f"{path}: not a perloc model")
-    return model
+__all__ = ["EncodeError", "encode_dataset", "encode_images", "encode_queries",
+           "import_descriptors", "import_query_descriptors"]
 
 
 def _sample_descriptors(store: FeatureStore, names: list[str], n_images: int,
@@ -99,83 +38,58 @@ def _sample_descriptors(store: FeatureStore, names: list[str], n_images: int,
     return np.concatenate(parts) if parts else np.zeros((0, 128), np.float32)
 
 
-def _write_matrix(folder: Path, matrix, names: list[str]) -> None:
-    if sp.issparse(matrix):
-        buf = io.BytesIO()
-        sp.save_npz(buf, sp.csr_matrix(matrix), compressed=False)
-        atomic_write_bytes(folder / "database.npz", buf.getvalue())
-    else:
-        buf = io.BytesIO()
-        np.save(buf, np.ascontiguousarray(matrix, dtype=np.float32), allow_pickle=False)
-        atomic_write_bytes(folder / "database.npy", buf.getvalue())
-    atomic_write_text(folder / "names.txt", "".join(f"{n}\n" for n in names))
+class _DescriptorLists:
+    """The descriptors of ``names``, read lazily in order, with a progress bar."""
+
+    def __init__(self, store: FeatureStore, names: list[str], bar) -> None:
+        self.store, self.names, self.bar = store, names, bar
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def __iter__(self):
+        for name in self.names:
+            yield self.store.descriptors(name)
+            self.bar.update(1)
 
 
-def encode_dataset(dataset: str | Path, method: Method, features: str | Path | None = None,
+def encode_dataset(dataset: str | Path, method: ImageEncoder, features: str | Path | None = None,
                    sample_images: int = 5000, per_image: int = 1000, seed: int = 0,
                    progress: bool = True) -> Path:
-    """Fit ``method`` on the dataset's features and write the database encoding."""
-    from perloc.features.extract import FEATURES_FILE
-
+    """Fit ``method`` (an unfitted encoder, e.g. ``parse_method("fv128")``) on the dataset's
+    features and write the database encoding; returns its folder."""
     dataset = Path(dataset)
-    features = Path(features) if features else dataset / FEATURES_FILE
+    features = Path(features) if features else dataset / FEATURES
     if not features.is_file():
         raise EncodeError(f"{features}: no features; run 'perloc features {dataset}' first")
     _, names = list_images(dataset)
-    out = dataset / ENCODINGS / method.name
+    method.seed = seed
     with FeatureStore(features) as store:
         missing = [n for n in names if n not in store]
         names = [n for n in names if n in store]
         if not names:
             raise EncodeError(f"{features}: none of the dataset's images has features")
         sample = _sample_descriptors(store, names, sample_images, per_image, seed)
-        lists = (store.descriptors(n) for n in names)
-        bar = tqdm(total=len(names), desc=f"encode {method.name}", unit="img",
-                   disable=not progress)
-        if method.kind == "bow":
-            vocab = Vocabulary(method.words, seed=seed).fit(sample)
-            words = []
-            for d in lists:
-                words.append(vocab.assign(d))
-                bar.update(1)
-            encoder = BowEncoder(vocab).fit(words)
-            matrix = encoder.transform(words)
-            model = {"method": "bow", "sift": store.config, "encoder": encoder}
-        else:
-            fisher = FisherEncoder(seed=seed).fit(sample)
-            raw = np.zeros((len(names), 2 * fisher.pca_dim * fisher.n_components), np.float32)
-            for i, d in enumerate(lists):
-                raw[i] = fisher.transform_one(d)
-                bar.update(1)
-            projection = FisherProjection(method.dim, seed=seed).fit(raw)
-            matrix = projection.transform(raw)
-            model = {"method": "fv", "sift": store.config, "encoder": fisher,
-                     "projection": projection}
-        bar.close()
-    save_model(out / "model.pkl", model)
-    _write_matrix(out, matrix, names)
-    atomic_write_json(out / "manifest.json", {
-        "method": method.name, "kind": method.kind, "images": len(names),
-        "missing_features": len(missing), "dimension": int(matrix.shape[1]),
-        "sample_descriptors": int(len(sample)), "perloc_version": __version__})
-    return out
+        with tqdm(total=len(names), desc=f"encode {method.name}", unit="img",
+                  disable=not progress) as bar:
+            matrix = method.fit_encode(sample, _DescriptorLists(store, names, bar))
+        method.sift_ = store.config
+    encoding = Encoding.of(dataset, method.name).write(
+        method, matrix, names, missing_features=len(missing),
+        sample_descriptors=int(len(sample)))
+    return encoding.folder
 
 
-def encode_images(model: dict, images: list[np.ndarray]) -> np.ndarray | sp.csr_matrix:
-    """Encode images (BGR or gray arrays) with a fitted model."""
-    config = SiftConfig.from_json(model["sift"])
-    sift = cv2.SIFT_create()
-    descs = [extract(im, config, sift)[1] for im in images]
-    if model["method"] == "bow":
-        return model["encoder"].encode_descriptors(descs)
-    raw = np.stack([model["encoder"].transform_one(d) for d in descs])
-    return model["projection"].transform(raw)
+def encode_images(encoder: ImageEncoder, images: list[np.ndarray]) -> Matrix:
+    """Encode images (BGR or gray arrays) with a fitted encoder."""
+    return encoder.encode_images(images)
 
 
-def encode_queries(encoding: str | Path, folder: str | Path, progress: bool = True) -> Path:
-    """Encode a folder of query images with a fitted encoding; write ``queries/``."""
-    encoding = Path(encoding)
-    model = load_model(encoding / "model.pkl")
+def encode_queries(encoding: str | Path | Encoding, folder: str | Path,
+                   progress: bool = True) -> Path:
+    """Encode a folder of query images with a fitted encoding; write its ``queries/``."""
+    encoding = encoding if isinstance(encoding, Encoding) else Encoding(Path(encoding))
+    encoder = encoding.encoder()
     root, names = list_images(folder)
     images, kept, failed = [], [], []
     for name in tqdm(names, desc="queries", unit="img", disable=not progress):
@@ -187,12 +101,8 @@ def encode_queries(encoding: str | Path, folder: str | Path, progress: bool = Tr
         kept.append(name)
     if not images:
         raise EncodeError(f"{folder}: no readable query image")
-    matrix = encode_images(model, images)
-    out = encoding / "queries"
-    _write_matrix(out, matrix, kept)
-    atomic_write_json(out / "manifest.json", {"folder": str(folder), "images": len(kept),
-                                              "unreadable": failed})
-    return out
+    matrix = encoder.encode_images(images)
+    return encoding.write_queries(matrix, kept, folder=str(folder), unreadable=failed)
 
 
 def _read_descriptors(file: Path, names_file: str | Path | None, names: list[str]
@@ -241,37 +151,28 @@ def import_descriptors(dataset: str | Path, file: str | Path,
     dataset, file = Path(dataset), Path(file)
     _, names = list_images(dataset)
     matrix = _read_descriptors(file, names_file, names)
-    out = dataset / ENCODINGS / name
-    save_model(out / "model.pkl", {"method": "import", "source": str(file)})
-    _write_matrix(out, matrix, names)
-    atomic_write_json(out / "manifest.json", {"method": name, "kind": "import",
-                                              "images": len(names),
-                                              "dimension": int(matrix.shape[1]),
-                                              "perloc_version": __version__})
-    return out
+    encoding = Encoding.of(dataset, name).write(ImportedDescriptors(name, str(file)), matrix,
+                                                names)
+    return encoding.folder
 
 
-def import_query_descriptors(encoding: str | Path, folder: str | Path, file: str | Path,
-                             names_file: str | Path | None = None) -> Path:
+def import_query_descriptors(encoding: str | Path | Encoding, folder: str | Path,
+                             file: str | Path, names_file: str | Path | None = None) -> Path:
     """The query photos in ``folder`` described elsewhere, beside an imported encoding (the
     way ``encode_queries`` is for perloc's own encodings); writes ``queries/``."""
-    encoding, file = Path(encoding), Path(file)
-    try:
-        info = json.loads((encoding / "manifest.json").read_text())
-    except (OSError, ValueError):
-        raise EncodeError(f"{encoding}: no imported encoding; import the database first"
-                          ) from None
+    encoding = encoding if isinstance(encoding, Encoding) else Encoding(Path(encoding))
+    file = Path(file)
+    if not encoding.exists:
+        raise EncodeError(f"{encoding.folder}: no imported encoding; import the database first")
+    info = encoding.manifest
     if info.get("kind") != "import":
-        raise EncodeError(f"{encoding}: a {info.get('method')} encoding encodes its queries "
-                          "itself ('perloc encode DATASET --queries FOLDER')")
+        raise EncodeError(f"{encoding.folder}: a {info.get('method')} encoding encodes its "
+                          "queries itself ('perloc encode DATASET --queries FOLDER')")
     root, names = list_images(folder)
     matrix = _read_descriptors(file, names_file, names)
     dimension = int(info["dimension"])
     if matrix.shape[1] != dimension:
         raise EncodeError(f"{file}: {matrix.shape[1]}-dimensional descriptors for a "
-                          f"{dimension}-dimensional encoding ({encoding})")
-    out = encoding / "queries"
-    _write_matrix(out, matrix, names)
-    atomic_write_json(out / "manifest.json", {"folder": str(root), "images": len(names),
-                                              "unreadable": [], "source": str(file)})
-    return out
+                          f"{dimension}-dimensional encoding ({encoding.folder})")
+    return encoding.write_queries(matrix, names, folder=str(root), unreadable=[],
+                                  source=str(file))

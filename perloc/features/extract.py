@@ -9,7 +9,6 @@ an interrupted run resumes. Unreadable images are reported and skipped.
 
 from __future__ import annotations
 
-import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,8 +19,8 @@ from tqdm import tqdm
 
 from perloc.features.sift import SiftConfig, extract
 from perloc.features.store import FeatureStore
+from perloc.parallel import close_client, make_client
 
-FEATURES_FILE = "features.h5"
 BATCH = 8
 
 
@@ -59,31 +58,6 @@ def _extract_batch(root: str, names: list[str], config: SiftConfig) -> list[tupl
         kp, desc = extract(image, config, sift)
         out.append((name, kp, desc, None))
     return out
-
-
-def make_client(scheduler: str | None = None, n_workers: int | None = None):
-    """A Dask client: on ``scheduler`` if given, else on a new local cluster."""
-    from dask.distributed import Client, LocalCluster
-
-    if scheduler:
-        return Client(scheduler), None
-    cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1, threads_per_worker=1,
-                           processes=True, dashboard_address=None,
-                           silence_logs=logging.CRITICAL)
-    return Client(cluster), cluster
-
-
-def close_client(client, cluster) -> None:
-    """Close a client and its local cluster without the shutdown chatter of dying workers."""
-    quiet = logging.getLogger("distributed")
-    level = quiet.level
-    quiet.setLevel(logging.CRITICAL)
-    try:
-        client.close()
-        if cluster is not None:
-            cluster.close()
-    finally:
-        quiet.setLevel(level)
 
 
 def extract_features(root: str | Path, names: list[str], out: str | Path,

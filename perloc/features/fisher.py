@@ -100,24 +100,34 @@ class FisherEncoder:
         self.gmm_ = GaussianMixture(self.n_components, covariance_type="diag",
                                     max_iter=self.gmm_iter, random_state=self.seed,
                                     reg_covar=1e-4).fit(y)
-        self._cache()
+        # the fitted state is these five arrays (what an encoder file stores)
+        self.set_arrays(self.pca_.mean_, self.pca_.components_, self.gmm_.weights_,
+                        self.gmm_.means_, self.gmm_.covariances_)
         return self
 
-    def _cache(self) -> None:
-        self._mean = self.pca_.mean_.astype(np.float32)
-        self._proj = np.ascontiguousarray(self.pca_.components_.T, dtype=np.float32)
-        self._terms = GmmTerms(self.gmm_.weights_, self.gmm_.means_, self.gmm_.covariances_)
+    def set_arrays(self, pca_mean: np.ndarray, pca_components: np.ndarray,
+                   weights: np.ndarray, means: np.ndarray, variances: np.ndarray
+                   ) -> FisherEncoder:
+        """Set the fitted state: the PCA (mean, components) and the GMM (weights, means,
+        diagonal variances)."""
+        self.pca_mean_, self.pca_components_ = pca_mean, pca_components
+        self.weights_, self.means_, self.variances_ = weights, means, variances
+        self._mean = np.asarray(pca_mean, np.float32)
+        self._proj = np.ascontiguousarray(np.asarray(pca_components).T, dtype=np.float32)
+        self._terms = GmmTerms(weights, means, variances)
+        return self
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"pca_mean": self.pca_mean_, "pca_components": self.pca_components_,
+                "weights": self.weights_, "means": self.means_, "variances": self.variances_}
 
     def project(self, descriptors: np.ndarray) -> np.ndarray:
-        if not hasattr(self, "_proj"):
-            self._cache()
         return (np.asarray(descriptors, np.float32) - self._mean) @ self._proj
 
     def raw(self, descriptors: np.ndarray) -> np.ndarray:
         """Unnormalised gradients (2 K D) of one image's descriptors."""
-        g = self.gmm_
-        return fisher_gradients(self.project(descriptors), g.weights_, g.means_, g.covariances_,
-                                self._terms)
+        return fisher_gradients(self.project(descriptors), self.weights_, self.means_,
+                                self.variances_, self._terms)
 
     def transform_one(self, descriptors: np.ndarray) -> np.ndarray:
         return power_l2(self.raw(descriptors)).astype(np.float32)
@@ -135,10 +145,24 @@ class FisherProjection:
 
     def fit(self, vectors: np.ndarray) -> FisherProjection:
         dim = min(self.dim, vectors.shape[0], vectors.shape[1])
-        self.pca_ = PCA(dim, random_state=self.seed, svd_solver="auto").fit(vectors)
-        self.dim_ = dim
+        pca = PCA(dim, random_state=self.seed, svd_solver="auto").fit(vectors)
+        return self.set_arrays(pca.mean_, pca.components_)
+
+    def set_arrays(self, mean: np.ndarray, components: np.ndarray) -> FisherProjection:
+        self.mean_, self.components_ = mean, components
+        self.dim_ = int(components.shape[0])
         return self
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"mean": self.mean_, "components": self.components_}
+
     def transform(self, vectors: np.ndarray) -> np.ndarray:
-        y = self.pca_.transform(np.atleast_2d(vectors)).astype(np.float32)
+        # scikit-learn's PCA.transform, operation for operation (project, then subtract the
+        # projected mean), so that stored and freshly fitted projections agree to the bit
+        x = np.atleast_2d(np.asarray(vectors))
+        if x.dtype not in (np.float32, np.float64):
+            x = x.astype(np.float64)
+        y = x @ self.components_.T
+        y -= np.reshape(self.mean_, (1, -1)) @ self.components_.T
+        y = y.astype(np.float32)
         return y / np.maximum(np.linalg.norm(y, axis=1, keepdims=True), 1e-12)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+from perloc.collect.dataset import is_dataset, read_views
 from perloc.errors import PerlocError
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
@@ -33,9 +34,8 @@ def list_images(source: str | Path, csv_file: str | Path | None = None) -> tuple
         if column is None:
             raise ImageSourceError(f"{csv_file}: needs a 'file' column")
         names = sorted({r[column] for r in rows})
-    elif (root / "views.csv").is_file() and (root / "dataset.json").is_file():
-        with open(root / "views.csv", newline="") as f:
-            names = sorted(r["file"] for r in csv.DictReader(f))
+    elif is_dataset(root):
+        names = sorted(r["file"] for r in read_views(root) or [])
     else:
         names = sorted(str(p.relative_to(root)) for p in root.rglob("*")
                        if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()

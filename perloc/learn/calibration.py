@@ -15,18 +15,136 @@
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
+import scipy.sparse as sp
 
-CALIBRATIONS = ("pvalue", "wnorm", "none")
+from perloc.io import write_npz
+from perloc.layout import PVALUE_TABLES
+from perloc.learn.negatives import far_mask
+
+if TYPE_CHECKING:
+    from perloc.learn.database import Database
+    from perloc.learn.model import Classifiers
+    from perloc.parallel import Runner
+
+
+class Calibration(ABC):
+    """How a classifier's score becomes comparable across classifiers.
+
+    A calibration carries its name (the CLI's ``--calibration`` choice), its labels in
+    tables and figures, the files it stores in a model folder, how it is trained
+    (:meth:`train`; stateless calibrations need nothing) and how it turns scores into
+    calibrated ones (:meth:`calibrate`). Adding one: a subclass here and an entry in
+    :data:`CALIBRATIONS`.
+    """
+
+    name: ClassVar[str]
+    label: ClassVar[str]  # in result tables, after the encoding: "FV128 w-norm"
+    score_label: ClassVar[str]  # on figure axes
+    files: ClassVar[tuple[str, ...]] = ()
+
+    @classmethod
+    def wanted(cls, config: Any) -> bool:
+        """Whether training with ``config`` (a :class:`TrainConfig`) should fit this one."""
+        return True
+
+    def train(self, classifiers: Classifiers, database: Database, config: Any,
+              runner: Runner, progress: bool = False) -> Calibration:
+        return self
+
+    def save(self, folder: Path) -> list[str]:
+        """Write the learned state into a model folder; the names of the files written."""
+        return []
+
+    @classmethod
+    def load(cls, folder: Path) -> Calibration | None:
+        """The calibration stored in ``folder``, or None when its files are not there."""
+        return cls()
+
+    @abstractmethod
+    def calibrate(self, sim: np.ndarray, raw: np.ndarray, queries
+                  ) -> tuple[np.ndarray, np.ndarray | None]:
+        """(calibrated scores, range group or None) from the similarities q.w/||w|| and the
+        raw scores q.w + b, both (Q, N)."""
+
+    def ranking_scores(self, sim: np.ndarray, queries) -> np.ndarray | None:
+        """Scores to rank by computed from ``sim`` alone (in place), for calibrations that
+        need no raw scores; None otherwise."""
+        return None
+
+
+class NoCalibration(Calibration):
+    """The raw SVM scores w.q + b, the baseline the thesis shows to fail."""
+
+    name, label, score_label = "none", "SVM no calib", "raw SVM score"
+
+    def calibrate(self, sim, raw, queries):
+        return raw, None
+
+
+class WNormCalibration(Calibration):
+    """w/||w|| . q/||q|| (eq. 4.9); the bias is dropped."""
+
+    name, label, score_label = "wnorm", "w-norm", "w-norm score"
+
+    def calibrate(self, sim, raw, queries):
+        return sim / np.maximum(row_norms(queries), 1e-12)[:, None], None
+
+    def ranking_scores(self, sim, queries):
+        sim /= np.maximum(row_norms(queries), 1e-12).astype(np.float32)[:, None]
+        return sim
+
+
+def row_norms(queries) -> np.ndarray:
+    """L2 norms of the rows of a dense or sparse matrix (float64)."""
+    if sp.issparse(queries):
+        return np.sqrt(np.asarray(queries.multiply(queries).sum(axis=1)).ravel())
+    return np.linalg.norm(np.atleast_2d(np.asarray(queries, np.float64)), axis=1)
 
 
 @dataclass
-class PValueCalibration:
-    """``fit(table, counts)`` stores the top-K negative scores; ``transform`` calibrates."""
+class PValueCalibration(Calibration):
+    """``fit(table, counts)`` stores the top-K negative scores; ``transform`` calibrates;
+    ``train`` computes the table from the classifiers (on the runner's workers)."""
+
+    name: ClassVar[str] = "pvalue"
+    label: ClassVar[str] = "p-value"
+    score_label: ClassVar[str] = "p-value calibrated score"
+    files: ClassVar[tuple[str, ...]] = (PVALUE_TABLES,)
 
     K: int = 1000
+
+    @classmethod
+    def wanted(cls, config: Any) -> bool:
+        return bool(config.pvalue)
+
+    def train(self, classifiers, database, config, runner, progress=False):
+        table, counts = pvalue_tables(classifiers, database, runner, k=config.pvalue_k,
+                                      radius=None if config.pvalue_all
+                                      else config.negatives.radius,
+                                      chunk=config.chunk, progress=progress)
+        return PValueCalibration(config.pvalue_k).fit(table, counts)
+
+    def save(self, folder: Path) -> list[str]:
+        write_npz(folder / PVALUE_TABLES, table=self.table_, counts=self.counts_)
+        return [PVALUE_TABLES]
+
+    @classmethod
+    def load(cls, folder: Path) -> PValueCalibration | None:
+        if not (folder / PVALUE_TABLES).is_file():
+            return None
+        with np.load(folder / PVALUE_TABLES, allow_pickle=False) as z:
+            cal = cls(int(z["table"].shape[1]))
+            cal.table_, cal.counts_ = z["table"], z["counts"].astype(np.float64)
+        return cal
+
+    def calibrate(self, sim, raw, queries):
+        return self.transform(raw)
 
     def fit(self, table: np.ndarray, counts: np.ndarray) -> PValueCalibration:
         table = np.asarray(table, np.float32)
@@ -59,6 +177,63 @@ class PValueCalibration:
             out[qi, ji] = (mj - k + n + frac) / mj
             group[qi, ji] = 1
         return out, group
+
+
+CALIBRATIONS: dict[str, type[Calibration]] = {
+    cls.name: cls for cls in (NoCalibration, WNormCalibration, PValueCalibration)}
+
+
+def pvalue_chunk(matrix, xt, block, norms: np.ndarray, biases: np.ndarray,
+                 positions: np.ndarray, rows: slice, k: int, radius: float | None) -> dict:
+    """Top-k scores of classifiers ``rows`` on their negatives; ``block`` is W_B or A_B.
+
+    Runs on a worker, with one BLAS thread (so the result does not depend on the workers).
+    """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        if sp.issparse(matrix):
+            sim = matrix @ (xt @ block)  # X (X^T A_B) = (N, B)
+            sim = sim.toarray() if sp.issparse(sim) else np.asarray(sim)
+        else:
+            sim = np.asarray(matrix, np.float32) @ np.asarray(block, np.float32).T
+        raw = (sim * norms[rows] + biases[rows]).astype(np.float32).T  # (B, N)
+        if radius is None:
+            valid = np.ones(raw.shape, bool)
+            valid[np.arange(raw.shape[0]), np.arange(rows.start, rows.stop)] = False
+        else:
+            valid = far_mask(positions, rows, radius)
+        counts = valid.sum(axis=1)
+        raw[~valid] = -np.inf
+        kk = min(k, raw.shape[1])
+        top = -np.partition(-raw, kk - 1, axis=1)[:, :kk]
+        top = np.sort(top, axis=1)
+        # too few negatives: repeat the lowest real score so that every row has k entries
+        low = np.where(np.isfinite(top), top, np.inf).min(axis=1, keepdims=True)
+        top = np.where(np.isfinite(top), top, np.where(np.isfinite(low), low, 0.0))
+    return {"table": top.astype(np.float32), "counts": counts}
+
+
+def pvalue_tables(classifiers: Classifiers, database: Database, runner: Runner,
+                  k: int = 1000, radius: float | None = 200.0, chunk: int = 256,
+                  progress: bool = False, matrix_ref=None, xt_ref=None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(N x k top scores of every classifier on its negatives, the number of negatives):
+    the images farther than ``radius`` (None: all other images, as in the paper)."""
+    n = len(database)
+    weights = classifiers.weights
+    if matrix_ref is None:
+        matrix_ref = runner.scatter(database.matrix if database.sparse else
+                                    np.ascontiguousarray(database.matrix, dtype=np.float32))
+    if xt_ref is None and database.sparse:
+        xt_ref = runner.scatter(sp.csr_matrix(database.matrix.T))
+    blocks = [slice(s, min(s + chunk, n)) for s in range(0, n, chunk)]
+    args = [(matrix_ref, xt_ref, weights[:, b] if sp.issparse(weights) else weights[b],
+             classifiers.norms, classifiers.biases, database.positions, b, k, radius)
+            for b in blocks]
+    results = runner.map(pvalue_chunk, args, "p-value tables", progress)
+    return (np.concatenate([r["table"] for r in results]),
+            np.concatenate([r["counts"] for r in results]))
 
 
 def _count_at_most(table: np.ndarray, rows: np.ndarray, values: np.ndarray) -> np.ndarray:

@@ -1,43 +1,50 @@
 """The training data of the per-location classifiers: an encoding and the images' positions.
 
-An encoding folder written by ``perloc encode`` (``DATASET/encodings/<name>/``)
-gives the database matrix and image names; positions come, in this order, from
-the dataset's ``views.csv`` (UTM), from ``@UTM_east@UTM_north@...@`` file names,
-or from a CSV of positions. Positions are metric: UTM metres, or local metres
-(or frame numbers, for sequences) from a CSV with ``x`` and ``y``.
+The database matrix and image names come from an encoding
+(:class:`perloc.features.encoding.Encoding`); the positions from
+:func:`perloc.collect.positions.image_positions` (a CSV of positions, the
+dataset's ``views.csv`` or ``@UTM@`` file names), in metres.
 """
 
 from __future__ import annotations
 
-import csv
-import hashlib
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
-from perloc.collect.naming import parse_file_name, to_utm
-from perloc.errors import PerlocError
-
-
-class DatabaseError(PerlocError):
-    """Encodings or positions that cannot be used for training."""
+from perloc.collect.positions import image_latlng, image_positions
+from perloc.features.encoders import EncodeError
+from perloc.features.encoding import Encoding
 
 
 @dataclass
 class Database:
-    encoding: Path
+    """The database images of one encoding: matrix (N x d), names, metric positions (N x 2).
+
+    ``encoding`` is where the matrix was read from; ``source`` the encoding folder in its
+    dataset (for the encoded queries, the images and their local features), which is the
+    same folder at training time and None when a moved model cannot reach it any more.
+    """
+
+    encoding: Encoding
     matrix: np.ndarray | sp.csr_matrix
     names: list[str]
     positions: np.ndarray  # (N, 2) metres
     kind: str  # "bow", "fv" or "import"
     checksum: str
+    source: Encoding | None = None
 
     @property
-    def dataset(self) -> Path:
-        return self.encoding.parent.parent
+    def name(self) -> str:
+        """The encoding's name (``bow10k``, ``fv128``, an import's name)."""
+        return self.encoding.manifest.get("method") or self.encoding.name
+
+    @property
+    def dataset(self) -> Path | None:
+        """The dataset folder of the source encoding (images, features, views.csv)."""
+        return self.source.dataset if self.source is not None else None
 
     @property
     def sparse(self) -> bool:
@@ -46,124 +53,21 @@ class Database:
     def __len__(self) -> int:
         return len(self.names)
 
-
-def file_digest(*paths: Path) -> str:
-    h = hashlib.sha256()
-    for path in paths:
-        with open(path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
-    return h.hexdigest()
+    def latlng(self, indices: np.ndarray | None = None) -> np.ndarray:
+        """(n, 2) lat/lng of the images (all, or ``indices``), NaN where unknown."""
+        names = self.names if indices is None else [self.names[i] for i in indices]
+        root = self.dataset if self.dataset is not None else self.encoding.folder
+        return image_latlng(root, names)
 
 
-def matrix_file(folder: Path) -> Path:
-    for name in ("database.npy", "database.npz"):
-        if (folder / name).is_file():
-            return folder / name
-    raise DatabaseError(f"{folder}: no encodings (database.npy or .npz); run 'perloc encode' "
-                        "first")
-
-
-def read_matrix(folder: Path) -> np.ndarray | sp.csr_matrix:
-    path = matrix_file(folder)
-    try:
-        if path.suffix == ".npy":
-            return np.load(path, mmap_mode="r", allow_pickle=False)
-        return sp.load_npz(path).tocsr()
-    except (OSError, ValueError) as exc:
-        raise DatabaseError(f"{path}: unreadable ({exc})") from None
-
-
-def read_names(folder: Path) -> list[str]:
-    path = folder / "names.txt"
-    if not path.is_file():
-        raise DatabaseError(f"{folder}: no names.txt")
-    return [line for line in path.read_text().splitlines() if line]
-
-
-def positions_from_csv(path: Path) -> dict[str, tuple[float, float]]:
-    """name -> metric position from a CSV with ``file`` and utm_east/utm_north, x/y or lat/lng."""
-    try:
-        with open(path, newline="") as f:
-            rows = list(csv.DictReader(f))
-    except OSError as exc:
-        raise DatabaseError(f"{path}: cannot read ({exc.strerror})") from None
-    if not rows:
-        return {}
-    cols = rows[0].keys()
-    key = next((c for c in ("file", "image", "name") if c in cols), None)
-    if key is None:
-        raise DatabaseError(f"{path}: needs a 'file' column")
-    out = {}
-    for r in rows:
-        try:
-            if "utm_east" in cols and r["utm_east"]:
-                out[r[key]] = (float(r["utm_east"]), float(r["utm_north"]))
-            elif "lat" in cols and r["lat"]:
-                utm = to_utm(float(r["lat"]), float(r["lng"]))
-                out[r[key]] = (utm.easting, utm.northing)
-            elif "x" in cols:
-                out[r[key]] = (float(r["x"]), float(r.get("y") or 0.0))
-            else:
-                raise DatabaseError(f"{path}: needs utm_east/utm_north, lat/lng or x/y columns")
-        except (TypeError, ValueError):
-            raise DatabaseError(f"{path}: bad position for {r[key]!r}") from None
-    return out
-
-
-def image_positions(root: Path, names: list[str], csv_file: Path | None = None) -> np.ndarray:
-    """(N, 2) metric positions of ``names`` (see the module docstring for the sources)."""
-    table: dict[str, tuple[float, float]] = {}
-    if csv_file is not None:
-        table = positions_from_csv(Path(csv_file))
-    elif (root / "views.csv").is_file():
-        table = positions_from_csv(root / "views.csv")
-    out = np.zeros((len(names), 2))
-    for i, name in enumerate(names):
-        if name in table:
-            out[i] = table[name]
-            continue
-        try:
-            f = parse_file_name(Path(name).name)
-            out[i] = float(f["utm_east"]), float(f["utm_north"])
-        except (ValueError, KeyError):
-            raise DatabaseError(f"{name}: no position (not in {csv_file or root / 'views.csv'}"
-                                " and not an @UTM@ file name)") from None
-    return out
-
-
-def load_database(encoding: str | Path, positions_csv: str | Path | None = None) -> Database:
-    folder = Path(encoding)
-    if not folder.is_dir():
-        raise DatabaseError(f"{folder}: not an encoding folder")
-    manifest = folder / "manifest.json"
-    try:
-        info = json.loads(manifest.read_text())
-    except (OSError, ValueError):
-        raise DatabaseError(f"{folder}: no readable manifest.json; run 'perloc encode'") from None
-    matrix, names = read_matrix(folder), read_names(folder)
+def load_database(encoding: str | Path | Encoding, positions_csv: str | Path | None = None
+                  ) -> Database:
+    """An encoding's matrix and names with the positions of its images."""
+    enc = encoding if isinstance(encoding, Encoding) else Encoding(Path(encoding))
+    kind = enc.manifest.get("kind", "import")
+    matrix, names = enc.matrix(), enc.names()
     if matrix.shape[0] != len(names):
-        raise DatabaseError(f"{folder}: {matrix.shape[0]} rows but {len(names)} names")
-    positions = image_positions(folder.parent.parent, names,
+        raise EncodeError(f"{enc.folder}: {matrix.shape[0]} rows but {len(names)} names")
+    positions = image_positions(enc.dataset, names,
                                 Path(positions_csv) if positions_csv else None)
-    return Database(folder, matrix, names, positions, info.get("kind", "import"),
-                    file_digest(matrix_file(folder), folder / "names.txt"))
-
-
-def image_latlng(root: Path, names: list[str]) -> np.ndarray:
-    """(N, 2) lat/lng of ``names`` where known (views.csv or @UTM@ names), NaN elsewhere."""
-    table = {}
-    if (root / "views.csv").is_file():
-        with open(root / "views.csv", newline="") as f:
-            table = {r["file"]: (float(r["lat"]), float(r["lng"])) for r in csv.DictReader(f)}
-    out = np.full((len(names), 2), np.nan)
-    for i, name in enumerate(names):
-        if name in table:
-            out[i] = table[name]
-            continue
-        try:
-            f = parse_file_name(Path(name).name)
-            out[i] = float(f["lat"]), float(f["lng"])
-        except (ValueError, KeyError):
-            pass
-    return out
+    return Database(enc, matrix, names, positions, kind, enc.checksum(), source=enc)

@@ -1,4 +1,6 @@
-"""A trained model folder: the per-location classifiers of one encoding, stored compactly.
+"""Per-location classifiers in memory (:class:`Classifiers`, :class:`Model`) and on disk.
+
+A model folder (``DATASET/models/<encoding>/``) holds:
 
     manifest.json      parameters, versions, checksums of the encoding and of every file
     biases.npy         b_j (N,) float32
@@ -10,16 +12,22 @@
     pvalue.npz         the top-K negative scores of every classifier (N x K) and their counts
     negatives.npy      the mined hard negatives (N x count), kept for inspection and reuse
     positives.npz      the verified-match graph (pairs, matches), when positives were mined
+    positions.npy      the database images' metric positions; latlng.npy their lat/lng
+    encoding/          the encoding's essentials: manifest, names, database matrix, encoder
 
-The encoding itself (database matrix, names, fitted encoder) stays in its
-folder; the manifest records its path and checksum, and loading refuses a model
-whose encoding changed.
+The model carries what it needs to answer queries (the encoding's matrix, names
+and encoder, hard-linked when the file system allows, else copied), so a model
+folder that is moved, copied or archived still loads. The manifest also
+records the relative path of the encoding in its dataset; where that encoding
+is still reachable with the same checksum it is the model's ``source`` (for
+the encoded queries of ``perloc evaluate``, the images and local features).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,11 +36,25 @@ import scipy.sparse as sp
 
 from perloc import __version__
 from perloc.errors import PerlocError
-from perloc.learn.calibration import CALIBRATIONS, PValueCalibration, rank
-from perloc.learn.database import Database, file_digest, load_database
+from perloc.features.encoding import Encoding
+from perloc.io import file_digest, write_npy
+from perloc.layout import (
+    BIASES,
+    CLASSIFIERS,
+    COEFFICIENTS,
+    ENCODER_ARRAYS,
+    ENCODER_PARAMETERS,
+    LATLNG,
+    MANIFEST,
+    MODEL_ENCODING,
+    NORMS,
+    POSITIONS,
+)
+from perloc.learn.calibration import CALIBRATIONS, Calibration, rank
+from perloc.learn.database import Database
 
-MANIFEST = "manifest.json"
 FORMAT = "perloc-model"
+FORMAT_VERSION = 2  # 2: the model carries its encoding (version 1 pointed to it)
 
 
 class ModelError(PerlocError):
@@ -40,68 +62,24 @@ class ModelError(PerlocError):
 
 
 @dataclass
-class Model:
-    folder: Path
-    database: Database
-    manifest: dict
-    biases: np.ndarray
+class Classifiers:
+    """The N per-location classifiers of a database, stored compactly.
+
+    ``weights`` is w_j / ||w_j|| as rows (N x d float32) for dense encodings, or the
+    sparse dual coefficients A (N_database x N, columns scaled by 1 / ||w_j||) for BOW;
+    ``norms`` ||w_j|| and ``biases`` b_j. Raw scores are ||w_j|| (q . w_j/||w_j||) + b_j.
+    """
+
+    weights: np.ndarray | sp.csc_matrix
     norms: np.ndarray
-    classifiers: np.ndarray | None = None  # dense: normalised w_j rows
-    coefficients: sp.csc_matrix | None = None  # sparse: normalised A
-    pvalue: PValueCalibration | None = None
-    _xt: sp.csr_matrix | None = field(default=None, repr=False)
+    biases: np.ndarray
 
     @property
-    def default_calibration(self) -> str:
-        return self.manifest["parameters"]["calibration"]
+    def dual(self) -> bool:
+        return sp.issparse(self.weights)
 
-    def similarities(self, queries) -> np.ndarray:
-        """q . w_j / ||w_j|| for every query (rows) and classifier (columns), (Q, N)."""
-        if self.classifiers is not None:
-            q = np.asarray(queries.toarray() if sp.issparse(queries) else queries, np.float32)
-            return np.atleast_2d(q) @ self.classifiers.T
-        # dual form: (q X^T) A, two sparse products
-        return dual_scores(sp.csr_matrix(queries, dtype=np.float32), self.database_t,
-                           self.coefficients)
-
-    @property
-    def database_t(self) -> sp.csr_matrix:
-        """X^T as CSR (words x images): q X^T is then a sparse row times CSR, the fast way."""
-        if self._xt is None:
-            self._xt = sp.csr_matrix(self.database.matrix.T)
-        return self._xt
-
-    def scores(self, queries, calibration: str | None = None
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """(calibrated, raw, p-value range group or None), each (Q, N)."""
-        calibration = calibration or self.default_calibration
-        if calibration not in CALIBRATIONS:
-            raise ModelError(f"calibration {calibration!r}: use one of {', '.join(CALIBRATIONS)}")
-        sim = self.similarities(queries)
-        raw = sim * self.norms.astype(np.float32) + self.biases
-        if calibration == "none":
-            return raw, raw, None
-        if calibration == "wnorm":
-            qn = _row_norms(queries)
-            return sim / np.maximum(qn, 1e-12)[:, None], raw, None
-        if self.pvalue is None:
-            raise ModelError(f"{self.folder}: trained without p-value tables (--calibration "
-                             "pvalue needs them)")
-        cal, group = self.pvalue.transform(raw)
-        return cal, raw, group
-
-    def query(self, queries, top: int = 10, calibration: str | None = None
-              ) -> tuple[np.ndarray, np.ndarray]:
-        """(indices (Q, top) best first, their calibrated scores)."""
-        calibration = calibration or self.default_calibration
-        if calibration == "wnorm":  # no raw scores needed: ties are broken by index
-            sim = self.similarities(queries)
-            sim /= np.maximum(_row_norms(queries), 1e-12).astype(np.float32)[:, None]
-            idx = rank(sim, sim, None, top)
-            return idx, np.take_along_axis(sim, idx, axis=1)
-        cal, raw, group = self.scores(queries, calibration)
-        idx = rank(cal, raw, group, top)
-        return idx, np.take_along_axis(cal, idx, axis=1)
+    def __len__(self) -> int:
+        return len(self.biases)
 
 
 def dual_scores(q: sp.csr_matrix, xt: sp.csr_matrix, a: sp.csc_matrix) -> np.ndarray:
@@ -114,18 +92,150 @@ def dual_scores(q: sp.csr_matrix, xt: sp.csr_matrix, a: sp.csc_matrix) -> np.nda
     return np.ascontiguousarray((a.T @ s.T).T, dtype=np.float32)
 
 
-def _row_norms(queries) -> np.ndarray:
-    if sp.issparse(queries):
-        return np.sqrt(np.asarray(queries.multiply(queries).sum(axis=1)).ravel())
-    return np.linalg.norm(np.atleast_2d(np.asarray(queries, np.float64)), axis=1)
+@dataclass
+class Model:
+    """A database, its classifiers and their calibrations: what answers queries.
 
+    Build one in memory with :meth:`from_parts` (research code) or load a trained folder
+    with :func:`load_model`.
+    """
+
+    database: Database
+    classifiers: Classifiers
+    calibrations: dict[str, Calibration]
+    default_calibration: str
+    folder: Path | None = None
+    manifest: dict = field(default_factory=dict)
+    _xt: sp.csr_matrix | None = field(default=None, repr=False)
+
+    @classmethod
+    def from_parts(cls, database: Database, classifiers: Classifiers,
+                   calibrations: dict[str, Calibration] | None = None,
+                   default_calibration: str | None = None) -> Model:
+        """A model from in-memory parts; the stateless calibrations (none, w-norm) are
+        always there, the others as given (e.g. ``{"pvalue": fitted}``)."""
+        cals: dict[str, Calibration] = {name: c() for name, c in CALIBRATIONS.items()
+                                        if not c.files}
+        cals.update(calibrations or {})
+        default = default_calibration or ("pvalue" if database.sparse and "pvalue" in cals
+                                          else "wnorm")
+        return cls(database, classifiers, cals, default)
+
+    @property
+    def biases(self) -> np.ndarray:
+        return self.classifiers.biases
+
+    @property
+    def norms(self) -> np.ndarray:
+        return self.classifiers.norms
+
+    @property
+    def coefficients(self) -> sp.csc_matrix | None:
+        """The dual coefficients A (BOW), None for dense classifiers."""
+        return self.classifiers.weights if self.classifiers.dual else None
+
+    @property
+    def pvalue(self):
+        """The p-value calibration (its table and counts), None when not trained."""
+        return self.calibrations.get("pvalue")
+
+    def latlng(self, indices: np.ndarray) -> np.ndarray:
+        """(n, 2) lat/lng of database images (NaN where unknown)."""
+        if self.folder is not None and (self.folder / LATLNG).is_file():
+            return np.load(self.folder / LATLNG, mmap_mode="r")[np.asarray(indices)]
+        return self.database.latlng(indices)
+
+    def calibration(self, name: str | None = None) -> Calibration:
+        name = name or self.default_calibration
+        if name not in CALIBRATIONS:
+            raise ModelError(f"calibration {name!r}: use one of {', '.join(CALIBRATIONS)}")
+        if name not in self.calibrations:
+            where = self.folder or "this model"
+            raise ModelError(f"{where}: trained without {CALIBRATIONS[name].label} tables "
+                             f"(--calibration {name} needs them)")
+        return self.calibrations[name]
+
+    def similarities(self, queries) -> np.ndarray:
+        """q . w_j / ||w_j|| for every query (rows) and classifier (columns), (Q, N)."""
+        if not self.classifiers.dual:
+            q = np.asarray(queries.toarray() if sp.issparse(queries) else queries, np.float32)
+            return np.atleast_2d(q) @ self.classifiers.weights.T
+        # dual form: (q X^T) A, two sparse products
+        return dual_scores(sp.csr_matrix(queries, dtype=np.float32), self.database_t,
+                           self.classifiers.weights)
+
+    @property
+    def database_t(self) -> sp.csr_matrix:
+        """X^T as CSR (words x images): q X^T is then a sparse row times CSR, the fast way."""
+        if self._xt is None:
+            self._xt = sp.csr_matrix(self.database.matrix.T)
+        return self._xt
+
+    def scores(self, queries, calibration: str | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(calibrated, raw, p-value range group or None), each (Q, N)."""
+        cal = self.calibration(calibration)
+        sim = self.similarities(queries)
+        raw = sim * self.norms.astype(np.float32) + self.biases
+        calibrated, group = cal.calibrate(sim, raw, queries)
+        return calibrated, raw, group
+
+    def query(self, queries, top: int = 10, calibration: str | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """(indices (Q, top) best first, their calibrated scores)."""
+        cal = self.calibration(calibration)
+        sim = self.similarities(queries)
+        key = cal.ranking_scores(sim, queries)
+        if key is not None:  # no raw scores needed: ties are broken by index
+            idx = rank(key, key, None, top)
+            return idx, np.take_along_axis(key, idx, axis=1)
+        raw = sim * self.norms.astype(np.float32) + self.biases
+        calibrated, group = cal.calibrate(sim, raw, queries)
+        idx = rank(calibrated, raw, group, top)
+        return idx, np.take_along_axis(calibrated, idx, axis=1)
+
+
+# ---- on disk ----
 
 def checksums(folder: Path, files: list[str]) -> dict[str, str]:
     return {f: file_digest(folder / f) for f in files if (folder / f).is_file()}
 
 
+def _link_or_copy(src: Path, dst: Path) -> None:
+    """A hard link (no extra space; perloc replaces files by rename, never in place, so the
+    link keeps the bytes of training time), or a copy across file systems."""
+    tmp = dst.with_name(f".{dst.name}.perloc-tmp")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+def carry_encoding(database: Database, folder: Path) -> list[str]:
+    """Put the encoding's essentials and the images' positions into a model folder; the
+    names of the files written (relative to ``folder``)."""
+    src = database.encoding
+    dst = folder / MODEL_ENCODING
+    dst.mkdir(parents=True, exist_ok=True)
+    files = [f for f in (*src.files(), src.folder / MANIFEST, src.folder / ENCODER_PARAMETERS,
+                         src.folder / ENCODER_ARRAYS) if f.is_file()]
+    for stale in dst.iterdir():
+        if stale.is_file() and stale.name not in {f.name for f in files}:
+            stale.unlink()
+    for f in files:
+        _link_or_copy(f, dst / f.name)
+    write_npy(folder / POSITIONS, np.asarray(database.positions, np.float64))
+    write_npy(folder / LATLNG, database.latlng())
+    return [f"{MODEL_ENCODING}/{f.name}" for f in files] + [POSITIONS, LATLNG]
+
+
 def load_model(folder: str | Path, positions_csv: str | Path | None = None,
                verify: bool = True) -> Model:
+    """A trained model folder; ``verify`` checks every file against its checksum."""
+    from perloc.collect.positions import image_positions
+
     folder = Path(folder)
     path = folder / MANIFEST
     if not path.is_file():
@@ -136,32 +246,33 @@ def load_model(folder: str | Path, positions_csv: str | Path | None = None,
         raise ModelError(f"{path}: not valid JSON") from None
     if manifest.get("format") != FORMAT:
         raise ModelError(f"{path}: not a perloc model manifest")
-    encoding = (folder / manifest["encoding"]["path"]).resolve()
-    if positions_csv is None and manifest.get("positions"):
-        positions_csv = (folder / manifest["positions"]).resolve()  # as in training
-    database = load_database(encoding, positions_csv)
-    if database.checksum != manifest["encoding"]["checksum"]:
-        raise ModelError(f"{folder}: trained on a different encoding than {encoding} holds now "
-                         "(checksum mismatch); retrain with 'perloc train'")
+    if manifest.get("version") != FORMAT_VERSION:
+        raise ModelError(f"{folder}: a model of an older perloc (format version "
+                         f"{manifest.get('version')}); retrain it with 'perloc train'")
     if verify:
         for name, digest in manifest["files"].items():
             if not (folder / name).is_file() or file_digest(folder / name) != digest:
                 raise ModelError(f"{folder / name}: missing or changed since training")
-    biases = np.load(folder / "biases.npy")
-    norms = np.load(folder / "norms.npy")
+    carried = Encoding(folder / MODEL_ENCODING)
+    info = manifest["encoding"]
+    source = Encoding((folder / info["path"]).resolve())
+    if not (source.exists and source.checksum() == info["checksum"]):
+        source = None  # moved away from its dataset, or the dataset was re-encoded
+    names = carried.names()
+    positions = (image_positions(folder, names, positions_csv) if positions_csv
+                 else np.load(folder / POSITIONS))  # as in training
+    database = Database(carried, carried.matrix(), names, positions, info["kind"],
+                        info["checksum"], source=source)
+    biases, norms = np.load(folder / BIASES), np.load(folder / NORMS)
     if len(biases) != len(database):
         raise ModelError(f"{folder}: {len(biases)} classifiers for {len(database)} images")
-    model = Model(folder, database, manifest, biases, norms)
-    if (folder / "classifiers.npy").is_file():
-        model.classifiers = np.load(folder / "classifiers.npy", mmap_mode="r")
+    if (folder / CLASSIFIERS).is_file():
+        weights = np.load(folder / CLASSIFIERS, mmap_mode="r")
     else:
-        model.coefficients = sp.load_npz(folder / "coefficients.npz").tocsc()
-    if (folder / "pvalue.npz").is_file():
-        with np.load(folder / "pvalue.npz") as z:
-            cal = PValueCalibration(int(z["table"].shape[1]))
-            cal.table_, cal.counts_ = z["table"], z["counts"].astype(np.float64)
-            model.pvalue = cal
-    return model
+        weights = sp.load_npz(folder / COEFFICIENTS).tocsc()
+    cals = {name: cal for name, c in CALIBRATIONS.items() if (cal := c.load(folder)) is not None}
+    return Model(database, Classifiers(weights, norms, biases), cals,
+                 manifest["parameters"]["calibration"], folder, manifest)
 
 
 def relative_path(target: Path, start: Path) -> str:

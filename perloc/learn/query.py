@@ -9,7 +9,6 @@ import cv2
 import numpy as np
 
 from perloc.errors import PerlocError
-from perloc.learn.database import image_latlng
 from perloc.learn.model import Model, load_model
 
 
@@ -46,23 +45,20 @@ def read_query_images(paths: list[str | Path]) -> list[np.ndarray]:
 def query_images(model: Model | str | Path, paths: list[str | Path], top: int = 10,
                  calibration: str | None = None) -> list[list[Match]]:
     """Encode the query photos with the model's encoder, score them together, rank."""
-    from perloc.features.encode import encode_images
-    from perloc.features.encode import load_model as load_encoder
-
     if not isinstance(model, Model):
         model = load_model(model)
     if top < 1:
         raise QueryError(f"--top {top}: must be at least 1")
-    encoder = load_encoder(model.database.encoding / "model.pkl")
-    if encoder.get("method") == "import":
-        raise QueryError(f"{model.database.encoding}: imported descriptors have no encoder; "
-                         "score precomputed query descriptors with Model.query")
+    encoder = model.database.encoding.encoder()
+    if encoder.kind == "import":
+        raise QueryError(f"{model.database.encoding.folder}: imported descriptors have no "
+                         "encoder; score precomputed query descriptors with Model.query")
     images = read_query_images(paths)
-    queries = encode_images(encoder, images)
+    queries = encoder.encode_images(images)
     idx, scores = model.query(queries, top=top, calibration=calibration)
     names = model.database.names
-    latlng = image_latlng(model.database.dataset, [names[i] for i in np.unique(idx)])
-    where = dict(zip(np.unique(idx).tolist(), latlng, strict=True))
+    shown = np.unique(idx)
+    where = dict(zip(shown.tolist(), model.latlng(shown), strict=True))
     return [[Match(r + 1, names[j], float(where[j][0]), float(where[j][1]), float(s))
              for r, (j, s) in enumerate(zip(row, srow, strict=True))]
             for row, srow in zip(idx, scores, strict=True)]

@@ -32,13 +32,13 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.linalg import lapack
 
-from perloc.errors import PerlocError
+from perloc.errors import ConfigError, PerlocError
 
 LOSSES = ("squared_hinge", "hinge")
 
 
 class SvmError(PerlocError):
-    """Classifier parameters or training data that cannot be used."""
+    """Training data that cannot be used."""
 
 
 @dataclass(frozen=True)
@@ -208,22 +208,25 @@ def solve_hinge(matrix, problems: Problems, c: np.ndarray) -> Solution:
 class ExemplarSVM:
     """Eq. 4.3 with shared ``C1``, ``C2``; ``fit(matrix, problems)`` sets ``alpha_``, ``bias_``."""
 
-    C1: float = 0.1
-    C2: float = 0.01
+    C1: float = 1.0  # the defaults of perloc train (thesis 5.1.3 tunes them)
+    C2: float = 0.1
     loss: str = "squared_hinge"
     batch: int = 8  # small batches stay in cache: 1.5x faster per problem than 64
 
-    def _validate(self) -> None:
+    def validate(self) -> ExemplarSVM:
+        """The one check of the SVM parameters (TrainConfig delegates here)."""
         if self.loss not in LOSSES:
-            raise SvmError(f"loss {self.loss!r}: use one of {', '.join(LOSSES)}")
-        if not (self.C1 > 0 and self.C2 > 0):
-            raise SvmError(f"C1={self.C1}, C2={self.C2}: both must be positive")
+            raise ConfigError("loss", self.loss, f"use one of {', '.join(LOSSES)}")
+        for name in ("C1", "C2"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(name, getattr(self, name), "must be positive")
+        return self
 
     def weights(self, labels: np.ndarray) -> np.ndarray:
         return np.where(labels > 0, self.C1, np.where(labels < 0, self.C2, 0.0))
 
     def fit(self, matrix, problems: Problems) -> ExemplarSVM:
-        self._validate()
+        self.validate()
         c = self.weights(problems.labels)
         alphas, biases = [], []
         for s in range(0, len(problems.examples), self.batch):

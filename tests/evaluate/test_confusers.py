@@ -49,12 +49,11 @@ def test_a_word_seen_at_every_far_place_is_removed_where_it_clusters():
 
 
 def test_city_suppression_keeps_the_encoding_when_nothing_is_confusing(city_dataset):
-    from perloc.features.encode import load_model
     from perloc.features.store import FeatureStore
     from perloc.learn.database import load_database
 
     db = load_database(city_dataset / "encodings" / "bow1k")
-    encoder = load_model(db.encoding / "model.pkl")["encoder"]
+    encoder = db.encoding.encoder().bow_
     with FeatureStore(city_dataset / "features.h5") as store:
         feats = [store.get(n) for n in db.names]
     words = [encoder.vocabulary.assign(d) for _, d in feats]

@@ -69,7 +69,7 @@ def open_in_chromium(page) -> str:
     import subprocess
 
     browser = shutil.which("chromium") or shutil.which("chromium-browser")
-    assert browser, "Debian's chromium is needed (installed by .ci/run)"
+    assert browser, "Debian's chromium is needed (installed by make test)"
     run = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu",
                           "--virtual-time-budget=10000", "--dump-dom", page.as_uri()],
                          capture_output=True, text=True, timeout=120)

@@ -13,9 +13,9 @@ REAL_PANO = "data/street_panoramas/fuenwang_Equirec2Perspec/src/image.jpg"
 @pytest.fixture(scope="session")
 def real_views(tmp_path_factory) -> list:
     """Perspective views (640x480) of the real panorama: 12 yaws at pitch 4."""
-    from tests.conftest import _shared_dir
+    from tests.conftest import shared_dir
 
-    shared = _shared_dir()
+    shared = shared_dir()
     pano = cv2.imread(str(shared / REAL_PANO))
     small = cv2.resize(pano, (3328, 1664), interpolation=cv2.INTER_AREA)
     plan = CutoutPlan(3328, 1664)

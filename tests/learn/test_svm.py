@@ -141,10 +141,11 @@ def test_batches_give_the_same_classifiers():
 
 
 def test_bad_parameters_are_refused():
-    from perloc.learn.svm import SvmError
+    from perloc.errors import ConfigError
 
     x = _database("dense", n=50)
-    with pytest.raises(SvmError, match="positive"):
+    with pytest.raises(ConfigError, match="positive") as err:
         ExemplarSVM(0.0, 1.0).fit(x, _problems(50, 1, 11))
-    with pytest.raises(SvmError, match="loss"):
+    assert err.value.field == "C1"  # the error names the field (the CLI names its flag)
+    with pytest.raises(ConfigError, match="loss"):
         ExemplarSVM(1.0, 1.0, loss="log").fit(x, _problems(50, 1, 11))

@@ -11,16 +11,16 @@ import pytest
 import scipy.sparse as sp
 
 from perloc.cli import main
-from perloc.learn.database import read_matrix
+from perloc.evaluate.recall import recall_at_k
+from perloc.evaluate.tune import grid_search
+from perloc.features.encoding import Encoding, read_matrix
 from perloc.learn.model import ModelError, load_model
-from perloc.learn.train import load_tune_queries, train
-from perloc.learn.tune import recall_at_k
+from perloc.learn.train import train
 from tests.learn.conftest import SMALL_TRAIN
 
 
 def _queries(dataset, name):
-    enc = dataset / "encodings" / name
-    return load_tune_queries(enc, dataset.parent / "city" / "queries.csv")
+    return Encoding.of(dataset, name).load_queries(dataset.parent / "city" / "queries.csv")
 
 
 def test_fv_training_is_identical_on_one_or_two_workers(city_dataset, tmp_path):
@@ -30,8 +30,8 @@ def test_fv_training_is_identical_on_one_or_two_workers(city_dataset, tmp_path):
     for name in ("classifiers.npy", "biases.npy", "norms.npy", "pvalue.npz", "negatives.npy"):
         assert (one / name).read_bytes() == (two / name).read_bytes(), name
     model = load_model(two)
-    assert model.classifiers.shape == (len(model.database), 128)
-    np.testing.assert_allclose(np.linalg.norm(model.classifiers, axis=1), 1, atol=1e-5)
+    assert model.classifiers.weights.shape == (len(model.database), 128)
+    np.testing.assert_allclose(np.linalg.norm(model.classifiers.weights, axis=1), 1, atol=1e-5)
     manifest = json.loads((two / "manifest.json").read_text())
     assert manifest["parameters"]["calibration"] == "wnorm"
     assert manifest["bytes_per_image"] > 128 * 4
@@ -91,8 +91,9 @@ def test_interrupted_training_resumes_and_gives_the_same_model(city_dataset, tmp
 def test_tune_picks_the_best_grid_point(city_dataset, tmp_path):
     enc = city_dataset / "encodings" / "fv128"
     q = _queries(city_dataset, "fv128")
-    out = train(enc, tmp_path / "t", SMALL_TRAIN, n_workers=0, tune=q,
-                grid=((0.1, 10.0), (0.01, 1.0)), progress=False)
+    out = train(enc, tmp_path / "t", SMALL_TRAIN, n_workers=0,
+                select=grid_search(q, 20.0, ((0.1, 10.0), (0.01, 1.0)), progress=False),
+                progress=False)
     tuning = json.loads((out / "manifest.json").read_text())["tuning"]
     assert len(tuning["grid"]) == 4
     best = max(tuning["grid"], key=lambda g: g["recall@1"])
@@ -131,7 +132,7 @@ def test_bad_inputs_give_one_line_errors(city_dataset, tmp_path, capsys):
     fails(["train", str(city_dataset), "--encoding", "fv9"], "no encoding 'fv9'")
     fails(["train", str(city_dataset), "--encoding", "fv128", "--C1", "0"], "positive")
     fails(["query", str(empty), "x.jpg"], "not a model folder")
-    # a model whose encoding changed after training is refused
+    # a model whose encoding changed after training
     enc = tmp_path / "dataset" / "encodings" / "fv128"
     shutil.copytree(city_dataset / "encodings" / "fv128", enc)
     shutil.copy(city_dataset / "views.csv", tmp_path / "dataset" / "views.csv")
@@ -145,7 +146,38 @@ def test_bad_inputs_give_one_line_errors(city_dataset, tmp_path, capsys):
     fails(["query", str(model), str(image), "--calibration", "pvalue"], "without p-value")
     x = np.load(enc / "database.npy")
     np.save(enc / "database.npy", x[::-1].copy())
-    fails(["query", str(model), str(garbage)], "different encoding")
-    with pytest.raises(ModelError, match="different encoding"):
+    # ... still answers photos with what it carries, but is not evaluated against the
+    # queries of the changed encoding
+    assert load_model(model).database.source is None
+    queries_csv = city_dataset.parent / "city" / "queries.csv"
+    fails(["evaluate", str(model), str(queries_csv), "-o", str(tmp_path / "ev")],
+          "is gone or changed")
+    # ... and a model file changed after training is refused
+    (model / "biases.npy").write_bytes((model / "biases.npy").read_bytes()[:-4] + b"\0" * 4)
+    with pytest.raises(ModelError, match="changed since training"):
         load_model(model)
+    fails(["query", str(model), str(image)], "changed since training")
     assert not sp.issparse(x)
+
+
+def test_a_moved_model_folder_loads_and_answers_the_same(city_dataset, tmp_path):
+    enc = city_dataset / "encodings" / "bow1k"
+    model = train(enc, tmp_path / "m", replace(SMALL_TRAIN, use_positives=False),
+                  n_workers=0, progress=False)
+    q = _queries(city_dataset, "bow1k")
+    before = load_model(model)
+    assert before.database.source is not None
+    idx, scores = before.query(q.matrix, top=5)
+    archived = shutil.make_archive(str(tmp_path / "model"), "zip", model)
+    shutil.rmtree(model)
+    elsewhere = tmp_path / "elsewhere" / "deep" / "model"
+    shutil.unpack_archive(archived, elsewhere)
+    moved = load_model(elsewhere)
+    assert moved.database.source is None  # its dataset is out of reach from there
+    idx2, scores2 = moved.query(q.matrix, top=5)
+    assert np.array_equal(idx, idx2) and np.array_equal(scores, scores2)
+    image = sorted((city_dataset.parent / "city" / "queries").glob("*.jpg"))[0]
+    from perloc.learn.query import query_images
+
+    matches = query_images(moved, [image], top=3)[0]
+    assert [m.rank for m in matches] == [1, 2, 3] and not np.isnan(matches[0].lat)

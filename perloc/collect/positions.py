@@ -1,0 +1,100 @@
+"""Where each image was taken, in metres: from a dataset, a CSV of positions, or file names.
+
+Positions are metric: UTM metres, or local metres (or frame numbers, for
+sequences) from a CSV with ``x`` and ``y``. For a list of image names they
+come, in this order, from a CSV the user gives, from the dataset's
+``views.csv`` (UTM), or from ``@UTM_east@UTM_north@...@`` file names.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from perloc.collect.dataset import read_views
+from perloc.collect.naming import parse_file_name, to_utm
+from perloc.errors import PerlocError
+from perloc.layout import VIEWS_TABLE
+
+
+class PositionsError(PerlocError):
+    """Positions that are missing or cannot be read."""
+
+
+def _positions_of_rows(rows: list[dict], source: Path) -> dict[str, tuple[float, float]]:
+    if not rows:
+        return {}
+    cols = rows[0].keys()
+    key = next((c for c in ("file", "image", "name") if c in cols), None)
+    if key is None:
+        raise PositionsError(f"{source}: needs a 'file' column")
+    out = {}
+    for r in rows:
+        try:
+            if "utm_east" in cols and r["utm_east"]:
+                out[r[key]] = (float(r["utm_east"]), float(r["utm_north"]))
+            elif "lat" in cols and r["lat"]:
+                utm = to_utm(float(r["lat"]), float(r["lng"]))
+                out[r[key]] = (utm.easting, utm.northing)
+            elif "x" in cols:
+                out[r[key]] = (float(r["x"]), float(r.get("y") or 0.0))
+            else:
+                raise PositionsError(f"{source}: needs utm_east/utm_north, lat/lng or x/y "
+                                     "columns")
+        except (TypeError, ValueError):
+            raise PositionsError(f"{source}: bad position for {r[key]!r}") from None
+    return out
+
+
+def positions_from_csv(path: str | Path) -> dict[str, tuple[float, float]]:
+    """name -> metric position from a CSV with ``file`` and utm_east/utm_north, x/y or lat/lng."""
+    path = Path(path)
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as exc:
+        raise PositionsError(f"{path}: cannot read ({exc.strerror})") from None
+    return _positions_of_rows(rows, path)
+
+
+def image_positions(root: str | Path, names: list[str], csv_file: str | Path | None = None
+                    ) -> np.ndarray:
+    """(N, 2) metric positions of ``names`` (see the module docstring for the sources)."""
+    root = Path(root)
+    table: dict[str, tuple[float, float]] = {}
+    if csv_file is not None:
+        table = positions_from_csv(csv_file)
+    else:
+        views = read_views(root)
+        if views is not None:
+            table = _positions_of_rows(views, root / VIEWS_TABLE)
+    out = np.zeros((len(names), 2))
+    for i, name in enumerate(names):
+        if name in table:
+            out[i] = table[name]
+            continue
+        try:
+            f = parse_file_name(Path(name).name)
+            out[i] = float(f["utm_east"]), float(f["utm_north"])
+        except (ValueError, KeyError):
+            raise PositionsError(f"{name}: no position (not in {csv_file or root / VIEWS_TABLE}"
+                                 " and not an @UTM@ file name)") from None
+    return out
+
+
+def image_latlng(root: str | Path, names: list[str]) -> np.ndarray:
+    """(N, 2) lat/lng of ``names`` where known (views.csv or @UTM@ names), NaN elsewhere."""
+    table = {r["file"]: (float(r["lat"]), float(r["lng"])) for r in read_views(root) or []}
+    out = np.full((len(names), 2), np.nan)
+    for i, name in enumerate(names):
+        if name in table:
+            out[i] = table[name]
+            continue
+        try:
+            f = parse_file_name(Path(name).name)
+            out[i] = float(f["lat"]), float(f["lng"])
+        except (ValueError, KeyError):
+            pass
+    return out

@@ -1,0 +1,58 @@
+"""The choice of C1, C2 by recall@1 on held-out queries (thesis 5.1.3): ``perloc train --tune``.
+
+:func:`grid_search` returns a selector for :func:`perloc.learn.train.train`: it
+trains the classifiers for every (C1, C2) of the grid (with the model's default
+calibration, and its p-value tables when that is the calibration), scores the
+held-out queries and keeps the best recall@1. Choose on queries that the
+reported results are not measured on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from perloc.evaluate.recall import recall_at_k
+from perloc.features.encoding import QuerySet
+from perloc.learn.calibration import CALIBRATIONS, rank
+from perloc.learn.database import Database
+from perloc.learn.model import Model
+from perloc.learn.svm import Problems
+from perloc.learn.train import Selector, TrainConfig, fit_classifiers
+from perloc.parallel import Runner
+
+DEFAULT_GRID_C1 = (0.1, 1.0, 10.0)
+DEFAULT_GRID_C2 = (0.01, 0.1, 1.0)
+
+
+def grid_search(queries: QuerySet, threshold: float = 20.0,
+                grid: tuple[tuple[float, ...], tuple[float, ...]] = (DEFAULT_GRID_C1,
+                                                                      DEFAULT_GRID_C2),
+                progress: bool = True) -> Selector:
+    """A selector that picks (C1, C2) of ``grid`` by recall@1 on ``queries``."""
+
+    def select(db: Database, problems: Problems, config: TrainConfig, runner: Runner
+               ) -> tuple[TrainConfig, dict]:
+        calibration = config.default_calibration(db.sparse)
+        results, best = [], None
+        for c1 in grid[0]:
+            for c2 in grid[1]:
+                cfg = replace(config, C1=c1, C2=c2)
+                classifiers = fit_classifiers(db, problems, cfg, runner)
+                cals = {}
+                if CALIBRATIONS[calibration].files:  # a calibration that learns: train it
+                    cals[calibration] = CALIBRATIONS[calibration]().train(classifiers, db, cfg,
+                                                                          runner)
+                model = Model.from_parts(db, classifiers, cals, calibration)
+                cal, raw, group = model.scores(queries.matrix)
+                ranked = rank(cal, raw, group, 1)
+                r1 = recall_at_k(ranked, db.positions, queries.positions, (1,), threshold)[1]
+                results.append({"C1": c1, "C2": c2, "recall@1": r1})
+                if progress:
+                    print(f"tune: C1={c1:g} C2={c2:g} recall@1 {r1:.3f}")
+                if best is None or r1 > best[0]:
+                    best = (r1, c1, c2)
+        return (replace(config, C1=best[1], C2=best[2]),
+                {"calibration": calibration, "grid": results, "C1": best[1], "C2": best[2],
+                 "queries": len(queries), "threshold_m": threshold})
+
+    return select

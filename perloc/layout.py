@@ -1,0 +1,53 @@
+"""The literal names of every file and folder perloc writes, in one place.
+
+    DATASET/                      written by ``perloc collect`` (:mod:`perloc.collect.dataset`)
+      dataset.json  panoramas.csv  views.csv  panoramas.geojson  crawl_state.sqlite
+      features.h5                 ``perloc features`` (:mod:`perloc.features.store`)
+      encodings/<name>/           ``perloc encode`` (:class:`perloc.features.encoding.Encoding`)
+        manifest.json  names.txt  database.npy | database.npz  encoder.json  encoder.npz
+        queries/                  the same matrix, names and manifest for query photos
+      models/<name>/              ``perloc train`` (:mod:`perloc.learn.model`)
+        manifest.json  biases.npy  norms.npy  classifiers.npy | coefficients.npz
+        pvalue.npz  negatives.npy  positives.npz
+        encoding/                 the encoding's essentials, so that a moved model loads
+    OUT/                          ``perloc evaluate``: results.md  results.csv  ranks/  cache/
+"""
+
+from __future__ import annotations
+
+# a dataset
+DATASET_MANIFEST = "dataset.json"
+PANORAMAS_TABLE = "panoramas.csv"
+VIEWS_TABLE = "views.csv"
+PANORAMAS_GEOJSON = "panoramas.geojson"
+FEATURES = "features.h5"
+ENCODINGS = "encodings"
+MODELS = "models"
+
+# an encoding (and its queries/ subfolder)
+MANIFEST = "manifest.json"  # in every encoding, queries and model folder
+NAMES = "names.txt"
+DENSE_MATRIX = "database.npy"
+SPARSE_MATRIX = "database.npz"
+ENCODER_PARAMETERS = "encoder.json"
+ENCODER_ARRAYS = "encoder.npz"
+LEGACY_ENCODER = "model.pkl"  # perloc 0.1 pickled its encoders: refused, never unpickled
+QUERIES = "queries"
+
+# a model
+BIASES = "biases.npy"
+NORMS = "norms.npy"
+CLASSIFIERS = "classifiers.npy"
+COEFFICIENTS = "coefficients.npz"
+PVALUE_TABLES = "pvalue.npz"
+NEGATIVES = "negatives.npy"
+POSITIVES = "positives.npz"
+MODEL_ENCODING = "encoding"  # the encoding's essentials inside a model folder
+POSITIONS = "positions.npy"  # metric positions of the database images
+LATLNG = "latlng.npy"  # their lat/lng where known (NaN elsewhere)
+
+# an evaluation
+RESULTS_TABLE = "results.md"
+RESULTS_CSV = "results.csv"
+RANKS = "ranks"
+CACHE = "cache"

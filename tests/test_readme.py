@@ -1,0 +1,36 @@
+"""The README's Library section runs as written, on a crawled city laid out like make demo's."""
+
+from __future__ import annotations
+
+import re
+import shutil
+from pathlib import Path
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def library_examples() -> list[str]:
+    text = README.read_text()
+    section = text[text.index("## Library"):text.index("\n## ", text.index("## Library") + 1)]
+    return re.findall(r"```python\n(.*?)```", section, flags=re.S)
+
+
+def test_readme_library_section_runs_as_written(city_dataset, tmp_path, monkeypatch, capsys):
+    examples = library_examples()
+    assert len(examples) >= 2
+    # a copy laid out as make demo's output: the examples encode, which must not touch the
+    # session's shared dataset
+    demo = tmp_path / "demo_output"
+    shutil.copytree(city_dataset, demo / "dataset",
+                    ignore=shutil.ignore_patterns("encodings", "models", "evaluation"))
+    shutil.copytree(city_dataset.parent / "city", demo / "city",
+                    ignore=shutil.ignore_patterns("cache"))
+    monkeypatch.chdir(tmp_path)
+    for code in examples:
+        exec(compile(code, str(README), "exec"), {"__name__": "readme"})
+    printed = capsys.readouterr().out
+    recalls = re.findall(r"^(none|wnorm|pvalue) \{1: ([\d.]+), 5: ([\d.]+), 20: ([\d.]+)\}",
+                         printed, flags=re.M)
+    assert [r[0] for r in recalls] == ["none", "wnorm", "pvalue"], printed
+    # the per-location classifiers find places on this city (chance is a few percent)
+    assert all(float(r[3]) > 30 for r in recalls), printed
