@@ -63,7 +63,9 @@ class Runner:
 
     def scatter(self, obj: Any) -> Any:
         """A reference to ``obj`` on every worker (the object itself when inline)."""
-        return obj if self.inline else self.client.scatter(obj, broadcast=True)
+        # hash=False: a key of its own, so that releasing an earlier scatter of the same
+        # data (another step's) cannot cancel the work that holds this one
+        return obj if self.inline else self.client.scatter(obj, broadcast=True, hash=False)
 
     def map(self, fn: Callable, args_list: list[tuple], desc: str = "", progress: bool = False,
             on_result: Callable[[int, Any], None] | None = None) -> list:

@@ -22,7 +22,7 @@ def _lists(rng, n: int = 12) -> list[np.ndarray]:
 
 
 @pytest.mark.parametrize("method", ["bow50", "fv8"])
-def test_stored_encoder_encodes_bit_for_bit_like_the_fitted_one(tmp_path, method):
+def test_stored_encoder_encodes_like_the_fitted_one(tmp_path, method):
     warnings.filterwarnings("ignore")
     rng = np.random.default_rng(0)
     lists = _lists(rng)
@@ -34,9 +34,13 @@ def test_stored_encoder_encodes_bit_for_bit_like_the_fitted_one(tmp_path, method
     assert type(loaded) is type(encoder) and loaded.sift_ == {"max_keypoints": 500}
     new = _lists(np.random.default_rng(1), 3)
     a, b = encoder.encode(new), loaded.encode(new)
+    again = load_encoder(enc.folder).encode(new)
     if sp.issparse(a):
-        a, b = a.toarray(), b.toarray()
-    assert a.dtype == b.dtype and np.array_equal(a, b)
+        a, b, again = a.toarray(), b.toarray(), again.toarray()
+    assert a.dtype == b.dtype and np.array_equal(b, again)  # loading is deterministic
+    # BOW is bit for bit; FV within float32 rounding: scikit-learn's PCA leaves its
+    # components non-contiguous, stored ones are contiguous, and BLAS sums in another order
+    np.testing.assert_allclose(a, b, rtol=0, atol=0 if method.startswith("bow") else 1e-6)
     stored = enc.matrix()
     assert np.array_equal(stored.toarray() if sp.issparse(stored) else stored,
                           matrix.toarray() if sp.issparse(matrix) else matrix)
