@@ -455,9 +455,12 @@ def _parser_train(sub) -> None:
     p.add_argument("dataset", metavar="DATASET_OR_ENCODING")
     p.add_argument("--encoding", help="encoding name under DATASET/encodings (e.g. fv128)")
     p.add_argument("-o", "--output", help="model folder (default DATASET/models/ENCODING)")
-    p.add_argument("--C1", type=float, default=1.0, help="weight of the positives' loss")
-    p.add_argument("--C2", type=float, default=0.1, help="weight of the negatives' loss")
-    p.add_argument("--loss", default="squared_hinge", choices=_losses())
+    from perloc.learn.train import TrainConfig
+
+    defaults = TrainConfig()  # one set of defaults, the library's
+    p.add_argument("--C1", type=float, default=defaults.C1, help="weight of the positives' loss")
+    p.add_argument("--C2", type=float, default=defaults.C2, help="weight of the negatives' loss")
+    p.add_argument("--loss", default=defaults.loss, choices=_losses())
     p.add_argument("--negative-radius", type=float, default=200.0, metavar="M")
     p.add_argument("--negatives", type=int, default=500, help="hard negatives per image")
     p.add_argument("--positives", action=argparse.BooleanOptionalAction, default=None,

@@ -70,23 +70,17 @@ def image_positions(root: str | Path, names: list[str], csv_file: str | Path | N
         views = read_views(root)
         if views is not None:
             table = _positions_of_rows(views, root / VIEWS_TABLE)
-    out = np.zeros((len(names), 2))
-    for i, name in enumerate(names):
-        if name in table:
-            out[i] = table[name]
-            continue
-        try:
-            f = parse_file_name(Path(name).name)
-            out[i] = float(f["utm_east"]), float(f["utm_north"])
-        except (ValueError, KeyError):
-            raise PositionsError(f"{name}: no position (not in {csv_file or root / VIEWS_TABLE}"
-                                 " and not an @UTM@ file name)") from None
+    out = _by_name(names, table, ("utm_east", "utm_north"))
+    missing = np.flatnonzero(np.isnan(out[:, 0]))
+    if len(missing):
+        raise PositionsError(f"{names[missing[0]]}: no position (not in "
+                             f"{csv_file or root / VIEWS_TABLE} and not an @UTM@ file name)")
     return out
 
 
-def image_latlng(root: str | Path, names: list[str]) -> np.ndarray:
-    """(N, 2) lat/lng of ``names`` where known (views.csv or @UTM@ names), NaN elsewhere."""
-    table = {r["file"]: (float(r["lat"]), float(r["lng"])) for r in read_views(root) or []}
+def _by_name(names: list[str], table: dict[str, tuple[float, float]],
+             fields: tuple[str, str]) -> np.ndarray:
+    """(N, 2) ``table[name]``, else the two ``fields`` of an @UTM@ file name, else NaN."""
     out = np.full((len(names), 2), np.nan)
     for i, name in enumerate(names):
         if name in table:
@@ -94,7 +88,13 @@ def image_latlng(root: str | Path, names: list[str]) -> np.ndarray:
             continue
         try:
             f = parse_file_name(Path(name).name)
-            out[i] = float(f["lat"]), float(f["lng"])
+            out[i] = float(f[fields[0]]), float(f[fields[1]])
         except (ValueError, KeyError):
             pass
     return out
+
+
+def image_latlng(root: str | Path, names: list[str]) -> np.ndarray:
+    """(N, 2) lat/lng of ``names`` where known (views.csv or @UTM@ names), NaN elsewhere."""
+    table = {r["file"]: (float(r["lat"]), float(r["lng"])) for r in read_views(root) or []}
+    return _by_name(names, table, ("lat", "lng"))
