@@ -14,6 +14,7 @@ from perloc.cli import main
 from perloc.evaluate.recall import recall_at_k
 from perloc.evaluate.tune import grid_search
 from perloc.features.encoding import Encoding, read_matrix
+from perloc.io import write_npy
 from perloc.learn.model import ModelError, load_model
 from perloc.learn.train import train
 from tests.learn.conftest import SMALL_TRAIN
@@ -145,7 +146,8 @@ def test_bad_inputs_give_one_line_errors(city_dataset, tmp_path, capsys):
     image = sorted((city_dataset.parent / "city" / "queries").glob("*.jpg"))[0]
     fails(["query", str(model), str(image), "--calibration", "pvalue"], "without p-value")
     x = np.load(enc / "database.npy")
-    np.save(enc / "database.npy", x[::-1].copy())
+    # re-encoding replaces files atomically, so the model's hard links keep the old matrix
+    write_npy(enc / "database.npy", x[::-1].copy())
     # ... still answers photos with what it carries, but is not evaluated against the
     # queries of the changed encoding
     assert load_model(model).database.source is None
