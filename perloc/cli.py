@@ -273,6 +273,48 @@ def _cmd_query(args: argparse.Namespace) -> int:
     return 0
 
 
+def _localizer(args: argparse.Namespace):
+    from perloc.localize.localizer import LocalizeConfig, Localizer
+    from perloc.localize.matching import MatchConfig
+    from perloc.localize.pose import PoseConfig
+
+    config = LocalizeConfig(shortlist=args.shortlist, calibration=args.calibration,
+                            precision=getattr(args, "precision", 0.95),
+                            match=MatchConfig(ratio=args.ratio),
+                            pose=PoseConfig(fov=args.fov)).validate()
+    return Localizer(args.model, config, dataset=args.dataset)
+
+
+def _cmd_localize(args: argparse.Namespace) -> int:
+    import json
+
+    from perloc.localize.batch import localize_photos, read_photo
+
+    for photo in args.photos:  # every photo readable before the model is loaded
+        read_photo(photo)
+    answers = localize_photos(_localizer(args), args.photos, n_workers=args.workers,
+                              progress=len(args.photos) > 1 and not args.json)
+    if args.json:
+        print(json.dumps([a.to_json() for a in answers], indent=1))
+    else:
+        for a in answers:
+            print(a.line())
+    return 0
+
+
+def _cmd_fit_confidence(args: argparse.Namespace) -> int:
+    from perloc.localize.batch import fit_confidence
+    from perloc.localize.confidence import CONFIDENCE_FILE
+
+    loc = _localizer(args)
+    m = fit_confidence(loc, args.queries, n_workers=args.workers, progress=True)
+    t = m.threshold(0.95)
+    print(f"confidence map fitted on {m.fitted_on['count']} queries "
+          f"({m.fitted_on['right']} answered within {m.fitted_on['correct_radius']:g} m); "
+          f"threshold for precision 0.95: {t:.3f} -> {loc.model.folder / CONFIDENCE_FILE}")
+    return 0
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
     from perloc.evaluate.recall import results_markdown
@@ -355,7 +397,8 @@ def _encoders() -> list[str]:
 # library fields (ConfigError.field) -> the flags that set them
 FLAGS = {"C1": "--C1", "C2": "--C2", "loss": "--loss", "negatives.count": "--negatives",
          "negatives.radius": "--negative-radius", "pvalue_k": "--pvalue-k",
-         "calibration": "--calibration"}
+         "calibration": "--calibration", "shortlist": "--shortlist", "precision": "--precision",
+         "fov": "--fov", "ratio": "--ratio"}
 
 
 def _parser_cutout(sub) -> None:
@@ -495,6 +538,41 @@ def _parser_query(sub) -> None:
     p.set_defaults(func=_cmd_query)
 
 
+def _localize_options(p) -> None:
+    p.add_argument("--shortlist", type=int, default=50, metavar="K",
+                   help="database views verified (default 50)")
+    p.add_argument("--calibration", choices=_calibrations(),
+                   help="the shortlist's calibration (default: the model's)")
+    p.add_argument("--fov", type=float, metavar="DEG",
+                   help="the photos' horizontal field of view (default: estimated)")
+    p.add_argument("--ratio", type=float, default=0.85, help="Lowe's ratio test (default 0.85)")
+    p.add_argument("--dataset", help="the dataset with the features and depth (default: the "
+                                     "model's own)")
+    p.add_argument("--workers", type=int, default=0,
+                   help="Dask worker processes (default 0: in this process)")
+
+
+def _parser_localize(sub) -> None:
+    p = sub.add_parser("localize", help="where photos were taken, their heading, and how sure")
+    p.add_argument("model", help="a model folder from 'perloc train'")
+    p.add_argument("photos", nargs="+", metavar="PHOTO")
+    p.add_argument("--precision", type=float, default=0.95,
+                   help="answers below the probability threshold of this precision are "
+                        "'unknown' (default 0.95)")
+    p.add_argument("--json", action="store_true", help="the full evidence as JSON")
+    _localize_options(p)
+    p.set_defaults(func=_cmd_localize)
+
+
+def _parser_fit_confidence(sub) -> None:
+    p = sub.add_parser("fit-confidence",
+                       help="fit the localization probability on tuning queries")
+    p.add_argument("model", help="a model folder from 'perloc train'")
+    p.add_argument("queries", help="tuning queries: CSV with file, lat, lng")
+    _localize_options(p)
+    p.set_defaults(func=_cmd_fit_confidence)
+
+
 def _parser_evaluate(sub) -> None:
     p = sub.add_parser("evaluate", help="recall@K of every method on a set of queries")
     p.add_argument("models", nargs="+", metavar="MODEL",
@@ -576,6 +654,8 @@ def build_parser() -> argparse.ArgumentParser:
     _parser_encode(sub)
     _parser_train(sub)
     _parser_query(sub)
+    _parser_localize(sub)
+    _parser_fit_confidence(sub)
     _parser_evaluate(sub)
     _parser_import_positions(sub)
     _parser_report(sub)

@@ -81,31 +81,44 @@ def default_views(
     return [View(float(y), float(p), fov, size[0], size[1]) for p in pitches for y in yaws]
 
 
-def view_rays(view: View, relative_yaw: float | None = None) -> np.ndarray:
-    """Unit rays (height, width, 3) of a view in the panorama frame (x right, y fwd, z up).
-
-    ``relative_yaw`` is the yaw from the panorama's centre column (defaults to
-    ``view.yaw``, i.e. a panorama facing north).
-    """
+def view_rotation(view: View, relative_yaw: float | None = None) -> np.ndarray:
+    """The 3x3 rotation from a view's camera frame (x right, y forward, z up) to the
+    panorama frame; ``relative_yaw`` is the yaw from the panorama's centre column (defaults
+    to ``view.yaw``, i.e. a panorama facing north)."""
     yaw = math.radians(view.yaw if relative_yaw is None else relative_yaw)
     pitch, roll = math.radians(view.pitch), math.radians(view.roll)
-    f = view.focal
-    u = (np.arange(view.width, dtype=np.float64) - (view.width - 1) / 2) / f
-    v = ((view.height - 1) / 2 - np.arange(view.height, dtype=np.float64)) / f
-    # camera frame: x right, y forward (optical axis), z up
-    cam = np.empty((view.height, view.width, 3))
-    cam[..., 0] = u[None, :]
-    cam[..., 1] = 1.0
-    cam[..., 2] = v[:, None]
-    cam /= np.linalg.norm(cam, axis=-1, keepdims=True)
     cr, sr = math.cos(roll), math.sin(roll)
     cp, sp = math.cos(pitch), math.sin(pitch)
     cy, sy = math.cos(yaw), math.sin(yaw)
     roll_m = np.array([[cr, 0, sr], [0, 1, 0], [-sr, 0, cr]])  # about the optical axis
     pitch_m = np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])  # about x: forward tilts up
     yaw_m = np.array([[cy, sy, 0], [-sy, cy, 0], [0, 0, 1]])  # about z: clockwise from above
-    rotation = yaw_m @ pitch_m @ roll_m
-    return cam @ rotation.T
+    return yaw_m @ pitch_m @ roll_m
+
+
+def pixel_rays(view: View, x: np.ndarray, y: np.ndarray,
+               relative_yaw: float | None = None) -> np.ndarray:
+    """Unit rays (..., 3) in the panorama frame through pixel coordinates ``x``, ``y`` of a
+    view (pixel centres at integer coordinates, as OpenCV's keypoints)."""
+    f = view.focal
+    x, y = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(y, np.float64))
+    cam = np.empty((*x.shape, 3))
+    cam[..., 0] = (x - (view.width - 1) / 2) / f
+    cam[..., 1] = 1.0
+    cam[..., 2] = ((view.height - 1) / 2 - y) / f
+    cam /= np.linalg.norm(cam, axis=-1, keepdims=True)
+    return cam @ view_rotation(view, relative_yaw).T
+
+
+def view_rays(view: View, relative_yaw: float | None = None) -> np.ndarray:
+    """Unit rays (height, width, 3) of a view in the panorama frame (x right, y fwd, z up).
+
+    ``relative_yaw`` is the yaw from the panorama's centre column (defaults to
+    ``view.yaw``, i.e. a panorama facing north).
+    """
+    x = np.arange(view.width, dtype=np.float64)[None, :]
+    y = np.arange(view.height, dtype=np.float64)[:, None]
+    return pixel_rays(view, x, y, relative_yaw)
 
 
 @dataclass

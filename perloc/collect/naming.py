@@ -53,6 +53,12 @@ def to_utm(lat: float, lng: float) -> UTM:
     return UTM(float(east), float(north), zone, letter)
 
 
+def from_utm(east: float, north: float, zone: int, south: bool) -> tuple[float, float]:
+    """(lat, lng) of UTM metres in ``zone`` (of the southern hemisphere when ``south``)."""
+    lng, lat = _transformer(zone, south).transform(east, north, direction="INVERSE")
+    return float(lat), float(lng)
+
+
 def _coord(value: float, left: int, right: int) -> str:
     """``left`` integer digits (the sign counts as one), ``right`` decimals."""
     return f"{float(value):0={left + right + 1}.{right}f}"

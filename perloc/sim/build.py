@@ -74,18 +74,34 @@ def build_city(config: CityConfig, out: str | Path, n_queries: int = 0,
     first = min(city.nodes, key=lambda p: (city.nodes[p].capture, p))
     write_image(out / "preview.png", city.render(first, 2))
     if n_queries:
-        rows = []
-        queries = city.queries(n_queries, pano_width=query_pano_width)
-        for q in tqdm(queries, total=n_queries, desc="query photos", disable=not progress):
-            write_image(out / "queries" / f"{q.name}.jpg", q.image)
-            rows.append({"file": f"queries/{q.name}.jpg", "lat": f"{q.lat:.8f}",
-                         "lng": f"{q.lng:.8f}", "x": f"{q.x:.3f}", "y": f"{q.y:.3f}",
-                         "height": f"{q.height:.2f}", "yaw": f"{q.yaw:.2f}",
-                         "pitch": f"{q.pitch:.2f}", "roll": f"{q.roll:.2f}",
-                         "fov": f"{q.fov:.2f}", "condition": q.condition, "date": q.date,
-                         "occluded": int(q.occluded)})
-        atomic_write_text(out / "queries.csv", _csv(rows))
+        write_queries(city, out, n_queries, query_pano_width=query_pano_width,
+                      progress=progress)
     return city
+
+
+def write_queries(city: City, out: str | Path, n: int, folder: str = "queries",
+                  stream: int = 5, query_pano_width: int = 4096, size: tuple[int, int] = (640, 480),
+                  progress: bool = True) -> Path:
+    """Render ``n`` query photos of ``city`` into ``out/folder/`` and their truth into
+    ``out/folder.csv`` (file, position, yaw, pitch, roll, fov, condition); its path.
+
+    ``stream`` 5 gives the reported queries; other streams give other photos of the same
+    city, e.g. tuning queries for settings and confidence maps.
+    """
+    out = Path(out)
+    rows = []
+    prefix = "query" if folder == "queries" else folder.rstrip("s")
+    photos = city.queries(n, size=size, pano_width=query_pano_width, stream=stream,
+                          prefix=prefix)
+    for q in tqdm(photos, total=n, desc=f"{prefix} photos", disable=not progress):
+        write_image(out / folder / f"{q.name}.jpg", q.image)
+        rows.append({"file": f"{folder}/{q.name}.jpg", "lat": f"{q.lat:.8f}",
+                     "lng": f"{q.lng:.8f}", "x": f"{q.x:.3f}", "y": f"{q.y:.3f}",
+                     "height": f"{q.height:.2f}", "yaw": f"{q.yaw:.2f}",
+                     "pitch": f"{q.pitch:.2f}", "roll": f"{q.roll:.2f}",
+                     "fov": f"{q.fov:.2f}", "condition": q.condition, "date": q.date,
+                     "occluded": int(q.occluded)})
+    return atomic_write_text(out / f"{folder}.csv", _csv(rows))
 
 
 def load_city(source: str | Path) -> tuple[City, Path | None]:

@@ -538,13 +538,15 @@ class City:
         return depth_model(scene, np.array([node.x, node.y, CAMERA_HEIGHT]), node.heading)
 
     def queries(self, n: int, size: tuple[int, int] = (640, 480),
-                pano_width: int = 4096) -> Iterator[QueryPhoto]:
+                pano_width: int = 4096, stream: int = 5,
+                prefix: str = "query") -> Iterator[QueryPhoto]:
         """``n`` query photos from the sidewalks at conditions the database never saw.
 
-        A generator: each photo is rendered when it is asked for.
+        A generator: each photo is rendered when it is asked for. Another ``stream`` gives
+        other photos of the same city (tuning queries apart from the reported ones).
         """
         c = self.config
-        rng = np.random.default_rng([c.seed, 5])
+        rng = np.random.default_rng([c.seed, stream])
         segments = self._segments()
         conditions = list(QUERY_CONDITIONS)
         for q in range(n):
@@ -578,7 +580,7 @@ class City:
             view = View(yaw, pitch, fov, size[0], size[1], roll)
             photo = CutoutPlan(pano_width, pano_width // 2).cut_image(image, 0.0, view)
             lat, lng = self.to_latlng(x, y)
-            yield QueryPhoto(f"query_{q:04d}", photo, x, y, z, lat, lng, yaw, pitch, roll,
+            yield QueryPhoto(f"{prefix}_{q:04d}", photo, x, y, z, lat, lng, yaw, pitch, roll,
                              fov, condition, "2025-01", occluded)
 
 

@@ -115,6 +115,21 @@ def test_faults_give_the_identical_dataset_and_a_slower_pace(reference, crawl_se
     assert len(after) < len(before)
 
 
+def _wait_for_crawl_state(path, proc, timeout: float = 60.0) -> None:
+    """Until the crawler has written its state (its tables), so that a kill interrupts a
+    crawl, not Python's start-up."""
+    end = time.time() + timeout
+    while time.time() < end and proc.poll() is None:
+        if path.is_file():
+            try:
+                with sqlite3.connect(path) as db:
+                    if db.execute("SELECT name FROM sqlite_master WHERE name='panos'").fetchone():
+                        return
+            except sqlite3.Error:
+                pass
+        time.sleep(0.05)
+
+
 def test_kill_minus_9_three_times_then_resume_gives_the_same_dataset(reference, crawl_server,
                                                                      crawl_city, tmp_path):
     out = tmp_path / "killed"
@@ -127,6 +142,7 @@ def test_kill_minus_9_three_times_then_resume_gives_the_same_dataset(reference, 
             ["collect", "--resume", str(out)]
         proc = subprocess.Popen(cmd + args, env=env, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
+        _wait_for_crawl_state(out / "crawl_state.sqlite", proc)  # a loaded machine starts late
         time.sleep(rng.uniform(1.0, 2.5))
         proc.send_signal(signal.SIGKILL)
         proc.wait()

@@ -1,0 +1,127 @@
+"""The probability that an answer is right, from its evidence.
+
+A logistic regression on a few evidence features of each answer (inliers of the
+pooled pose, of the best view and of the best competing place, how many views
+of the place agree, the calibrated retrieval score, how concentrated the
+shortlist is around the answer), fitted on tuning queries whose true positions
+are known. Logistic rather than isotonic: isotonic regression maps one score
+and needs many samples per step; the evidence is several numbers and the tuning
+sets are a few hundred photos, where a monotone staircase overfits and its
+flat steps tie many answers at one probability (bad for a precision threshold).
+The map's reliability is checked on held-out queries (ECE, reliability diagram)
+by ``perloc evaluate --localize``.
+
+The fitted map is stored next to the model (``confidence.json``) with what it
+was fitted on, and the tuning queries' probabilities and outcomes, from which a
+threshold for any target precision is read.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from sklearn.linear_model import LogisticRegression
+
+from perloc.errors import PerlocError
+from perloc.io import atomic_write_json
+
+EVIDENCE = ("pose_inliers", "best_inliers", "other_place_inliers", "supporting_views",
+            "top_score", "best_score", "shortlist_agreement", "shortlist_spread")
+CONFIDENCE_FILE = "confidence.json"
+FORMAT = "perloc-confidence"
+
+
+class ConfidenceError(PerlocError):
+    """A confidence map that cannot be fitted or used."""
+
+
+def evidence_vector(evidence: dict[str, float]) -> np.ndarray:
+    """The features of one answer in the order of :data:`EVIDENCE` (log-counts)."""
+    v = np.array([float(evidence.get(k, 0.0)) for k in EVIDENCE], np.float64)
+    for i, k in enumerate(EVIDENCE):
+        if k.endswith("inliers") or k in ("supporting_views", "shortlist_spread"):
+            v[i] = np.log1p(max(v[i], 0.0))
+    return v
+
+
+@dataclass
+class ConfidenceMap:
+    """sklearn-style: ``fit(evidence rows, correct) -> self``, ``predict_proba(rows)``."""
+
+    C: float = 1.0
+    fitted_on: dict = field(default_factory=dict)
+    # 90th percentile of the position error of right tuning answers, by position source
+    radius: dict = field(default_factory=dict)
+
+    def fit(self, X: np.ndarray, y: np.ndarray) -> ConfidenceMap:  # noqa: N803 - sklearn
+        X, y = np.asarray(X, np.float64), np.asarray(y, bool)  # noqa: N806
+        if len(y) < 10 or y.all() or not y.any():
+            raise ConfidenceError(
+                f"{len(y)} tuning answers, {int(y.sum())} right: the confidence map needs at "
+                "least 10, with both right and wrong ones")
+        self.mean_ = X.mean(axis=0)
+        self.scale_ = np.where(X.std(axis=0) > 1e-9, X.std(axis=0), 1.0)
+        lr = LogisticRegression(C=self.C, max_iter=1000)
+        lr.fit((X - self.mean_) / self.scale_, y)
+        self.coef_ = lr.coef_.ravel().copy()
+        self.intercept_ = float(lr.intercept_[0])
+        self.tuning_probability_ = self.predict_proba(X)
+        self.tuning_correct_ = y.copy()
+        return self
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:  # noqa: N803
+        """P(answer within the correct radius) of each evidence row."""
+        z = ((np.atleast_2d(X) - self.mean_) / self.scale_) @ self.coef_ + self.intercept_
+        return 1.0 / (1.0 + np.exp(-z))
+
+    def threshold(self, precision: float) -> float:
+        """The lowest probability whose answers, on the tuning queries, are right at least
+        ``precision`` of the time (answers at or above it are given); above 1 when no
+        threshold reaches it."""
+        if not 0 < precision <= 1:
+            raise ConfidenceError(f"precision {precision}: must be in (0, 1]")
+        p, y = self.tuning_probability_, self.tuning_correct_
+        order = np.argsort(-p, kind="stable")
+        hits = np.cumsum(y[order])
+        prec = hits / np.arange(1, len(p) + 1)
+        # a threshold must not split tied probabilities: use the last of each tie
+        last = np.r_[p[order][1:] != p[order][:-1], True]
+        ok = np.flatnonzero((prec >= precision) & last)
+        return float(p[order][ok[-1]]) if len(ok) else 1.0 + 1e-9
+
+    def to_json(self) -> dict:
+        return {"format": FORMAT, "version": 1, "evidence": list(EVIDENCE), "C": self.C,
+                "mean": self.mean_.tolist(), "scale": self.scale_.tolist(),
+                "coef": self.coef_.tolist(), "intercept": self.intercept_,
+                "tuning_probability": self.tuning_probability_.tolist(),
+                "tuning_correct": self.tuning_correct_.astype(int).tolist(),
+                "fitted_on": self.fitted_on, "radius": self.radius}
+
+    @classmethod
+    def from_json(cls, d: dict, source: str = "confidence map") -> ConfidenceMap:
+        if d.get("format") != FORMAT or d.get("evidence") != list(EVIDENCE):
+            raise ConfidenceError(f"{source}: not a confidence map of this perloc; refit it "
+                                  "with 'perloc fit-confidence'")
+        m = cls(C=float(d["C"]), fitted_on=d.get("fitted_on", {}), radius=d.get("radius", {}))
+        m.mean_ = np.asarray(d["mean"], np.float64)
+        m.scale_ = np.asarray(d["scale"], np.float64)
+        m.coef_ = np.asarray(d["coef"], np.float64)
+        m.intercept_ = float(d["intercept"])
+        m.tuning_probability_ = np.asarray(d["tuning_probability"], np.float64)
+        m.tuning_correct_ = np.asarray(d["tuning_correct"], bool)
+        return m
+
+    def save(self, path: str | Path) -> Path:
+        return atomic_write_json(path, self.to_json())
+
+    @classmethod
+    def load(cls, path: str | Path) -> ConfidenceMap:
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise ConfidenceError(f"{path}: not a readable confidence map ({exc})") from None
+        return cls.from_json(d, str(path))

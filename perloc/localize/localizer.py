@@ -1,0 +1,444 @@
+"""``perloc localize``: where a photo was taken, which way it looks, and how sure.
+
+For one photo (thesis' classifiers first, geometry second):
+
+1. **Shortlist**: rootSIFT of the photo, encoded as the model's database, scored by
+   its classifiers and calibration; the top ``shortlist`` database views.
+2. **Verification**: the photo's descriptors matched to each candidate's stored
+   features (faiss nearest neighbours, ratio test, mutual check); each candidate's
+   keypoints get 3D points from its panorama's depth model
+   (:mod:`perloc.localize.geometry`) and the matches are verified by an absolute
+   pose with LO-RANSAC (pycolmap). Views without depth are verified 2D-2D (OpenCV
+   USAC) and give their panorama's position instead of a pose.
+3. **Pose**: the verified views of the best place (within ``place_radius`` of the
+   best-verified view) pool their inlier matches into one pose: position,
+   heading, pitch and the focal length.
+4. **Confidence**: evidence features of the answer mapped to the probability that
+   it is within ``correct_radius`` metres (:mod:`perloc.localize.confidence`);
+   below the threshold of the target precision the verdict is ``unknown``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import faiss
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from perloc.collect.naming import from_utm, utm_zone
+from perloc.errors import PerlocError
+from perloc.features.sift import SiftConfig, extract
+from perloc.features.store import FeatureStore, FeatureStoreError
+from perloc.io import file_digest
+from perloc.layout import FEATURES, MANIFEST
+from perloc.learn.model import Model, load_model
+from perloc.localize.confidence import (
+    CONFIDENCE_FILE,
+    ConfidenceMap,
+    evidence_vector,
+)
+from perloc.localize.geometry import DatasetGeometry, GeometryError
+from perloc.localize.matching import MatchConfig, match_descriptors
+from perloc.localize.pose import Pose, PoseConfig, estimate_pose, verify_2d
+
+UNKNOWN, KNOWN = "unknown", "known"
+
+
+class LocalizeError(PerlocError):
+    """A model, dataset or setting that cannot localize photos."""
+
+
+@dataclass(frozen=True)
+class LocalizeConfig:
+    shortlist: int = 50  # top database views verified
+    calibration: str | None = None  # the model's default
+    query_features: int = 2000  # strongest query keypoints matched
+    database_features: int = 1000  # strongest keypoints of each candidate matched
+    match: MatchConfig = MatchConfig()
+    # "fundamental": each candidate verified 2D-2D (OpenCV USAC), one pose per place;
+    # "pose": an absolute pose (pycolmap) for every candidate, ~30x slower with an unknown
+    # focal length (COLMAP samples focal lengths)
+    verification: str = "fundamental"
+    verify_error: float = 3.0  # pixels, the 2D-2D threshold
+    pose: PoseConfig = PoseConfig()
+    place_radius: float = 25.0  # verified views this close to the best one are one place
+    pooled_views: int = 8  # at most this many views pool their matches into the pose
+    places: int = 3  # the best places (by 2D-2D inliers) that get a pose to compare
+    correct_radius: float = 20.0  # what the probability is about
+    precision: float = 0.95  # the target precision of "known" answers
+    min_features: int = 20  # fewer query keypoints: "unknown" without trying
+
+    def validate(self) -> LocalizeConfig:
+        from perloc.errors import ConfigError
+
+        if self.shortlist < 1:
+            raise ConfigError("shortlist", self.shortlist, "must be at least 1")
+        if not 0 < self.precision <= 1:
+            raise ConfigError("precision", self.precision, "must be in (0, 1]")
+        if self.pose.fov is not None and not 0 < self.pose.fov < 180:
+            raise ConfigError("fov", self.pose.fov, "must be in (0, 180) degrees")
+        if self.verification not in ("fundamental", "pose"):
+            raise ConfigError("verification", self.verification, "must be fundamental or pose")
+        if not 0 < self.match.ratio <= 1:
+            raise ConfigError("ratio", self.match.ratio, "must be in (0, 1]")
+        return self
+
+
+@dataclass
+class Support:
+    """One shortlisted view and what verified it."""
+
+    image: str
+    retrieval_rank: int  # 1-based, in the shortlist
+    score: float  # calibrated retrieval score
+    matches: int  # tentative matches
+    inliers: int  # geometrically verified matches
+    lat: float
+    lng: float
+
+
+@dataclass
+class Localization:
+    """The answer for one photo: a position and heading with a probability, or unknown."""
+
+    photo: str
+    verdict: str  # "known" or "unknown"
+    reason: str  # why unknown, or how the position was found
+    lat: float | None = None
+    lng: float | None = None
+    heading: float | None = None  # degrees clockwise from north
+    pitch: float | None = None
+    error_radius: float | None = None  # metres
+    probability: float | None = None  # P(within correct_radius); None without a map
+    position_source: str = "none"  # "pose", "view" or "none"
+    best_view: str | None = None
+    focal: float | None = None  # pixels, estimated or given
+    east: float | None = None  # UTM metres
+    north: float | None = None
+    evidence: dict[str, float] = field(default_factory=dict)
+    supports: list[Support] = field(default_factory=list)  # verified views, best first
+    ranking: list[int] = field(default_factory=list)  # database indices after verification
+    shortlist: list[int] = field(default_factory=list)  # database indices before
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+    # the best view's inlier matches (query and database pixels), to draw them
+    inlier_query_xy: list = field(default_factory=list)
+    inlier_database_xy: list = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        for internal in ("ranking", "shortlist", "east", "north", "inlier_query_xy",
+                         "inlier_database_xy"):
+            d.pop(internal)
+        return d
+
+    def line(self) -> str:
+        """One line: position, heading, radius, probability, verdict, best view."""
+        p = "-" if self.probability is None else f"{self.probability:.3f}"
+        if self.lat is None:
+            return f"{self.photo}  {self.verdict}  p={p}  ({self.reason})"
+        return (f"{self.photo}  {self.lat:.7f},{self.lng:.7f}  heading {self.heading:.1f}  "
+                f"±{self.error_radius:.1f} m  p={p}  {self.verdict}  {self.best_view}"
+                + ("" if self.verdict == KNOWN else f"  ({self.reason})"))
+
+
+@dataclass
+class _Candidate:
+    index: int
+    rank: int
+    score: float
+    name: str
+    query_xy: np.ndarray  # (M, 2) matched query keypoints
+    database_xy: np.ndarray  # (M, 2) the candidate's matched keypoints
+    world: np.ndarray | None  # (M, 3) their 3D points (None: no depth)
+    inliers: np.ndarray  # (M,) bool
+    matches: int = 0
+
+    @property
+    def n_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+
+def _utm_of(lat: float, lng: float) -> tuple[int, bool]:
+    return utm_zone(lat, lng)[0], lat < 0
+
+
+class Localizer:
+    """A trained model with its dataset's features and depth, loaded once.
+
+    >>> loc = Localizer("demo_output/models/fv128")
+    >>> answer = loc.localize(cv2.imread("photo.jpg"))
+    >>> answer.lat, answer.lng, answer.heading, answer.probability, answer.verdict
+    """
+
+    def __init__(self, model: Model | str | Path, config: LocalizeConfig = LocalizeConfig(),
+                 dataset: str | Path | None = None,
+                 confidence: ConfidenceMap | str | Path | None = None) -> None:
+        self.config = config.validate()
+        self.model = model if isinstance(model, Model) else load_model(model)
+        db = self.model.database
+        if db.kind == "import":
+            raise LocalizeError(f"{db.encoding.folder}: imported descriptors have no encoder "
+                                "and no local features to verify with")
+        root = Path(dataset) if dataset is not None else db.dataset
+        if root is None:
+            raise LocalizeError(f"{self.model.folder}: its dataset is out of reach (the model "
+                                "was moved); give it with --dataset")
+        self.dataset = root
+        if not (root / FEATURES).is_file():
+            raise LocalizeError(f"{root}: no local features ({FEATURES}); run 'perloc "
+                                "features' on the dataset")
+        self.features = FeatureStore(root / FEATURES)
+        self.encoder = db.encoding.encoder()
+        self.sift = SiftConfig.from_json(self.encoder.sift_ or {})
+        try:
+            self.geometry = DatasetGeometry(root)
+        except GeometryError:
+            self.geometry = None  # a folder of images: positions from names, no depth
+        self.has_depth = self.geometry is not None and self.geometry.has_depth
+        self.latlng = self.model.latlng(np.arange(len(db)))
+        self.positions = np.asarray(db.positions, np.float64)
+        self.confidence = self._confidence(confidence)
+        self._threshold = (self.confidence.threshold(self.config.precision)
+                           if self.confidence is not None else None)
+        finite = np.isfinite(self.latlng).all(axis=1)
+        if finite.any():
+            lat, lng = self.latlng[np.flatnonzero(finite)[0]]
+            self._zone = _utm_of(float(lat), float(lng))
+        else:
+            self._zone = None
+
+    def _confidence(self, confidence) -> ConfidenceMap | None:
+        if isinstance(confidence, ConfidenceMap):
+            return confidence
+        path = Path(confidence) if confidence is not None else \
+            (self.model.folder / CONFIDENCE_FILE if self.model.folder else None)
+        if path is None or not path.is_file():
+            if confidence is not None:
+                raise LocalizeError(f"{path}: no such confidence map")
+            return None
+        m = ConfidenceMap.load(path)
+        if m.fitted_on.get("model_checksum") not in (None, self.model_checksum):
+            raise LocalizeError(f"{path}: fitted for another model (it was retrained); refit "
+                                "it with 'perloc fit-confidence'")
+        return m
+
+    @property
+    def model_checksum(self) -> str:
+        """The digest of the model's manifest, which holds the digests of all its files."""
+        return file_digest(self.model.folder / MANIFEST) if self.model.folder else ""
+
+    def with_config(self, **changes) -> Localizer:
+        """The same loaded model with other settings (``precision``, ``shortlist``...)."""
+        other = object.__new__(Localizer)
+        other.__dict__.update(self.__dict__)
+        other.config = replace(self.config, **changes).validate()
+        other._threshold = (self.confidence.threshold(other.config.precision)
+                            if self.confidence is not None else None)
+        return other
+
+    # -- the steps ----------------------------------------------------------------
+
+    def _latlng_of(self, east: float, north: float) -> tuple[float, float]:
+        if self._zone is None:
+            return float("nan"), float("nan")
+        return from_utm(east, north, *self._zone)
+
+    def _origin(self, index: int) -> tuple[float, float, float]:
+        placement = self.geometry.placement(self.model.database.names[index]) \
+            if self.geometry is not None else None
+        if placement is not None:
+            return placement.east, placement.north, placement.elevation
+        e, n = self.positions[index]
+        return float(e), float(n), 0.0
+
+    def _candidate(self, index: int, rank: int, score: float, qxy: np.ndarray,
+                   qdesc: np.ndarray, origin: tuple[float, float, float],
+                   size: tuple[int, int]) -> _Candidate:
+        name = self.model.database.names[index]
+        try:
+            kps, desc = self.features.get(name)
+        except FeatureStoreError:
+            kps, desc = np.zeros((0, 4), np.float32), np.zeros((0, 128), np.float32)
+        m = self.config.database_features
+        kps, desc = kps[:m], desc[:m]
+        pairs = match_descriptors(qdesc, desc, self.config.match)
+        cand = _Candidate(index, rank, score, name, qxy[pairs[:, 0]], kps[pairs[:, 1], :2],
+                          None, np.zeros(len(pairs), bool), len(pairs))
+        if len(pairs) < self.config.pose.min_inliers:
+            return cand
+        world = (self.geometry.world_points(name, cand.database_xy, origin)
+                 if self.has_depth else None)
+        if world is not None and self.config.verification == "pose":
+            ok = np.isfinite(world).all(axis=1)
+            cand.query_xy, cand.database_xy = cand.query_xy[ok], cand.database_xy[ok]
+            cand.world = world[ok]
+            cand.inliers = np.zeros(int(ok.sum()), bool)
+            pose = estimate_pose(cand.query_xy, cand.world, *size, self.config.pose)
+            if pose is not None:
+                cand.inliers = pose.inliers
+        else:
+            # 2D-2D: needs no focal length, so it is fast; the pose comes once per place
+            cand.world = world
+            inliers = verify_2d(cand.query_xy, cand.database_xy,
+                                max_error=self.config.verify_error,
+                                min_inliers=self.config.pose.min_inliers)
+            if inliers is not None:
+                cand.inliers = inliers
+        return cand
+
+    def localize(self, image: np.ndarray, photo: str = "photo") -> Localization:
+        """The answer for one photo (a BGR or gray array), on one core: photos run in
+        parallel on Dask workers (:func:`perloc.localize.batch.localize_photos`), and
+        OpenMP threads would fight over the cores for matrices this small (7x slower)."""
+        threads = faiss.omp_get_max_threads()
+        faiss.omp_set_num_threads(1)
+        try:
+            with threadpool_limits(1):
+                return self._localize(image, photo)
+        finally:
+            faiss.omp_set_num_threads(threads)
+
+    def _localize(self, image: np.ndarray, photo: str) -> Localization:
+        cfg = self.config
+        timings: dict[str, float] = {}
+        t = time.perf_counter()
+        kps, desc = extract(image, self.sift)
+        timings["features"] = time.perf_counter() - t
+        if len(kps) < cfg.min_features:
+            return Localization(photo, UNKNOWN, f"too few features ({len(kps)} keypoints, "
+                                f"needs {cfg.min_features})", timings=timings)
+        t = time.perf_counter()
+        row = self.encoder.encode([desc])
+        idx, scores = self.model.query(row, top=cfg.shortlist, calibration=cfg.calibration)
+        idx, scores = idx[0], scores[0]
+        timings["shortlist"] = time.perf_counter() - t
+        t = time.perf_counter()
+        qxy, qdesc = kps[: cfg.query_features, :2], desc[: cfg.query_features]
+        size = (image.shape[1], image.shape[0])
+        origin = self._origin(int(idx[0]))
+        cands = [self._candidate(int(j), r + 1, float(s), qxy, qdesc, origin, size)
+                 for r, (j, s) in enumerate(zip(idx, scores, strict=True))]
+        timings["verification"] = time.perf_counter() - t
+        t = time.perf_counter()
+        answer = self._answer(photo, cands, scores, origin, size)
+        timings["pose"] = time.perf_counter() - t
+        answer.timings = {**timings, **answer.timings}
+        return answer
+
+    def _answer(self, photo: str, cands: list[_Candidate], scores: np.ndarray,
+                origin: tuple[float, float, float], size: tuple[int, int]) -> Localization:
+        cfg = self.config
+        order = sorted(cands, key=lambda c: (-c.n_inliers, c.rank))
+        ranking = [c.index for c in order]
+        verified = [c for c in order if c.n_inliers >= cfg.pose.min_inliers]
+        pos = self.positions
+        evidence = dict.fromkeys(("pose_inliers", "best_inliers", "other_place_inliers",
+                                  "supporting_views", "best_score"), 0.0)
+        evidence["top_score"] = float(scores[0])
+        evidence["second_score"] = float(scores[1]) if len(scores) > 1 else float("nan")
+        shortlist = [c.index for c in cands]
+        if not verified:
+            answer = Localization(photo, UNKNOWN, "no shortlisted view verified "
+                                  f"(at least {cfg.pose.min_inliers} inliers)",
+                                  ranking=ranking, shortlist=shortlist)
+            centre = pos[cands[0].index]
+            evidence.update(self._spread(cands, centre))
+            answer.evidence = evidence
+            return self._decide(answer)
+        # places: verified views grouped around the best-verified view not yet grouped
+        places: list[list[_Candidate]] = []
+        for c in verified:
+            for place in places:
+                if np.hypot(*(pos[c.index] - pos[place[0].index])) <= cfg.place_radius:
+                    place.append(c)
+                    break
+            else:
+                places.append([c])
+        # the best few places each get a pooled pose; the one with most pose inliers wins
+        scored = []
+        for place in places[: cfg.places]:
+            pose = self._place_pose(place[: cfg.pooled_views], size)
+            support = pose.n_inliers if pose is not None else 0
+            scored.append((support, sum(c.n_inliers for c in place), place, pose))
+        scored.sort(key=lambda t: (-t[0], -t[1]))
+        _, _, place, pose = scored[0]
+        best = place[0]
+        others = [c for c in verified if c not in place]
+        ranking = [c.index for c in place] + [c.index for c in order if c not in place]
+        east, north = (float(v) for v in pos[best.index])
+        placement = self.geometry.placement(best.name) if self.geometry is not None else None
+        heading = placement.view.yaw if placement is not None else float("nan")
+        pitch = placement.view.pitch if placement is not None else float("nan")
+        source, focal = "view", None
+        if pose is not None:
+            c = pose.centre
+            # a pose far from the views that support it is a wrong solution: keep the view
+            if np.hypot(c[0] + origin[0] - east, c[1] + origin[1] - north) <= 2 * cfg.place_radius:
+                east, north = float(c[0] + origin[0]), float(c[1] + origin[1])
+                heading, pitch, focal, source = pose.heading, pose.pitch, pose.focal, "pose"
+        group = place[: cfg.pooled_views]
+        near = place
+        far = [max(others, key=lambda c: c.n_inliers)] if others else []
+        second_place = scored[1][0] if len(scored) > 1 else 0
+        lat, lng = self._latlng_of(east, north)
+        evidence.update({
+            "pose_inliers": float(pose.n_inliers if pose is not None else 0),
+            "best_inliers": float(best.n_inliers),
+            "other_place_inliers": float(max(second_place, far[0].n_inliers if far else 0)),
+            "supporting_views": float(len(near)),
+            "best_score": float(best.score),
+        })
+        evidence.update(self._spread(cands, np.array([east, north])))
+        supports = [Support(c.name, c.rank, c.score, c.matches, c.n_inliers,
+                            float(self.latlng[c.index, 0]), float(self.latlng[c.index, 1]))
+                    for c in verified]
+        reason = (f"pose from {int(evidence['pose_inliers'])} inliers of {len(group)} views"
+                  if source == "pose" else
+                  "position of the best-verified view" + ("" if self.has_depth else
+                                                          " (the dataset has no depth)"))
+        radius = (self.confidence.radius.get(source) if self.confidence is not None else None)
+        if radius is None:
+            radius = 2.0 if source == "pose" else cfg.place_radius
+        answer = Localization(photo, KNOWN, reason, lat, lng, float(heading), float(pitch),
+                              float(radius), None, source, best.name, focal, east, north,
+                              evidence, supports, ranking, shortlist,
+                              inlier_query_xy=best.query_xy[best.inliers].tolist(),
+                              inlier_database_xy=best.database_xy[best.inliers].tolist())
+        return self._decide(answer)
+
+    def _place_pose(self, group: list[_Candidate], size: tuple[int, int]) -> Pose | None:
+        """One pose from the verified matches of a place's views (None without depth)."""
+        if group[0].world is None:
+            return None
+        keep = [c.inliers & np.isfinite(c.world).all(axis=1) for c in group]
+        qxy = np.concatenate([c.query_xy[k] for c, k in zip(group, keep, strict=True)])
+        world = np.concatenate([c.world[k] for c, k in zip(group, keep, strict=True)])
+        return estimate_pose(qxy, world, *size, self.config.pose)
+
+    def _spread(self, cands: list[_Candidate], centre: np.ndarray) -> dict[str, float]:
+        """How the top-10 shortlist gathers around ``centre`` (SUE-like spatial evidence)."""
+        top = np.array([self.positions[c.index] for c in cands[:10]])
+        d = np.hypot(*(top - centre).T)
+        return {"shortlist_agreement": float(np.mean(d <= self.config.place_radius)),
+                "shortlist_spread": float(np.median(d))}
+
+    def _decide(self, answer: Localization) -> Localization:
+        if self.confidence is None:
+            if answer.verdict == KNOWN:
+                answer.reason += "; no confidence map (run 'perloc fit-confidence')"
+            return answer
+        p = float(self.confidence.predict_proba(evidence_vector(answer.evidence))[0])
+        answer.probability = p
+        if answer.verdict == KNOWN and p < self._threshold:
+            answer.verdict = UNKNOWN
+            answer.reason = (f"probability {p:.2f} below {self._threshold:.2f}, the threshold "
+                             f"for precision {self.config.precision:g}")
+        return answer
+
+
+def angle_difference(a: float, b: float) -> float:
+    """The absolute difference of two compass angles, degrees in [0, 180]."""
+    return abs((a - b + 180.0) % 360.0 - 180.0)

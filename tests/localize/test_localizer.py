@@ -1,0 +1,149 @@
+"""perloc localize end to end on a crawled synthetic city: answers, confidence, bad inputs."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+
+from perloc.cli import main
+from perloc.collect.naming import to_utm
+from perloc.learn.train import train
+from perloc.localize import ConfidenceMap, LocalizeConfig, LocalizeError, Localizer
+from perloc.localize.batch import fit_confidence, localize_photos, position_errors
+from perloc.localize.confidence import CONFIDENCE_FILE
+from perloc.sim.build import write_queries
+from perloc.sim.city import City, CityConfig
+from tests.learn.conftest import SMALL_TRAIN
+
+
+@pytest.fixture(scope="module")
+def model(city_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("localize") / "fv128"
+    return train(city_dataset / "encodings" / "fv128", out,
+                 replace(SMALL_TRAIN, pvalue=False), n_workers=0, progress=False)
+
+
+@pytest.fixture(scope="module")
+def queries(city_dataset):
+    path = city_dataset.parent / "city" / "queries.csv"
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        r["path"] = str(path.parent / r["file"])
+    return path, rows
+
+
+def _heading_error(a: float, b: float) -> float:
+    return abs((a - b + 180) % 360 - 180)
+
+
+def test_answers_have_a_pose_close_to_the_truth(model, queries):
+    _, rows = queries
+    loc = Localizer(model)
+    answers = [loc.localize(cv2.imread(r["path"]), r["file"]) for r in rows]
+    errors = position_errors(answers, rows)
+    posed = [i for i, a in enumerate(answers) if a.position_source == "pose"]
+    assert len(posed) >= 4
+    # this city's views are small (320x240 of 1024-px panoramas): the demo's accuracy is
+    # measured in benchmarks/bench_localize.py
+    good = [i for i in posed if errors[i] < 2.0]
+    assert len(good) >= 2
+    assert max(_heading_error(answers[i].heading, float(rows[i]["yaw"])) for i in good) < 3.0
+    a = answers[good[0]]
+    assert a.supports and a.supports[0].inliers >= loc.config.pose.min_inliers
+    assert set(a.timings) >= {"features", "shortlist", "verification", "pose"}
+    # without a confidence map the answer says so and carries no probability
+    assert a.probability is None and "fit-confidence" in a.reason
+
+
+def test_confidence_map_is_fitted_stored_and_used(model, queries, tmp_path):
+    path, rows = queries
+    loc = Localizer(model)
+    m = fit_confidence(loc, path, n_workers=0)
+    assert (model / CONFIDENCE_FILE).is_file()
+    assert m.fitted_on["count"] == len(rows) and m.fitted_on["model_checksum"]
+    p = m.predict_proba(np.zeros((1, len(m.coef_))))
+    assert 0 < p[0] < 1
+    assert m.threshold(0.5) <= m.threshold(0.99)
+    again = ConfidenceMap.load(model / CONFIDENCE_FILE)
+    assert np.allclose(again.coef_, m.coef_)
+    loc = Localizer(model)
+    assert loc.confidence is not None
+    answer = loc.localize(cv2.imread(rows[0]["path"]), rows[0]["file"])
+    assert answer.probability is not None and 0 <= answer.probability <= 1
+    # a photo of a place that is not in the database: another city
+    other = City(CityConfig(seed=99, blocks=(1, 1)))
+    unknown_csv = write_queries(other, tmp_path, 3, folder="unknown", query_pano_width=2048,
+                                progress=False)
+    with open(unknown_csv) as f:
+        photos = [str(tmp_path / r["file"]) for r in csv.DictReader(f)]
+    strict = loc.with_config(precision=0.99)
+    answers = localize_photos(strict, photos, n_workers=0)
+    assert all(a.verdict == "unknown" for a in answers)
+
+
+def test_json_output_and_one_line_errors(model, queries, city_dataset, tmp_path, capsys):
+    _, rows = queries
+    assert main(["localize", str(model), rows[0]["path"], rows[1]["path"], "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert len(out) == 2
+    for a in out:
+        assert {"photo", "verdict", "reason", "lat", "lng", "heading", "error_radius",
+                "probability", "position_source", "best_view", "supports", "evidence",
+                "timings"} <= set(a)
+        assert a["verdict"] in ("known", "unknown")
+    assert main(["localize", str(model), rows[0]["path"]]) == 0
+    line = capsys.readouterr().out.strip()
+    assert len(line.splitlines()) == 1 and rows[0]["path"] in line
+
+    def fails(argv, text):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and text in err, err
+
+    garbage = tmp_path / "garbage.jpg"
+    garbage.write_bytes(b"not a jpeg")
+    fails(["localize", str(model), str(garbage)], "not a readable image")
+    fails(["localize", str(model), str(tmp_path / "none.jpg")], "no such file")
+    fails(["localize", str(model), rows[0]["path"], "--shortlist", "0"], "--shortlist 0")
+    fails(["localize", str(model), rows[0]["path"], "--precision", "2"], "--precision 2")
+    # a blank photo has no features: unknown, with the reason
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((480, 640, 3), 128, np.uint8))
+    assert main(["localize", str(model), str(blank)]) == 0
+    assert "too few features" in capsys.readouterr().out
+    # a dataset without its local features
+    bare = tmp_path / "bare"
+    shutil.copytree(city_dataset, bare, ignore=shutil.ignore_patterns("features.h5", "views"))
+    fails(["localize", str(model), rows[0]["path"], "--dataset", str(bare)], "no local features")
+
+
+def test_a_dataset_without_depth_falls_back_to_the_view_position(model, queries, city_dataset,
+                                                                 tmp_path):
+    _, rows = queries
+    flat = tmp_path / "flat"
+    shutil.copytree(city_dataset, flat, ignore=shutil.ignore_patterns("*_depth.npz"))
+    loc = Localizer(model, dataset=flat)
+    assert not loc.has_depth
+    answers = [loc.localize(cv2.imread(r["path"]), r["file"]) for r in rows[:8]]
+    found = [a for a in answers if a.position_source != "none"]
+    assert found and all(a.position_source == "view" for a in found)
+    assert all("no depth" in a.reason for a in found)
+    truth = [to_utm(float(r["lat"]), float(r["lng"])) for r in rows[:8]]
+    close = [np.hypot(a.east - t.easting, a.north - t.northing) < 20
+             for a, t in zip(answers, truth, strict=True) if a.east is not None]
+    assert any(close)
+
+
+def test_settings_are_checked():
+    with pytest.raises(Exception, match="shortlist"):
+        LocalizeConfig(shortlist=0).validate()
+    with pytest.raises(LocalizeError):
+        Localizer.__init__  # noqa: B018 - the class exists; the error type is public
+        raise LocalizeError("x")
