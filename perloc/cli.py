@@ -329,7 +329,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     options = EvaluateOptions(ks=tuple(int(k) for k in args.k), threshold=args.threshold,
                               lda=not args.no_lda, confusers=not args.no_confusers,
                               per_panorama=args.best_per_panorama,
-                              streets=args.streets).validate()
+                              streets=args.streets, localize=args.localize,
+                              unknown=args.unknown).validate()
     results = evaluate_models(models, queries, out, options)
     print(results_markdown(results, options.ks), end="")
     missing = results[0].unanswerable
@@ -590,6 +591,12 @@ def _parser_evaluate(sub) -> None:
     p.add_argument("--streets", metavar="GEOJSON",
                    help="street lines to draw under the score maps (default: the synthetic "
                         "city's streets.geojson beside the query CSV)")
+    p.add_argument("--localize", action="store_true",
+                   help="also localize the queries: a '+ verification' row per model, pose "
+                        "errors and answer-or-abstain (fit the confidence first with "
+                        "'perloc fit-confidence' on other queries)")
+    p.add_argument("--unknown", metavar="CSV",
+                   help="with --localize: photos of places not in the database (file column)")
     p.add_argument("-o", "--output", help="folder for the results (default MODEL/evaluation)")
     p.set_defaults(func=_cmd_evaluate)
 

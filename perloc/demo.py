@@ -28,6 +28,8 @@ DEMO_CITY = CityConfig(seed=0, blocks=(2, 2))
 DEMO_VIEWS = ViewConfig(yaws=12, pitches=(8.0,), size=(640, 480), depth=True)
 DEMO_QUERIES = 120
 DEMO_ENCODINGS = ("bow10k", "fv128")
+DEMO_TUNING_STREAM = 6  # the tuning photos: another random stream than the queries' (5)
+DEMO_UNKNOWN_SEED_OFFSET = 1000  # the city whose photos are the unknown places
 
 
 def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = 2,
@@ -123,6 +125,46 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
     out = dataset.parent / "evaluation"
     results = evaluate_models(models, queries_csv, out)
     print(results_markdown(results), end="")
-    report = write_report(results, out, title="perloc demo: the synthetic city")
+    summary = run_localization(dataset, queries_csv, dataset / MODELS / "fv128", out)
+    report = write_report(results, out, title="perloc demo: the synthetic city",
+                          localization=[summary])
     print(f"report:  {report}")
     return report
+
+
+def run_localization(dataset: Path, queries_csv: Path, model: Path, out: Path,
+                     n_workers: int | None = None) -> dict:
+    """``perloc localize`` on the demo's queries: the confidence map is fitted on tuning
+    photos of the same city (another random stream, never the reported queries), and
+    photos of another city are mixed in as unknown places."""
+    import json
+
+    from perloc.evaluate.localization import evaluate_localization, summary_markdown
+    from perloc.localize import Localizer, fit_confidence
+    from perloc.localize.confidence import CONFIDENCE_FILE
+    from perloc.sim.build import load_city, write_queries
+    from perloc.sim.city import City, CityConfig
+
+    city_dir = queries_csv.parent
+    city, _ = load_city(city_dir)
+    n = sum(1 for _ in open(queries_csv)) - 1
+    tuning = city_dir / "tuning.csv"
+    if not tuning.is_file():
+        write_queries(city, city_dir, n, folder="tuning", stream=DEMO_TUNING_STREAM,
+                      query_pano_width=2048)
+    unknown = city_dir / "unknown.csv"
+    if not unknown.is_file():
+        other = City(CityConfig(seed=city.config.seed + DEMO_UNKNOWN_SEED_OFFSET,
+                                blocks=city.config.blocks))
+        write_queries(other, city_dir, max(n // 3, 10), folder="unknown",
+                      query_pano_width=2048)
+    loc = Localizer(model)
+    conf = model / CONFIDENCE_FILE
+    fitted = json.loads(conf.read_text()).get("fitted_on", {}) if conf.is_file() else {}
+    if (loc.confidence is None or fitted.get("queries") != str(tuning.resolve())):
+        fit_confidence(loc, tuning, n_workers=n_workers, progress=True)
+        loc = Localizer(model)
+    summary = evaluate_localization(loc, queries_csv, out, unknown_csv=unknown,
+                                    n_workers=n_workers)
+    print(summary_markdown(summary), end="")
+    return summary

@@ -30,6 +30,7 @@ from perloc.evaluate.recall import (
     disagreements,
     evaluate_ranking,
     panorama_ids,
+    recall_from_ranks,
     results_csv,
     results_markdown,
     slug,
@@ -65,11 +66,17 @@ class EvaluateOptions:
     per_panorama: bool = False  # keep the best view of each panorama (Tokyo 24/7)
     streets: str | Path | None = None  # GeoJSON street lines drawn under the score maps
                                        # (None: the synthetic city's beside the queries)
+    localize: bool = False  # a "+ verification" row per model and the localization report
+    unknown: str | Path | None = None  # photos of places not in the database (CSV)
 
     def validate(self) -> EvaluateOptions:
         ks = tuple(sorted(set(int(k) for k in self.ks)))
         if not ks or ks[0] < 1:
             raise EvaluateError(f"recall@K: K must be positive integers, got {self.ks}")
+        if self.unknown is not None and not self.localize:
+            raise EvaluateError("--unknown: unknown places are only scored with --localize")
+        if self.unknown is not None and not Path(self.unknown).is_file():
+            raise EvaluateError(f"{self.unknown}: no such file of unknown-place photos")
         return replace(self, ks=ks)
 
     @property
@@ -311,7 +318,28 @@ def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str 
         results += _evaluate_model(folder, Path(queries_csv), out, options, streets, figures)
     if not results:
         raise EvaluateError("no model to evaluate")
+    summaries = [localize_model(folder, queries_csv, out, options, len(models) > 1)
+                 for folder in models] if options.localize else []
+    results += [verified_result(s, results[0].unanswerable, options.ks) for s in summaries]
     atomic_write_text(out / RESULTS_TABLE, results_markdown(results, options.ks))
     atomic_write_text(out / RESULTS_CSV, results_csv(results, options.ks))
-    write_report(results, out, ks=options.ks, extra_figures=figures)
+    write_report(results, out, ks=options.ks, extra_figures=figures, localization=summaries)
     return results
+
+
+def localize_model(folder: str | Path, queries_csv: str | Path, out: Path,
+                   options: EvaluateOptions, several: bool) -> dict:
+    """``perloc localize`` on the queries with one model (its confidence map, if fitted)."""
+    from perloc.evaluate.localization import evaluate_localization
+    from perloc.localize import LocalizeConfig, Localizer
+
+    loc = Localizer(folder, LocalizeConfig(correct_radius=options.threshold))
+    where = out / Path(folder).name if several else out
+    return evaluate_localization(loc, queries_csv, where, unknown_csv=options.unknown,
+                                 ks=options.ks, n_workers=None)
+
+
+def verified_result(summary: dict, unanswerable: int, ks) -> MethodResult:
+    """The "+ verification" row of the results table, from a localization summary."""
+    first = np.asarray(summary["first_rank_after"])
+    return MethodResult(summary["method"], recall_from_ranks(first, ks), first, unanswerable)

@@ -27,11 +27,13 @@ from pathlib import Path
 import numpy as np
 
 from perloc.evaluate import answers as am
+from perloc.evaluate.recall import first_correct_rank, recall_from_ranks
 from perloc.io import atomic_write_json, atomic_write_text
 from perloc.localize.batch import localize_photos, position_errors, read_photo, read_query_table
 from perloc.localize.localizer import KNOWN, Localization, Localizer, angle_difference
 
 FOLDER = "localization"
+VERIFIED_SUFFIX = " + verification"  # the results-table row of a method after verification
 BASELINES = {  # label -> how the baseline scores an answer (higher = surer)
     "raw top-1 score": lambda a: a.evidence.get("top_score", np.nan),
     "top-1 / top-2 score": lambda a: _ratio(a.evidence.get("top_score"),
@@ -47,22 +49,20 @@ def _ratio(a: float | None, b: float | None) -> float:
     return float(a / b) if b > 0 else float(a - b)  # scores may be signed: a margin then
 
 
-def _recall_after(answers: list[Localization], rows: list[dict], localizer: Localizer,
-                  ks: tuple[int, ...], radius: float, verified: bool) -> dict[int, float]:
+def first_ranks(answers: list[Localization], rows: list[dict], localizer: Localizer,
+                radius: float, verified: bool) -> np.ndarray:
+    """1-based rank of the first database view within ``radius`` of each query, in the
+    shortlist (``verified`` False) or after verification; 0 when none."""
     from perloc.collect.naming import to_utm
 
-    pos = localizer.positions
-    hits = {k: 0 for k in ks}
-    for a, r in zip(answers, rows, strict=True):
-        ranking = a.ranking if verified else a.shortlist
-        truth = to_utm(float(r["lat"]), float(r["lng"]))
-        if not ranking:
-            continue
-        d = np.hypot(pos[ranking, 0] - truth.easting, pos[ranking, 1] - truth.northing)
-        first = np.flatnonzero(d <= radius)
-        for k in ks:
-            hits[k] += int(len(first) > 0 and first[0] < k)
-    return {k: 100.0 * hits[k] / max(len(rows), 1) for k in ks}
+    depth = max([len(a.shortlist) for a in answers] + [1])
+    ranked = np.full((len(answers), depth), -1, np.int64)
+    for i, a in enumerate(answers):
+        order = a.ranking if verified else a.shortlist
+        ranked[i, :len(order)] = order
+    truth = np.array([(u.easting, u.northing) for u in
+                      (to_utm(float(r["lat"]), float(r["lng"])) for r in rows)]).reshape(-1, 2)
+    return first_correct_rank(ranked, localizer.positions, truth, radius)
 
 
 def evaluate_localization(localizer: Localizer, queries_csv: str | Path, out: str | Path,
@@ -85,15 +85,18 @@ def evaluate_localization(localizer: Localizer, queries_csv: str | Path, out: st
     prob = np.array([np.nan if a.probability is None else a.probability for a in answers])
     pose = np.array([a.position_source == "pose" for a in answers])
 
-    summary: dict = {"queries": str(queries_csv), "count": len(rows),
+    summary: dict = {"queries": str(queries_csv), "count": len(rows), "folder": str(out),
                      "correct_radius": cfg.correct_radius, "precision_target": cfg.precision,
                      "shortlist": cfg.shortlist,
                      "confidence_fitted_on": (localizer.confidence.fitted_on
                                               if localizer.confidence is not None else None)}
-    summary["recall_before"] = _recall_after(answers, rows, localizer, ks, cfg.correct_radius,
-                                             verified=False)
-    summary["recall_after"] = _recall_after(answers, rows, localizer, ks, cfg.correct_radius,
-                                            verified=True)
+    before = first_ranks(answers, rows, localizer, cfg.correct_radius, verified=False)
+    after = first_ranks(answers, rows, localizer, cfg.correct_radius, verified=True)
+    summary["recall_before"] = recall_from_ranks(before, ks)
+    summary["recall_after"] = recall_from_ranks(after, ks)
+    summary["first_rank_after"] = after.tolist()
+    summary["method"] = (f"{localizer.model.database.name.upper()} "
+                         f"{localizer.model.calibration(cfg.calibration).label}{VERIFIED_SUFFIX}")
     good_pose = right & pose
     summary["pose"] = {**am.error_summary(errors[good_pose], heading[good_pose]),
                        "share_of_queries": float(good_pose.mean()) if len(rows) else 0.0}
@@ -103,15 +106,16 @@ def evaluate_localization(localizer: Localizer, queries_csv: str | Path, out: st
     for c in conditions:
         m = np.array([r.get("condition") == c for r in rows])
         summary["by_condition"][c] = {"count": int(m.sum()),
-                                      "recall_at_1_before": _share_first(answers, rows, m,
-                                                                         localizer, cfg, False),
-                                      "recall_at_1_after": float(100 * right[m].mean()),
+                                      "recall_at_1_before": float(np.mean(before[m] == 1)),
+                                      "recall_at_1_after": float(np.mean(after[m] == 1)),
                                       **am.error_summary(errors[m & good_pose],
                                                          heading[m & good_pose])}
     occluded = np.array([r.get("occluded") in ("1", 1) for r in rows])
     if occluded.any():
         summary["by_condition"]["occluded"] = {
-            "count": int(occluded.sum()), "recall_at_1_after": float(100 * right[occluded].mean()),
+            "count": int(occluded.sum()),
+            "recall_at_1_before": float(np.mean(before[occluded] == 1)),
+            "recall_at_1_after": float(np.mean(after[occluded] == 1)),
             **am.error_summary(errors[occluded & good_pose], heading[occluded & good_pose])}
 
     scores = {"perloc probability": prob}
@@ -138,7 +142,7 @@ def evaluate_localization(localizer: Localizer, queries_csv: str | Path, out: st
                                                      right[np.isfinite(prob)])
     unknown_answers: list[Localization] = []
     if unknown_csv is not None:
-        urows = read_query_table(unknown_csv)
+        urows = read_query_table(unknown_csv, positions=False)
         unknown_answers = localize_photos(localizer, [r["path"] for r in urows],
                                           n_workers=n_workers, progress=progress)
         rejected = np.array([a.verdict != KNOWN for a in unknown_answers])
@@ -151,12 +155,6 @@ def evaluate_localization(localizer: Localizer, queries_csv: str | Path, out: st
     atomic_write_json(out / "summary.json", summary)
     atomic_write_text(out / "localization.md", summary_markdown(summary))
     return summary
-
-
-def _share_first(answers, rows, mask, localizer, cfg, verified) -> float:
-    sub_a = [a for a, m in zip(answers, mask, strict=True) if m]
-    sub_r = [r for r, m in zip(rows, mask, strict=True) if m]
-    return _recall_after(sub_a, sub_r, localizer, (1,), cfg.correct_radius, verified)[1]
 
 
 def _write_answers(path: Path, answers, rows, errors, heading, right) -> None:
@@ -226,10 +224,10 @@ def summary_markdown(s: dict) -> str:
         {"method": "shortlist", **{f"recall@{k}": s["recall_before"][k] for k in ks}},
         {"method": "+ verification", **{f"recall@{k}": s["recall_after"][k] for k in ks}}]))
     p = s["pose"]
+    nan = float("nan")
     lines += ["", f"Answers with a pose and right: {100 * p['share_of_queries']:.1f}% of the "
-                  f"queries; median position error {p.get('median_answered_m', float('nan')):.2f} m, "
-                  f"median heading error {p.get('median_heading_deg', float('nan')):.2f} "
-                  "deg.", ""]
+                  f"queries; median position error {p.get('median_answered_m', nan):.2f} m, "
+                  f"median heading error {p.get('median_heading_deg', nan):.2f} deg.", ""]
     lines.append(am.answers_markdown(s["abstain"]))
     if "ece" in s:
         lines += ["", f"Expected calibration error of the probability (10 bins): "

@@ -12,6 +12,7 @@ import html
 from pathlib import Path
 
 from perloc.evaluate.figures import memory_vs_recall, rank_changes, recall_curves
+from perloc.evaluate.localization import VERIFIED_SUFFIX, summary_markdown
 from perloc.evaluate.recall import DEFAULT_KS, MethodResult
 from perloc.io import atomic_write_text
 
@@ -60,7 +61,8 @@ def results_html(results: list[MethodResult], ks=DEFAULT_KS) -> str:
 
 
 def write_report(results: list[MethodResult], out: str | Path, title: str = "perloc report",
-                 ks=DEFAULT_KS, extra_figures: list[tuple[Path, str]] | None = None) -> Path:
+                 ks=DEFAULT_KS, extra_figures: list[tuple[Path, str]] | None = None,
+                 localization: list[dict] | None = None) -> Path:
     """Draw the figures into ``out`` and write ``out/report.html``.
 
     Without ``extra_figures``, the score maps and calibration figures already in
@@ -96,10 +98,43 @@ def write_report(results: list[MethodResult], out: str | Path, title: str = "per
         wide = ' class="wide"' if Path(path).name.startswith("examples-") else ""
         body.append(f'<figure{wide}><img src="{_data_uri(Path(path))}" alt="{caption}">'
                     f"<figcaption>{caption}</figcaption></figure>")
+    for summary in localization or []:
+        body += _localization_html(summary)
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}"
             f"</title><style>{_STYLE}</style></head><body>{''.join(body)}{_CHECK}"
             "</body></html>\n")
     return atomic_write_text(out / "report.html", page)
+
+
+def _localization_html(summary: dict) -> list[str]:
+    """The answers of ``perloc localize``: tables (from markdown) and their figures."""
+    body = [f"<h2>Localization with {html.escape(summary['method'])}: where, which way, "
+            "and how sure</h2>"]
+    for block in summary_markdown(summary).split("\n\n"):
+        lines = [ln for ln in block.strip().splitlines() if ln]
+        if lines and lines[0].startswith("|"):
+            head = [c.strip() for c in lines[0].strip("|").split("|")]
+            rows = [[c.strip() for c in ln.strip("|").split("|")] for ln in lines[2:]]
+            body.append("<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head)
+                        + "</tr>" + "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>"
+                                                            for c in r) + "</tr>" for r in rows)
+                        + "</table>")
+        elif lines:
+            text = " ".join(ln.lstrip("#").strip() for ln in lines)
+            body.append(f"<p>{html.escape(text)}</p>")
+    captions = {"error_cdf": "Position error of the answers (share of all queries).",
+                "precision_recall": "Answer or abstain: precision against recall for the "
+                                    "perloc probability and the confidence baselines.",
+                "reliability": "Reliability of the perloc probability on held-out queries.",
+                "examples": "Confident and right, confident and wrong, and rejected queries, "
+                            "with the inlier matches of the best view."}
+    for stem, caption in captions.items():
+        path = Path(summary["folder"]) / f"{stem}.png"
+        if path.is_file():
+            wide = ' class="wide"' if stem == "examples" else ""
+            body.append(f'<figure{wide}><img src="{_data_uri(path)}" alt="{caption}">'
+                        f"<figcaption>{caption}</figcaption></figure>")
+    return body
 
 
 def _pairs(results: list[MethodResult]) -> list[tuple[MethodResult, MethodResult]]:
@@ -108,8 +143,9 @@ def _pairs(results: list[MethodResult]) -> list[tuple[MethodResult, MethodResult
     for r in results:
         if r.method.endswith(" raw"):
             enc = r.method[:-4]
-            ours = [o for o in results if o.method.startswith(enc) and
-                    ("w-norm" in o.method or "p-value" in o.method)]
+            ours = [o for o in results if o.method.startswith(enc)
+                    and not o.method.endswith(VERIFIED_SUFFIX)  # other query order
+                    and ("w-norm" in o.method or "p-value" in o.method)]
             if ours:
                 pairs.append((r, max(ours, key=lambda o: o.recall[min(o.recall)])))
     return pairs

@@ -110,16 +110,17 @@ def _one(localizer: Localizer, path: str) -> Localization:
         return Localization(path, UNKNOWN, str(exc).split(": ", 1)[-1])
 
 
-def read_query_table(queries_csv: str | Path) -> list[dict]:
-    """Rows of a queries CSV (``file`` relative to it, ``lat``, ``lng``; optionally ``yaw``,
-    ``pitch``, ``condition``), with the photo paths made absolute."""
+def read_query_table(queries_csv: str | Path, positions: bool = True) -> list[dict]:
+    """Rows of a queries CSV (``file`` relative to it, ``lat``, ``lng`` unless not
+    ``positions``; optionally ``yaw``, ``pitch``, ``condition``), with absolute photo paths."""
     path = Path(queries_csv)
     if not path.is_file():
         raise LocalizeError(f"{path}: no such queries file")
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
-    if not rows or not {"file", "lat", "lng"} <= set(rows[0]):
-        raise LocalizeError(f"{path}: needs rows with 'file', 'lat' and 'lng' columns")
+    needed = {"file", "lat", "lng"} if positions else {"file"}
+    if not rows or not needed <= set(rows[0]):
+        raise LocalizeError(f"{path}: needs rows with {', '.join(sorted(needed))} columns")
     for r in rows:
         r["path"] = str(path.parent / r["file"])
     return rows

@@ -8,8 +8,9 @@ are known. Logistic rather than isotonic: isotonic regression maps one score
 and needs many samples per step; the evidence is several numbers and the tuning
 sets are a few hundred photos, where a monotone staircase overfits and its
 flat steps tie many answers at one probability (bad for a precision threshold).
-The map's reliability is checked on held-out queries (ECE, reliability diagram)
-by ``perloc evaluate --localize``.
+Its regularisation is chosen by cross-validation on the tuning
+answers themselves. The map's reliability is checked on held-out queries (ECE,
+reliability diagram) by ``perloc evaluate --localize``.
 
 The fitted map is stored next to the model (``confidence.json``) with what it
 was fitted on, and the tuning queries' probabilities and outcomes, from which a
@@ -19,11 +20,12 @@ threshold for any target precision is read.
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from sklearn.linear_model import LogisticRegression
+from sklearn.linear_model import LogisticRegression, LogisticRegressionCV
 
 from perloc.errors import PerlocError
 from perloc.io import atomic_write_json
@@ -32,6 +34,7 @@ EVIDENCE = ("pose_inliers", "best_inliers", "other_place_inliers", "supporting_v
             "top_score", "best_score", "shortlist_agreement", "shortlist_spread")
 CONFIDENCE_FILE = "confidence.json"
 FORMAT = "perloc-confidence"
+VERSION = 2
 
 
 class ConfidenceError(PerlocError):
@@ -51,7 +54,7 @@ def evidence_vector(evidence: dict[str, float]) -> np.ndarray:
 class ConfidenceMap:
     """sklearn-style: ``fit(evidence rows, correct) -> self``, ``predict_proba(rows)``."""
 
-    C: float = 1.0
+    C: float | None = None  # None: chosen by 5-fold cross-validation on the tuning answers
     fitted_on: dict = field(default_factory=dict)
     # 90th percentile of the position error of right tuning answers, by position source
     radius: dict = field(default_factory=dict)
@@ -64,8 +67,19 @@ class ConfidenceMap:
                 "least 10, with both right and wrong ones")
         self.mean_ = X.mean(axis=0)
         self.scale_ = np.where(X.std(axis=0) > 1e-9, X.std(axis=0), 1.0)
-        lr = LogisticRegression(C=self.C, max_iter=1000)
-        lr.fit((X - self.mean_) / self.scale_, y)
+        Z = (X - self.mean_) / self.scale_  # noqa: N806
+        if self.C is None:
+            # the regularisation that predicts held-out tuning answers best (log-loss): a few
+            # hundred answers and eight features overfit without it
+            folds = int(min(5, y.sum(), (~y).sum()))
+            with warnings.catch_warnings():  # sklearn 1.8's notices of coming API changes
+                warnings.simplefilter("ignore", FutureWarning)
+                lr = LogisticRegressionCV(Cs=np.logspace(-3, 2, 11), cv=max(folds, 2),
+                                          scoring="neg_log_loss", max_iter=1000).fit(Z, y)
+            self.C_ = float(lr.C_[0])
+        else:
+            self.C_ = float(self.C)
+            lr = LogisticRegression(C=self.C_, max_iter=1000).fit(Z, y)
         self.coef_ = lr.coef_.ravel().copy()
         self.intercept_ = float(lr.intercept_[0])
         self.tuning_probability_ = self.predict_proba(X)
@@ -93,7 +107,8 @@ class ConfidenceMap:
         return float(p[order][ok[-1]]) if len(ok) else 1.0 + 1e-9
 
     def to_json(self) -> dict:
-        return {"format": FORMAT, "version": 1, "evidence": list(EVIDENCE), "C": self.C,
+        return {"format": FORMAT, "version": VERSION, "evidence": list(EVIDENCE), "C": self.C,
+                "chosen_C": self.C_,
                 "mean": self.mean_.tolist(), "scale": self.scale_.tolist(),
                 "coef": self.coef_.tolist(), "intercept": self.intercept_,
                 "tuning_probability": self.tuning_probability_.tolist(),
@@ -102,10 +117,12 @@ class ConfidenceMap:
 
     @classmethod
     def from_json(cls, d: dict, source: str = "confidence map") -> ConfidenceMap:
-        if d.get("format") != FORMAT or d.get("evidence") != list(EVIDENCE):
+        if d.get("format") != FORMAT or d.get("version") != VERSION or \
+                d.get("evidence") != list(EVIDENCE):
             raise ConfidenceError(f"{source}: not a confidence map of this perloc; refit it "
                                   "with 'perloc fit-confidence'")
-        m = cls(C=float(d["C"]), fitted_on=d.get("fitted_on", {}), radius=d.get("radius", {}))
+        m = cls(C=d["C"], fitted_on=d.get("fitted_on", {}), radius=d.get("radius", {}))
+        m.C_ = float(d["chosen_C"])
         m.mean_ = np.asarray(d["mean"], np.float64)
         m.scale_ = np.asarray(d["scale"], np.float64)
         m.coef_ = np.asarray(d["coef"], np.float64)

@@ -434,8 +434,8 @@ class Localizer:
         answer.probability = p
         if answer.verdict == KNOWN and p < self._threshold:
             answer.verdict = UNKNOWN
-            answer.reason = (f"probability {p:.2f} below {self._threshold:.2f}, the threshold "
-                             f"for precision {self.config.precision:g}")
+            answer.reason += (f"; probability {p:.2f} below {self._threshold:.2f}, the "
+                              f"threshold for precision {self.config.precision:g}")
         return answer
 
 
