@@ -6,6 +6,9 @@ import re
 import shutil
 from pathlib import Path
 
+from perloc.demo import DEMO_TUNING_STREAM
+from perloc.sim.build import load_city, write_queries
+
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
@@ -25,6 +28,10 @@ def test_readme_library_section_runs_as_written(city_dataset, tmp_path, monkeypa
                     ignore=shutil.ignore_patterns("encodings", "models", "evaluation"))
     shutil.copytree(city_dataset.parent / "city", demo / "city",
                     ignore=shutil.ignore_patterns("cache"))
+    # make demo's tuning photos (for the localization example), fewer
+    city, _ = load_city(demo / "city")
+    write_queries(city, demo / "city", 24, folder="tuning", stream=DEMO_TUNING_STREAM,
+                  query_pano_width=2048, progress=False)
     monkeypatch.chdir(tmp_path)
     for code in examples:
         exec(compile(code, str(README), "exec"), {"__name__": "readme"})
@@ -34,3 +41,5 @@ def test_readme_library_section_runs_as_written(city_dataset, tmp_path, monkeypa
     assert [r[0] for r in recalls] == ["none", "wnorm", "pvalue"], printed
     # the per-location classifiers find places on this city (chance is a few percent)
     assert all(float(r[3]) > 30 for r in recalls), printed
+    # the localization example answers one photo
+    assert re.search(r"^(known|unknown) ", printed, flags=re.M), printed
