@@ -103,20 +103,18 @@ def evaluate_localization(localizer: Localizer, queries_csv: str | Path, out: st
     summary["all_answers"] = am.error_summary(errors, heading)
     conditions = sorted({r.get("condition", "") for r in rows} - {""})
     summary["by_condition"] = {}
-    for c in conditions:
-        m = np.array([r.get("condition") == c for r in rows])
-        summary["by_condition"][c] = {"count": int(m.sum()),
-                                      "recall_at_1_before": float(np.mean(before[m] == 1)),
-                                      "recall_at_1_after": float(np.mean(after[m] == 1)),
-                                      **am.error_summary(errors[m & good_pose],
-                                                         heading[m & good_pose])}
+    groups = {c: np.array([r.get("condition") == c for r in rows]) for c in conditions}
     occluded = np.array([r.get("occluded") in ("1", 1) for r in rows])
     if occluded.any():
-        summary["by_condition"]["occluded"] = {
-            "count": int(occluded.sum()),
-            "recall_at_1_before": float(np.mean(before[occluded] == 1)),
-            "recall_at_1_after": float(np.mean(after[occluded] == 1)),
-            **am.error_summary(errors[occluded & good_pose], heading[occluded & good_pose])}
+        groups["occluded"] = occluded
+    for c, m in groups.items():
+        e = am.error_summary(errors[m & good_pose], heading[m & good_pose])
+        summary["by_condition"][c] = {
+            "count": int(m.sum()), "recall_at_1_before": float(np.mean(before[m] == 1)),
+            "recall_at_1_after": float(np.mean(after[m] == 1)),
+            "share_right_with_pose": float(np.mean(good_pose[m])),
+            "median_pose_error_m": e["median_answered_m"],
+            "median_heading_error_deg": e["median_heading_deg"]}
 
     scores = {"perloc probability": prob}
     scores.update({label: np.array([fn(a) for a in answers], np.float64)
