@@ -108,9 +108,12 @@ def verify_2d(query_xy: np.ndarray, database_xy: np.ndarray,
     for views without depth; None when too few agree."""
     if len(query_xy) < max(8, min_inliers):
         return None
-    _, mask = cv2.findFundamentalMat(np.asarray(query_xy, np.float64),
-                                     np.asarray(database_xy, np.float64), cv2.USAC_MAGSAC,
-                                     max_error, 0.999, 2000)
+    try:
+        _, mask = cv2.findFundamentalMat(np.asarray(query_xy, np.float64),
+                                         np.asarray(database_xy, np.float64), cv2.USAC_MAGSAC,
+                                         max_error, 0.999, 2000)
+    except cv2.error:  # USAC asserts on degenerate samples (e.g. repeated keypoints)
+        return None
     if mask is None:
         return None
     inliers = mask.ravel().astype(bool)
