@@ -24,10 +24,10 @@ evaluation}``. Rerunning reuses what is done (the crawl, features, encoding, mod
 photos and, when nothing it depends on changed, the confidence map and the
 localization), so it is cheap; ``--force`` refits the map and localizes again (after a
 change to perloc's localization code). Seed 0 can start from a copy of a ``make demo``
-folder (``--demo-source``, default ``/tmp/demo``): its query photos are a prefix of the
+folder (``--demo-source``, default ``demo_output``): its query photos are a prefix of the
 same random stream, so all are rendered again and the first ones are the same photos.
 
-    python experiments/localize_study.py [--out /tmp/localize_study] [--seeds 0,1]
+    python experiments/localize_study.py [--out experiments/.work/localize_study] [--seeds 0,1]
         [--queries 480] [--blocks 2x2]
 """
 
@@ -483,11 +483,11 @@ def main() -> None:
     from perloc.sim.city import CityConfig
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=Path("/tmp/localize_study"))
+    ap.add_argument("--out", type=Path, default=Path("experiments/.work/localize_study"))
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--queries", type=int, default=480)
     ap.add_argument("--blocks", default="2x2")
-    ap.add_argument("--demo-source", default="/tmp/demo",
+    ap.add_argument("--demo-source", default="demo_output",
                     help="a 'make demo' folder of seed 0 to start seed 0 from ('' : none)")
     ap.add_argument("--workers", type=int, default=None,
                     help="Dask workers of the localization (default: one per core)")
