@@ -1,0 +1,81 @@
+"""Is a difference of recall real? Intervals over queries and paired tests.
+
+- :func:`recall_intervals`: percentile bootstrap of recall@K over the queries (the
+  queries are the sample: a city's other photos would give other numbers).
+- :func:`mcnemar`: the exact McNemar test of two methods on the same queries (paired:
+  only the queries where exactly one of them is right count), two-sided, from SciPy's
+  exact binomial test.
+- :func:`compare`: the verdict a results table prints, "better" or "worse" only where
+  the interval of the difference excludes zero and the test rejects at ``alpha``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import binomtest
+
+
+def recall_intervals(first_rank: np.ndarray, ks=(1, 5, 10, 20), n: int = 2000, seed: int = 0,
+                     level: float = 0.95) -> dict[int, tuple[float, float]]:
+    """(low, high) of recall@K for each K: ``first_rank`` is the 1-based rank of the first
+    right database image per query, 0 when none is in the list."""
+    first = np.asarray(first_rank)
+    if first.size == 0:
+        raise ValueError("no queries to bootstrap over")
+    rng = np.random.default_rng(seed)
+    samples = first[rng.integers(0, first.size, (n, first.size))]
+    tail = 100 * (1 - level) / 2
+    out = {}
+    for k in ks:
+        hits = ((samples > 0) & (samples <= k)).mean(axis=1)
+        lo, hi = np.percentile(hits, [tail, 100 - tail])
+        out[int(k)] = (float(lo), float(hi))
+    return out
+
+
+@dataclass(frozen=True)
+class McNemar:
+    only_a: int  # queries only method A gets right
+    only_b: int  # queries only method B gets right
+    p_value: float  # two-sided exact
+
+
+def mcnemar(right_a: np.ndarray, right_b: np.ndarray) -> McNemar:
+    """The exact McNemar test of two methods' right/wrong outcomes on the same queries."""
+    a, b = np.asarray(right_a, bool), np.asarray(right_b, bool)
+    if a.shape != b.shape:
+        raise ValueError("the two methods must be scored on the same queries")
+    only_a, only_b = int((a & ~b).sum()), int((b & ~a).sum())
+    n = only_a + only_b
+    p = 1.0 if n == 0 else float(binomtest(only_a, n, 0.5).pvalue)
+    return McNemar(only_a, only_b, p)
+
+
+@dataclass(frozen=True)
+class Comparison:
+    difference: float  # recall of A minus recall of B (fraction)
+    low: float  # bootstrap interval of the difference
+    high: float
+    test: McNemar
+    verdict: str  # "better", "worse" or "no difference shown"
+
+
+def compare(right_a: np.ndarray, right_b: np.ndarray, alpha: float = 0.05, n: int = 2000,
+            seed: int = 0) -> Comparison:
+    """A against B on the same queries: the paired difference of recall, its bootstrap
+    interval, the McNemar test and the verdict both must agree on."""
+    a, b = np.asarray(right_a, bool), np.asarray(right_b, bool)
+    test = mcnemar(a, b)
+    d = a.astype(np.float64) - b.astype(np.float64)
+    rng = np.random.default_rng(seed)
+    diffs = d[rng.integers(0, d.size, (n, d.size))].mean(axis=1)
+    tail = 100 * alpha / 2
+    lo, hi = (float(v) for v in np.percentile(diffs, [tail, 100 - tail]))
+    verdict = "no difference shown"
+    if test.p_value < alpha and lo > 0:
+        verdict = "better"
+    elif test.p_value < alpha and hi < 0:
+        verdict = "worse"
+    return Comparison(float(d.mean()), lo, hi, test, verdict)
