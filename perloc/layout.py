@@ -49,5 +49,6 @@ LATLNG = "latlng.npy"  # their lat/lng where known (NaN elsewhere)
 # an evaluation
 RESULTS_TABLE = "results.md"
 RESULTS_CSV = "results.csv"
+RESULTS_INTERVALS = "results_intervals.md"  # recall@K with 95% intervals, McNemar vs raw
 RANKS = "ranks"
 CACHE = "cache"

@@ -36,9 +36,10 @@ from perloc.evaluate.recall import (
     slug,
     write_ranks,
 )
+from perloc.evaluate.stats import intervals_markdown
 from perloc.features.encoding import QuerySet
 from perloc.io import atomic_write_json, atomic_write_text, write_sparse
-from perloc.layout import CACHE, FEATURES, RANKS, RESULTS_CSV, RESULTS_TABLE
+from perloc.layout import CACHE, FEATURES, RANKS, RESULTS_CSV, RESULTS_INTERVALS, RESULTS_TABLE
 from perloc.learn.calibration import CALIBRATIONS, rank
 from perloc.learn.model import Model, load_model
 
@@ -323,6 +324,7 @@ def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str 
     results += [verified_result(s, results[0].unanswerable, options.ks) for s in summaries]
     atomic_write_text(out / RESULTS_TABLE, results_markdown(results, options.ks))
     atomic_write_text(out / RESULTS_CSV, results_csv(results, options.ks))
+    atomic_write_text(out / RESULTS_INTERVALS, intervals_markdown(results, options.ks))
     write_report(results, out, ks=options.ks, extra_figures=figures, localization=summaries)
     return results
 

@@ -79,3 +79,31 @@ def compare(right_a: np.ndarray, right_b: np.ndarray, alpha: float = 0.05, n: in
     elif test.p_value < alpha and hi < 0:
         verdict = "worse"
     return Comparison(float(d.mean()), lo, hi, test, verdict)
+
+
+def intervals_markdown(results: list, ks=(1, 5, 10, 20), suffix_apart: str = " + verification"
+                       ) -> str:
+    """recall@K with 95% intervals for every method, and recall@1 against the raw descriptor
+    of the same encoding (paired difference, its interval, exact McNemar p, verdict).
+
+    ``results`` are :class:`perloc.evaluate.recall.MethodResult` on the same queries; rows
+    whose name ends with ``suffix_apart`` are scored on their own query order and are not
+    paired."""
+    ks = [k for k in ks if k in results[0].recall]
+    head = ["method"] + [f"r@{k} [95% CI]" for k in ks] + ["r@1 vs raw [95% CI]", "McNemar p",
+                                                            "verdict"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    raw = {r.method[: -len(" raw")]: r for r in results if r.method.endswith(" raw")}
+    for r in results:
+        ci = recall_intervals(r.first_rank, ks)
+        cells = [r.method] + [f"{100 * r.recall[k]:.1f} [{100 * ci[k][0]:.1f}, "
+                              f"{100 * ci[k][1]:.1f}]" for k in ks]
+        base = next((b for enc, b in raw.items() if r.method.startswith(enc + " ")), None)
+        if base is None or base is r or r.method.endswith(suffix_apart):
+            cells += ["-", "-", "-"]
+        else:
+            c = compare(r.first_rank == 1, base.first_rank == 1)
+            cells += [f"{100 * c.difference:+.1f} [{100 * c.low:+.1f}, {100 * c.high:+.1f}]",
+                      f"{c.test.p_value:.3f}", c.verdict]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

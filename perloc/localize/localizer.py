@@ -332,8 +332,11 @@ class Localizer:
                 origin: tuple[float, float, float], size: tuple[int, int]) -> Localization:
         cfg = self.config
         order = sorted(cands, key=lambda c: (-c.n_inliers, c.rank))
-        ranking = [c.index for c in order]
         verified = [c for c in order if c.n_inliers >= cfg.pose.min_inliers]
+        # the verified views by support, then the others in the shortlist's order (a few
+        # inliers below the threshold are noise, not evidence to re-rank by)
+        unverified = [c.index for c in cands if c.n_inliers < cfg.pose.min_inliers]
+        ranking = [c.index for c in verified] + unverified
         pos = self.positions
         evidence = dict.fromkeys(("pose_inliers", "best_inliers", "other_place_inliers",
                                   "supporting_views", "best_score"), 0.0)
@@ -367,7 +370,8 @@ class Localizer:
         _, _, place, pose = scored[0]
         best = place[0]
         others = [c for c in verified if c not in place]
-        ranking = [c.index for c in place] + [c.index for c in order if c not in place]
+        ranking = ([c.index for c in place] + [c.index for c in verified if c not in place]
+                   + unverified)
         east, north = (float(v) for v in pos[best.index])
         placement = self.geometry.placement(best.name) if self.geometry is not None else None
         heading = placement.view.yaw if placement is not None else float("nan")
