@@ -339,6 +339,21 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_benchmark(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from perloc.evaluate.benchmark import BenchmarkConfig, run_benchmark, tiny
+
+    config = tiny() if args.tiny else BenchmarkConfig()
+    changes = {k: v for k, v in {
+        "tuning_seed": args.tuning_seed,
+        "test_seeds": tuple(int(s) for s in args.seeds) if args.seeds else None,
+        "blocks": args.blocks, "queries": args.queries}.items() if v is not None}
+    summary = run_benchmark(replace(config, **changes), args.output)
+    print(summary["markdown"], end="")
+    return 0
+
+
 def _cmd_import_positions(args: argparse.Namespace) -> int:
     from perloc.evaluate import importers
 
@@ -642,6 +657,19 @@ def _parser_sim(sub) -> None:
     s.set_defaults(func=_cmd_sim_serve)
 
 
+def _parser_benchmark(sub) -> None:
+    p = sub.add_parser("benchmark", help="every method on test cities, settings chosen on a "
+                                         "tuning city, with intervals and McNemar tests")
+    p.add_argument("-o", "--output", default="benchmark_output", help="output folder")
+    p.add_argument("--tuning-seed", type=int, help="the city the settings are chosen on")
+    p.add_argument("--seeds", type=_float_list, help="test cities, e.g. 1,2,3")
+    p.add_argument("--blocks", type=_size, metavar="XxY", help="city size in blocks, e.g. 2x2")
+    p.add_argument("--queries", type=int, help="query photos per test city (default 480)")
+    p.add_argument("--tiny", action="store_true",
+                   help="two 1x1 cities with few queries: the whole path in minutes")
+    p.set_defaults(func=_cmd_benchmark)
+
+
 def _parser_demo(sub) -> None:
     p = sub.add_parser("demo", help="run the main job on the built-in synthetic world")
     p.add_argument("-o", "--output", default="demo_output", help="output folder")
@@ -667,6 +695,7 @@ def build_parser() -> argparse.ArgumentParser:
     _parser_import_positions(sub)
     _parser_report(sub)
     _parser_sim(sub)
+    _parser_benchmark(sub)
     _parser_demo(sub)
     return parser
 

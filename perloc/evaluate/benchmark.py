@@ -1,0 +1,296 @@
+"""``perloc benchmark``: the thesis' effects on cities no setting was chosen on.
+
+1. A **tuning city** (its own seed) is built, crawled and encoded; the training
+   settings (C1, C2 and the number of hard negatives) are chosen on its queries by
+   recall@1, per encoding, and frozen in ``OUT/settings.json`` with the tuning seed.
+2. Each **test city** (other seeds; a settings file whose tuning seed is a test seed is
+   refused) is built, trained with the frozen settings and evaluated on its queries.
+3. Every method's recall@K per city and pooled over the cities, with 95% bootstrap
+   intervals over queries, and recall@1 against the raw descriptor of the same encoding
+   (paired difference with its interval, exact McNemar test): a method "beats raw" only
+   where both say so. Recall@1 by query condition. Tables (Markdown, CSV) and figures in
+   ``OUT/``; reruns reuse every city, encoding and model already done.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from perloc.collect.dataset import ViewConfig
+from perloc.errors import PerlocError
+from perloc.evaluate.recall import MethodResult, load_results, recall_from_ranks
+from perloc.evaluate.stats import compare, intervals_markdown, recall_intervals
+from perloc.io import atomic_write_json, atomic_write_text
+from perloc.layout import FEATURES, MODELS, RANKS
+
+SETTINGS_FILE = "settings.json"
+KS = (1, 5, 10, 20)
+
+
+class BenchmarkError(PerlocError):
+    """A benchmark that cannot run as configured."""
+
+
+@dataclass(frozen=True)
+class BenchmarkConfig:
+    tuning_seed: int = 100
+    test_seeds: tuple[int, ...] = (1, 2, 3)
+    blocks: tuple[int, int] = (2, 2)
+    queries: int = 480
+    tuning_queries: int = 240
+    encodings: tuple[str, ...] = ("bow10k", "fv128")
+    zoom: int = 2
+    views: ViewConfig = ViewConfig(yaws=12, pitches=(8.0,), size=(640, 480))
+    negative_radius: float = 40.0  # the demo city spans ~150 m (thesis: 200 m of a city)
+    negative_counts: tuple[int, ...] = (25, 50, 100)
+    grid_c1: tuple[float, ...] = (0.1, 1.0, 10.0)
+    grid_c2: tuple[float, ...] = (0.01, 0.1, 1.0)
+    pvalue_k: int = 300
+    sample_images: int = 600  # the encoders' training sample
+    per_image: int = 150
+    threshold: float = 20.0  # metres for a right answer
+
+    def validate(self) -> BenchmarkConfig:
+        if self.tuning_seed in self.test_seeds:
+            raise BenchmarkError(f"tuning seed {self.tuning_seed} is also a test seed: "
+                                 "settings must not be chosen on a city they are reported on")
+        if not self.test_seeds:
+            raise BenchmarkError("no test cities (--seeds)")
+        if self.queries < 1 or self.tuning_queries < 1:
+            raise BenchmarkError("cities need query photos (--queries, --tuning-queries)")
+        return self
+
+
+@dataclass
+class FrozenSettings:
+    """The training settings chosen on the tuning city, per encoding."""
+
+    tuning_seed: int
+    per_encoding: dict[str, dict] = field(default_factory=dict)  # name -> TrainConfig fields
+    chosen_on: dict = field(default_factory=dict)  # what the choice saw (grid, recall@1)
+
+    def check(self, test_seeds: tuple[int, ...], source: str = SETTINGS_FILE) -> None:
+        if self.tuning_seed in test_seeds:
+            raise BenchmarkError(f"{source}: chosen on city {self.tuning_seed}, which is a "
+                                 "test city; choose the settings on another seed")
+
+    def save(self, path: Path) -> Path:
+        return atomic_write_json(path, {"format": "perloc-frozen-settings", "version": 1,
+                                        **asdict(self)})
+
+    @classmethod
+    def load(cls, path: Path) -> FrozenSettings:
+        try:
+            d = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as exc:
+            raise BenchmarkError(f"{path}: not a readable settings file ({exc})") from None
+        if d.get("format") != "perloc-frozen-settings":
+            raise BenchmarkError(f"{path}: not a perloc settings file")
+        return cls(int(d["tuning_seed"]), d["per_encoding"], d.get("chosen_on", {}))
+
+
+def _train_config(fields: dict):
+    from perloc.learn import NegativeConfig, TrainConfig
+
+    f = dict(fields)
+    f["negatives"] = NegativeConfig(**f["negatives"])
+    return TrainConfig(**{k: v for k, v in f.items() if k != "positives"})
+
+
+def prepare_city(out: Path, seed: int, config: BenchmarkConfig, n_queries: int,
+                 progress: bool = True) -> tuple[Path, Path]:
+    """A city built, served, crawled, with features and every encoding (its encoded
+    queries too); (dataset, queries.csv). Reuses what is there."""
+    from perloc.demo import run_demo
+    from perloc.features.encode import encode_dataset, encode_queries
+    from perloc.features.encoders import parse_method
+    from perloc.features.encoding import Encoding
+    from perloc.features.extract import extract_features
+    from perloc.features.images import list_images
+    from perloc.sim.city import CityConfig
+
+    city = CityConfig(seed=seed, blocks=config.blocks)
+    dataset = run_demo(out, city, zoom=config.zoom, n_queries=n_queries, views=config.views)
+    root, names = list_images(dataset)
+    extract_features(root, names, dataset / FEATURES, progress=progress)
+    for name in config.encodings:
+        method = parse_method(name)
+        enc = Encoding.of(dataset, method.name)
+        if not (enc.exists and enc.has_encoder):
+            encode_dataset(dataset, method, sample_images=config.sample_images,
+                           per_image=config.per_image, progress=progress)
+            enc = Encoding.of(dataset, method.name)
+        if not enc.has_queries:
+            encode_queries(enc, out / "city" / "queries", progress=progress)
+    return dataset, out / "city" / "queries.csv"
+
+
+def choose_settings(dataset: Path, queries_csv: Path, config: BenchmarkConfig,
+                    progress: bool = True) -> FrozenSettings:
+    """C1, C2 and the number of negatives with the best recall@1 on the tuning queries."""
+    from perloc.evaluate.tune import grid_search
+    from perloc.features.encoding import Encoding
+    from perloc.learn import (
+        NegativeConfig,
+        TrainConfig,
+        build_problems,
+        load_database,
+        mine_negatives,
+    )
+    from perloc.parallel import Runner
+
+    frozen = FrozenSettings(config.tuning_seed)
+    with Runner() as runner:
+        for name in config.encodings:
+            enc = Encoding.of(dataset, name)
+            db = load_database(enc)
+            queries = enc.load_queries(queries_csv)
+            best, seen = None, []
+            for count in config.negative_counts:
+                base = TrainConfig(negatives=NegativeConfig(radius=config.negative_radius,
+                                                            count=count),
+                                   pvalue_k=config.pvalue_k, use_positives=False)
+                negatives = mine_negatives(db.matrix, db.positions, base.negatives)
+                problems = build_problems(len(db), negatives)
+                select = grid_search(queries, config.threshold,
+                                     (config.grid_c1, config.grid_c2), progress=progress)
+                chosen, record = select(db, problems, base, runner)
+                r1 = max(g["recall@1"] for g in record["grid"])
+                seen.append({"negatives": count, **record})
+                if best is None or r1 > best[0]:
+                    best = (r1, chosen)
+            fields = asdict(best[1])
+            frozen.per_encoding[name] = fields
+            frozen.chosen_on[name] = {"recall@1": best[0], "queries": len(queries),
+                                      "searched": seen}
+    return frozen
+
+
+def _city_results(eval_dir: Path, queries_csv: Path) -> tuple[list[MethodResult], list[str]]:
+    """The methods' results of one city (from its evaluation folder) and the conditions of
+    its queries in the ranks' order."""
+    results = load_results(eval_dir)
+    with open(queries_csv, newline="") as f:
+        cond = {Path(r["file"]).name: r.get("condition", "") for r in csv.DictReader(f)}
+    from perloc.evaluate.recall import slug
+
+    with open(eval_dir / RANKS / f"{slug(results[0].method)}.csv", newline="") as f:
+        names = [r["query"] for r in csv.DictReader(f)]
+    return results, [cond.get(Path(n).name, "") for n in names]
+
+
+def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = True) -> dict:
+    """The whole benchmark into ``out``; the summary (tables as text, settings)."""
+    from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
+    from perloc.learn.train import train
+
+    config = config.validate()
+    out = Path(out)
+    settings_path = out / SETTINGS_FILE
+    if settings_path.is_file():
+        frozen = FrozenSettings.load(settings_path)
+        if frozen.tuning_seed != config.tuning_seed:
+            raise BenchmarkError(f"{settings_path}: chosen on city {frozen.tuning_seed}, not "
+                                 f"{config.tuning_seed}; use another output folder")
+    else:
+        dataset, queries = prepare_city(out / f"tuning{config.tuning_seed}",
+                                        config.tuning_seed, config, config.tuning_queries,
+                                        progress)
+        frozen = choose_settings(dataset, queries, config, progress)
+        frozen.save(settings_path)
+    frozen.check(config.test_seeds, str(settings_path))
+    per_city: dict[int, tuple[list[MethodResult], list[str]]] = {}
+    for seed in config.test_seeds:
+        city_dir = out / f"city{seed}"
+        dataset, queries = prepare_city(city_dir, seed, config, config.queries, progress)
+        models = []
+        for name in config.encodings:
+            model = dataset / MODELS / name
+            train_config = _train_config(frozen.per_encoding[name])
+            if not (model / "manifest.json").is_file():
+                train(dataset / "encodings" / name, model, train_config, progress=progress)
+            models.append(model)
+        eval_dir = city_dir / "evaluation"
+        if not (eval_dir / "results.csv").is_file():
+            evaluate_models(models, queries, eval_dir,
+                            EvaluateOptions(ks=KS, threshold=config.threshold))
+        per_city[seed] = _city_results(eval_dir, queries)
+    return write_tables(out, per_city, frozen, config)
+
+
+def _pooled(per_city: dict) -> tuple[list[MethodResult], list[str]]:
+    methods = [r.method for r in next(iter(per_city.values()))[0]]
+    pooled, conditions = [], []
+    for _, cond in per_city.values():
+        conditions += cond
+    for m in methods:
+        first = np.concatenate([next(r for r in res if r.method == m).first_rank
+                                for res, _ in per_city.values()])
+        pooled.append(MethodResult(m, recall_from_ranks(first, KS), first, 0))
+    return pooled, conditions
+
+
+def _by_condition(results: list[MethodResult], conditions: list[str]) -> str:
+    names = sorted(set(conditions) - {""})
+    cond = np.array(conditions)
+    head = ["method"] + [f"{c} r@1 [95% CI]" for c in names]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in results:
+        cells = [r.method]
+        for c in names:
+            first = r.first_rank[cond == c]
+            lo, hi = recall_intervals(first, (1,))[1]
+            cells.append(f"{100 * np.mean(first == 1):.1f} [{100 * lo:.1f}, {100 * hi:.1f}]")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_tables(out: Path, per_city: dict, frozen: FrozenSettings,
+                 config: BenchmarkConfig) -> dict:
+    pooled, conditions = _pooled(per_city)
+    parts = [f"# perloc benchmark\n\nSettings chosen on city {frozen.tuning_seed} (its own "
+             f"seed) and frozen in {SETTINGS_FILE}; test cities {list(per_city)}, "
+             f"{config.blocks[0]}x{config.blocks[1]} blocks, {config.queries} queries each.\n"]
+    for seed, (results, _) in per_city.items():
+        parts.append(f"## City {seed}\n\n{intervals_markdown(results, KS)}")
+    parts.append(f"## Pooled over {len(per_city)} cities ({len(conditions)} queries)\n\n"
+                 f"{intervals_markdown(pooled, KS)}")
+    parts.append(f"## Recall@1 by query condition (pooled)\n\n"
+                 f"{_by_condition(pooled, conditions)}")
+    text = "\n".join(parts)
+    atomic_write_text(out / "benchmark.md", text)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["city", "method", *[f"recall@{k}" for k in KS],
+                *[f"recall@{k}_low" for k in KS], *[f"recall@{k}_high" for k in KS],
+                "vs_raw_difference", "vs_raw_low", "vs_raw_high", "mcnemar_p", "verdict"])
+    groups = [*((str(s), res) for s, (res, _) in per_city.items()), ("pooled", pooled)]
+    for city, results in groups:
+        raw = {r.method[:-4]: r for r in results if r.method.endswith(" raw")}
+        for r in results:
+            ci = recall_intervals(r.first_rank, KS)
+            base = next((b for e, b in raw.items() if r.method.startswith(e + " ")), None)
+            cmp = compare(r.first_rank == 1, base.first_rank == 1) \
+                if base is not None and base is not r else None
+            w.writerow([city, r.method, *[f"{r.recall[k]:.4f}" for k in KS],
+                        *[f"{ci[k][0]:.4f}" for k in KS], *[f"{ci[k][1]:.4f}" for k in KS],
+                        *(["", "", "", "", ""] if cmp is None else
+                          [f"{cmp.difference:.4f}", f"{cmp.low:.4f}", f"{cmp.high:.4f}",
+                           f"{cmp.test.p_value:.4g}", cmp.verdict])])
+    atomic_write_text(out / "benchmark.csv", buf.getvalue())
+    return {"markdown": text, "settings": asdict(frozen), "cities": list(per_city)}
+
+
+def tiny(config: BenchmarkConfig = BenchmarkConfig()) -> BenchmarkConfig:
+    """Two 1x1 cities with a few queries and small grids: the whole code path in minutes."""
+    return replace(config, test_seeds=(1,), tuning_seed=100, blocks=(1, 1), queries=16,
+                   tuning_queries=12, encodings=("bow1k", "fv128"), zoom=1,
+                   views=ViewConfig(yaws=6, pitches=(8.0,), size=(320, 240)),
+                   negative_radius=25.0, negative_counts=(20,), grid_c1=(1.0,),
+                   grid_c2=(0.1,), pvalue_k=50, sample_images=100, per_image=100)
