@@ -6,7 +6,10 @@ the same run is OpenCV's JPEG encoder on the same image (what the server pays
 for every panorama it serves anyway), so the ratio says how far rendering is
 from the cheapest per-pixel work.
 
-    python benchmarks/bench_render.py [--blocks 10] [--panoramas 8]
+The server's rendering in a pool of processes is measured against one process
+on the same panoramas (bar: 1.8x on 2 cores).
+
+    python benchmarks/bench_render.py [--blocks 10] [--panoramas 8] [--workers 2]
 """
 
 from __future__ import annotations
@@ -33,6 +36,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--blocks", type=int, default=10)
     parser.add_argument("--panoramas", type=int, default=8)
+    parser.add_argument("--pool-panoramas", type=int, default=8,
+                        help="panoramas timed for the server's process pool")
+    parser.add_argument("--workers", type=int, default=2, help="render processes")
     args = parser.parse_args()
     cv2.setNumThreads(1)
     t0 = time.perf_counter()
@@ -64,6 +70,41 @@ def main() -> None:
           f"{'met' if med <= 1.0 else 'NOT met'}")
     print(f"peer: cv2.imencode JPEG of the same image {statistics.median(encode) * 1000:.0f} ms; "
           f"render+depth / encode = {med / statistics.median(encode):.1f}x")
+    pool_scaling(city, list(nodes), args.pool_panoramas, args.workers)
+
+
+def pool_scaling(city: City, ids: list[str], n: int, workers: int) -> None:
+    """Tiles of ``n`` zoom-2 panoramas served by a CityService rendering in one process
+    against ``workers`` processes, asked for by 8 threads at once as the crawler does."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from perloc.sim.server import CityService, render_tiles
+
+    picks = ids[1 :: max(1, len(ids) // (2 * n + 2))]
+    warm, timed = picks[:workers], picks[workers: workers + n]
+    results = {}
+    for label, k in (("one process", 0), (f"{workers} processes", workers)):
+        service = CityService(city, render_workers=k)
+        try:
+            with ThreadPoolExecutor(8) as threads:  # the pool's workers build their city
+                list(threads.map(lambda p, s=service: s.tile(p, 0, 0, 2), warm))
+                t0 = time.perf_counter()
+                list(threads.map(lambda p, s=service: s.tile(p, 0, 0, 2), timed))
+                results[label] = time.perf_counter() - t0
+        finally:
+            service.close()
+        service._tiles = None  # noqa: SLF001 - the next service renders anew
+    one, pooled = results["one process"], results[f"{workers} processes"]
+    t0 = time.perf_counter()
+    for p in timed[: max(2, n // 4)]:
+        render_tiles(city, p, 2)
+    sequential = (time.perf_counter() - t0) / max(2, n // 4)
+    print(f"server rendering, {len(timed)} zoom-2 panoramas requested by 8 threads: one "
+          f"process {len(timed) / one:.2f} panoramas/s (its threads overlap where numpy "
+          f"releases the GIL), {workers} processes {len(timed) / pooled:.2f}/s: "
+          f"{one / pooled:.2f}x (bar 1.8x on 2 cores: "
+          f"{'met' if one / pooled >= 1.8 else 'NOT met'}); against one panorama at a time "
+          f"({1 / sequential:.2f}/s): {sequential * len(timed) / pooled:.2f}x")
 
 
 if __name__ == "__main__":

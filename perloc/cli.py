@@ -98,7 +98,8 @@ def _cmd_sim_serve(args: argparse.Namespace) -> int:
                          pushback_rps=args.pushback_rps)
     try:
         server = StreetViewServer(city, port=args.port, faults=faults,
-                                  cache_dir=(folder / "cache") if folder else None)
+                                  cache_dir=(folder / "cache") if folder else None,
+                                  render_workers=args.render_workers)
     except OSError as exc:
         raise UsageError(f"--port {args.port}: cannot listen ({exc.strerror})") from None
     print(f"serving {len(city.nodes)} panoramas at {server.url} (Ctrl-C to stop)", flush=True)
@@ -646,6 +647,8 @@ def _parser_sim(sub) -> None:
     s = simsub.add_parser("serve", help="serve a city over the Street View protocol on loopback")
     s.add_argument("city", metavar="DIR_OR_SEED", help="a folder from 'sim build', or a seed")
     s.add_argument("--port", type=int, default=8765)
+    s.add_argument("--render-workers", type=int, default=0, metavar="N",
+                   help="render panoramas in N processes (default 0: in the server's own)")
     s.add_argument("--latency", type=float, default=0.0, help="seconds added to each reply")
     s.add_argument("--jitter", type=float, default=0.0, help="random extra latency, seconds")
     s.add_argument("--error-rate", type=float, default=0.0, help="share of 5xx replies")

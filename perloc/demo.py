@@ -13,6 +13,7 @@ encodings and models already written are kept.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from perloc.collect.area import Circle
@@ -45,7 +46,9 @@ def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = 2,
     print(f"city:    {len(city.nodes)} panoramas in {len(city.config.captures)} captures "
           f"({bx}x{by} blocks, seed {city_config.seed}) -> {city_dir}")
     dataset = out / "dataset"
-    with StreetViewServer(city, cache_dir=city_dir / "cache") as server:
+    # rendering in one process per core: the crawl waits for the renderer, not the network
+    with StreetViewServer(city, cache_dir=city_dir / "cache",
+                          render_workers=os.cpu_count() or 1) as server:
         print(f"server:  {server.url} (Street View protocol on loopback)")
         # the server renders on first request, several panoramas at once: be patient
         client = ClientConfig.for_base(server.url, timeout=120.0)

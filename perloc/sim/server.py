@@ -38,7 +38,7 @@ import numpy as np
 from perloc.collect import streetview as sv
 from perloc.collect.panorama import TileGrid
 from perloc.io import atomic_write_bytes
-from perloc.sim.city import MAX_ZOOM, City
+from perloc.sim.city import MAX_ZOOM, City, CityConfig
 
 PUSHBACK_PAGE = (
     "<!DOCTYPE html><html><head><title>Sorry...</title></head><body>"
@@ -92,9 +92,22 @@ class _LRU:
 class CityService:
     """What the server serves: replies and tiles of a city, cached."""
 
-    def __init__(self, city: City, cache_dir: str | Path | None = None) -> None:
+    def __init__(self, city: City, cache_dir: str | Path | None = None,
+                 render_workers: int = 0) -> None:
+        """``render_workers`` > 0: panoramas are rendered in that many processes (each
+        holds its own copy of the city), so rendering scales with the cores."""
         self.city = city
         self.cache_dir = Path(cache_dir) if cache_dir else None
+        self._pool = None
+        if render_workers > 0:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            # spawn, not fork: the server is threaded, and a forked lock can stay locked
+            self._pool = ProcessPoolExecutor(render_workers,
+                                             mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_start_worker,
+                                             initargs=(city.config.to_json(),))
         self._meta = _LRU(8192)
         self._tiles = _LRU(1024)  # (pano, zoom) -> {(x, y): jpeg bytes}
         self._locks: dict[tuple, threading.Lock] = {}
@@ -140,26 +153,54 @@ class CityService:
 
     def _render_tiles(self, pano_id: str, zoom: int) -> dict[tuple[int, int], bytes]:
         folder = self.cache_dir / "tiles" / pano_id / str(zoom) if self.cache_dir else None
-        width, height = self.city.metadata_sizes(pano_id)[zoom]
-        grid = TileGrid(width, height)
         if folder is not None and (folder / "done").exists():
+            grid = TileGrid(*self.city.metadata_sizes(pano_id)[zoom])
             return {(x, y): (folder / f"{x}_{y}.jpg").read_bytes() for x, y in grid.tiles()}
-        image = self.city.render(pano_id, zoom)
-        ts = grid.tile_size
-        # past the right edge the server repeats the panorama's start (as the real one
-        # does); below the bottom it is black
-        cols = np.arange(grid.cols * ts) % width
-        padded = np.zeros((grid.rows * ts, grid.cols * ts, 3), np.uint8)
-        padded[:height] = image[:, cols]
-        out = {}
-        for x, y in grid.tiles():
-            tile = padded[y * ts:(y + 1) * ts, x * ts:(x + 1) * ts]
-            out[(x, y)] = cv2.imencode(".jpg", tile, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+        if self._pool is not None:  # another process renders: one panorama per core
+            out = self._pool.submit(_render_in_worker, pano_id, zoom).result()
+        else:
+            out = render_tiles(self.city, pano_id, zoom)
         if folder is not None:
             for (x, y), data in out.items():
                 atomic_write_bytes(folder / f"{x}_{y}.jpg", data)
             atomic_write_bytes(folder / "done", b"")
         return out
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(cancel_futures=True)
+            self._pool = None
+
+
+def render_tiles(city: City, pano_id: str, zoom: int) -> dict[tuple[int, int], bytes]:
+    """The JPEG tiles of one panorama at one zoom, as the server sends them."""
+    width, height = city.metadata_sizes(pano_id)[zoom]
+    grid = TileGrid(width, height)
+    image = city.render(pano_id, zoom)
+    ts = grid.tile_size
+    # past the right edge the server repeats the panorama's start (as the real one
+    # does); below the bottom it is black
+    cols = np.arange(grid.cols * ts) % width
+    padded = np.zeros((grid.rows * ts, grid.cols * ts, 3), np.uint8)
+    padded[:height] = image[:, cols]
+    out = {}
+    for x, y in grid.tiles():
+        tile = padded[y * ts:(y + 1) * ts, x * ts:(x + 1) * ts]
+        out[(x, y)] = cv2.imencode(".jpg", tile, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+    return out
+
+
+_WORKER_CITY: City | None = None
+
+
+def _start_worker(config: dict) -> None:
+    global _WORKER_CITY
+    cv2.setNumThreads(1)
+    _WORKER_CITY = City(CityConfig.from_json(config))
+
+
+def _render_in_worker(pano_id: str, zoom: int) -> dict[tuple[int, int], bytes]:
+    return render_tiles(_WORKER_CITY, pano_id, zoom)
 
 
 class _Faults:
@@ -201,8 +242,9 @@ class StreetViewServer:
     """The loopback server. ``with StreetViewServer(city) as server: server.url``."""
 
     def __init__(self, city: City, port: int = 0, faults: FaultConfig | None = None,
-                 cache_dir: str | Path | None = None, log_limit: int = 1_000_000) -> None:
-        self.service = CityService(city, cache_dir)
+                 cache_dir: str | Path | None = None, log_limit: int = 1_000_000,
+                 render_workers: int = 0) -> None:
+        self.service = CityService(city, cache_dir, render_workers)
         self.faults = _Faults(faults or FaultConfig())
         self.log: deque[dict] = deque(maxlen=log_limit)
         self._log_lock = threading.Lock()
@@ -231,6 +273,7 @@ class StreetViewServer:
     def stop(self) -> None:
         self.httpd.shutdown()
         self.httpd.server_close()
+        self.service.close()
 
     def __enter__(self) -> StreetViewServer:
         return self.start()

@@ -157,3 +157,29 @@ def test_control_endpoint_and_request_log(server):
         urllib.request.urlopen(bad)
     assert info.value.code == 400
     assert FaultConfig.from_dict({"latency": 0.1}).latency == 0.1
+
+
+def test_rendering_in_worker_processes_gives_the_same_tiles(small_city, tmp_path, monkeypatch):
+    """A server that renders in a pool of processes sends byte-identical tiles, and its cache
+    serves a rerun without rendering."""
+    from perloc.sim.server import render_tiles
+
+    pids = sorted(small_city.nodes)[:3]
+    cache = tmp_path / "cache"
+    first = {}
+    with StreetViewServer(small_city, cache_dir=cache, render_workers=2) as pooled:
+        for pid in pids:
+            expected = render_tiles(small_city, pid, 1)
+            first[pid] = expected[(0, 0)]
+            for (x, y), data in expected.items():
+                status, body, _ = get(sv.tile_url(pid, x, y, 1, base=pooled.url))
+                assert status == 200 and body == data
+    assert all((cache / "tiles" / pid / "1" / "done").is_file() for pid in pids)
+    def no_rendering(*args):
+        raise AssertionError("rendered although the tiles are cached")
+
+    monkeypatch.setattr("perloc.sim.server.render_tiles", no_rendering)
+    with StreetViewServer(small_city, cache_dir=cache) as again:
+        for pid in pids:
+            status, body, _ = get(sv.tile_url(pid, 0, 0, 1, base=again.url))
+            assert status == 200 and body == first[pid]
