@@ -49,6 +49,9 @@ class BenchmarkConfig:
     views: ViewConfig = ViewConfig(yaws=12, pitches=(8.0,), size=(640, 480))
     negative_radius: float = 40.0  # the demo city spans ~150 m (thesis: 200 m of a city)
     negative_counts: tuple[int, ...] = (25, 50, 100)
+    negative_radii: tuple[float, ...] = (40.0, 80.0)  # tried at the chosen (count, C1, C2)
+    try_positives: bool = True
+    pvalue_ks: tuple[int, ...] = (100, 300, 1000)
     grid_c1: tuple[float, ...] = (0.1, 1.0, 10.0)
     grid_c2: tuple[float, ...] = (0.01, 0.1, 1.0)
     pvalue_k: int = 300
@@ -97,10 +100,12 @@ class FrozenSettings:
 
 def _train_config(fields: dict):
     from perloc.learn import NegativeConfig, TrainConfig
+    from perloc.learn.positives import PositiveConfig
 
     f = dict(fields)
     f["negatives"] = NegativeConfig(**f["negatives"])
-    return TrainConfig(**{k: v for k, v in f.items() if k != "positives"})
+    f["positives"] = PositiveConfig(**f["positives"])
+    return TrainConfig(**f)
 
 
 def prepare_city(out: Path, seed: int, config: BenchmarkConfig, n_queries: int,
@@ -133,43 +138,103 @@ def prepare_city(out: Path, seed: int, config: BenchmarkConfig, n_queries: int,
 
 def choose_settings(dataset: Path, queries_csv: Path, config: BenchmarkConfig,
                     progress: bool = True) -> FrozenSettings:
-    """C1, C2 and the number of negatives with the best recall@1 on the tuning queries."""
-    from perloc.evaluate.tune import grid_search
+    """The training settings with the best recall@1 on the tuning queries, per encoding
+    (see :func:`choose_training`)."""
     from perloc.features.encoding import Encoding
-    from perloc.learn import (
-        NegativeConfig,
-        TrainConfig,
-        build_problems,
-        load_database,
-        mine_negatives,
-    )
+    from perloc.learn import load_database
     from perloc.parallel import Runner
 
     frozen = FrozenSettings(config.tuning_seed)
     with Runner() as runner:
         for name in config.encodings:
             enc = Encoding.of(dataset, name)
-            db = load_database(enc)
-            queries = enc.load_queries(queries_csv)
-            best, seen = None, []
-            for count in config.negative_counts:
-                base = TrainConfig(negatives=NegativeConfig(radius=config.negative_radius,
-                                                            count=count),
-                                   pvalue_k=config.pvalue_k, use_positives=False)
-                negatives = mine_negatives(db.matrix, db.positions, base.negatives)
-                problems = build_problems(len(db), negatives)
-                select = grid_search(queries, config.threshold,
-                                     (config.grid_c1, config.grid_c2), progress=progress)
-                chosen, record = select(db, problems, base, runner)
-                r1 = max(g["recall@1"] for g in record["grid"])
-                seen.append({"negatives": count, **record})
-                if best is None or r1 > best[0]:
-                    best = (r1, chosen)
-            fields = asdict(best[1])
-            frozen.per_encoding[name] = fields
-            frozen.chosen_on[name] = {"recall@1": best[0], "queries": len(queries),
-                                      "searched": seen}
+            chosen, record = choose_training(load_database(enc), enc.load_queries(queries_csv),
+                                             config, runner, progress, label=name)
+            frozen.per_encoding[name] = asdict(chosen)
+            frozen.chosen_on[name] = record
     return frozen
+
+
+def choose_training(db, queries, config: BenchmarkConfig, runner, progress: bool = True,
+                    label: str = ""):
+    """(TrainConfig, record): first (number of negatives, C1, C2) on the full grid, then
+    one at a time at that choice the negatives' radius, verified extra positives, and the
+    p-value tables' K (scored with the p-value calibration, the one it changes). A later
+    step keeps the earlier choice unless a candidate does strictly better."""
+    from perloc.evaluate.tune import grid_search, held_out_recall
+    from perloc.learn import (
+        NegativeConfig,
+        TrainConfig,
+        build_problems,
+        fit_classifiers,
+        mine_negatives,
+    )
+    from perloc.learn.positives import PositiveConfig, positives_from_graph
+    from perloc.learn.train import mine_positives
+
+    def say(text: str) -> None:
+        if progress:
+            print(f"benchmark: {label}: {text}", flush=True)
+
+    mined: dict[tuple[float, int], np.ndarray] = {}
+
+    def problems_for(cfg: TrainConfig, extra=None):
+        key = (cfg.negatives.radius, cfg.negatives.count)
+        if key not in mined:
+            mined[key] = mine_negatives(db.matrix, db.positions, cfg.negatives)
+        return build_problems(len(db), mined[key], extra)
+
+    best, seen = None, []
+    for count in config.negative_counts:
+        base = TrainConfig(negatives=NegativeConfig(radius=config.negative_radius, count=count),
+                           pvalue_k=config.pvalue_k, use_positives=False)
+        select = grid_search(queries, config.threshold, (config.grid_c1, config.grid_c2),
+                             progress=progress)
+        chosen, record = select(db, problems_for(base), base, runner)
+        r1 = max(g["recall@1"] for g in record["grid"])
+        seen.append({"negatives": count, **record})
+        if best is None or r1 > best[0]:
+            best = (r1, chosen)
+    r1, chosen = best
+    refined: list[dict] = []
+
+    def trial(cfg: TrainConfig, extra=None) -> float:
+        classifiers = fit_classifiers(db, problems_for(cfg, extra), cfg, runner)
+        return held_out_recall(db, classifiers, cfg, runner, queries, config.threshold)
+
+    for radius in config.negative_radii:
+        if radius != chosen.negatives.radius:
+            cfg = replace(chosen, negatives=replace(chosen.negatives, radius=radius))
+            score = trial(cfg)
+            refined.append({"negative_radius": radius, "recall@1": score})
+            say(f"negatives farther than {radius:g} m: recall@1 {score:.3f}")
+            if score > r1:
+                r1, chosen = score, cfg
+    extra = None
+    if config.try_positives:
+        pairs, matches = mine_positives(db, PositiveConfig(), runner, progress)
+        candidate = positives_from_graph(len(db), pairs, matches, PositiveConfig())
+        cfg = replace(chosen, use_positives=True)
+        score = trial(cfg, candidate)
+        refined.append({"extra_positives": True, "recall@1": score})
+        say(f"with verified extra positives: recall@1 {score:.3f}")
+        if score > r1:
+            r1, chosen, extra = score, cfg, candidate
+    classifiers = fit_classifiers(db, problems_for(chosen, extra), chosen, runner)
+    k_best = None
+    for k in config.pvalue_ks:
+        score = held_out_recall(db, classifiers, replace(chosen, pvalue_k=k), runner, queries,
+                                config.threshold, "pvalue")
+        refined.append({"pvalue_k": k, "pvalue recall@1": score})
+        say(f"p-value K={k}: recall@1 {score:.3f}")
+        if k_best is None or score > k_best[0]:
+            k_best = (score, k)
+    chosen = replace(chosen, pvalue_k=k_best[1])
+    say(f"chose {chosen.negatives.count} negatives farther than {chosen.negatives.radius:g} "
+        f"m, C1 {chosen.C1:g}, C2 {chosen.C2:g}, extra positives "
+        f"{bool(chosen.use_positives)}, p-value K {chosen.pvalue_k}")
+    return chosen, {"recall@1": r1, "queries": len(queries), "searched": seen,
+                    "refined": refined}
 
 
 def _city_results(eval_dir: Path, queries_csv: Path) -> tuple[list[MethodResult], list[str]]:
@@ -292,5 +357,6 @@ def tiny(config: BenchmarkConfig = BenchmarkConfig()) -> BenchmarkConfig:
     return replace(config, test_seeds=(1,), tuning_seed=100, blocks=(1, 1), queries=16,
                    tuning_queries=12, encodings=("bow1k", "fv128"), zoom=1,
                    views=ViewConfig(yaws=6, pitches=(8.0,), size=(320, 240)),
-                   negative_radius=25.0, negative_counts=(20,), grid_c1=(1.0,),
-                   grid_c2=(0.1,), pvalue_k=50, sample_images=100, per_image=100)
+                   negative_radius=25.0, negative_radii=(25.0, 40.0), negative_counts=(20,),
+                   grid_c1=(1.0,), grid_c2=(0.1,), pvalue_k=50, pvalue_ks=(20, 50),
+                   sample_images=100, per_image=100)

@@ -15,7 +15,7 @@ from perloc.evaluate.recall import recall_at_k
 from perloc.features.encoding import QuerySet
 from perloc.learn.calibration import CALIBRATIONS, rank
 from perloc.learn.database import Database
-from perloc.learn.model import Model
+from perloc.learn.model import Classifiers, Model
 from perloc.learn.svm import Problems
 from perloc.learn.train import Selector, TrainConfig, fit_classifiers
 from perloc.parallel import Runner
@@ -38,14 +38,7 @@ def grid_search(queries: QuerySet, threshold: float = 20.0,
             for c2 in grid[1]:
                 cfg = replace(config, C1=c1, C2=c2)
                 classifiers = fit_classifiers(db, problems, cfg, runner)
-                cals = {}
-                if CALIBRATIONS[calibration].files:  # a calibration that learns: train it
-                    cals[calibration] = CALIBRATIONS[calibration]().train(classifiers, db, cfg,
-                                                                          runner)
-                model = Model.from_parts(db, classifiers, cals, calibration)
-                cal, raw, group = model.scores(queries.matrix)
-                ranked = rank(cal, raw, group, 1)
-                r1 = recall_at_k(ranked, db.positions, queries.positions, (1,), threshold)[1]
+                r1 = held_out_recall(db, classifiers, cfg, runner, queries, threshold)
                 results.append({"C1": c1, "C2": c2, "recall@1": r1})
                 if progress:
                     print(f"tune: C1={c1:g} C2={c2:g} recall@1 {r1:.3f}")
@@ -56,3 +49,18 @@ def grid_search(queries: QuerySet, threshold: float = 20.0,
                  "queries": len(queries), "threshold_m": threshold})
 
     return select
+
+
+def held_out_recall(db: Database, classifiers: Classifiers, config: TrainConfig,
+                    runner: Runner, queries: QuerySet, threshold: float = 20.0,
+                    calibration: str | None = None) -> float:
+    """Recall@1 on ``queries`` of ``classifiers`` ranked with ``calibration`` (default: the
+    model's), its tables trained with ``config`` when it learns any."""
+    calibration = calibration or config.default_calibration(db.sparse)
+    cals = {}
+    if CALIBRATIONS[calibration].files:  # a calibration that learns: train it
+        cals[calibration] = CALIBRATIONS[calibration]().train(classifiers, db, config, runner)
+    model = Model.from_parts(db, classifiers, cals, calibration)
+    cal, raw, group = model.scores(queries.matrix)
+    ranked = rank(cal, raw, group, 1)
+    return recall_at_k(ranked, db.positions, queries.positions, (1,), threshold)[1]
