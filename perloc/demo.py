@@ -41,14 +41,16 @@ def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = 2,
     if (city_dir / "city.json").is_file() and n_queries and \
             (city_dir / "queries.csv").is_file():
         n_queries = 0  # the query photos are there already
-    city = build_city(city_config, city_dir, n_queries=n_queries, query_pano_width=2048)
+    workers = os.cpu_count() or 1
+    city = build_city(city_config, city_dir, n_queries=n_queries, query_pano_width=2048,
+                      workers=workers)
     bx, by = city_config.blocks
     print(f"city:    {len(city.nodes)} panoramas in {len(city.config.captures)} captures "
           f"({bx}x{by} blocks, seed {city_config.seed}) -> {city_dir}")
     dataset = out / "dataset"
     # rendering in one process per core: the crawl waits for the renderer, not the network
     with StreetViewServer(city, cache_dir=city_dir / "cache",
-                          render_workers=os.cpu_count() or 1) as server:
+                          render_workers=workers) as server:
         print(f"server:  {server.url} (Street View protocol on loopback)")
         # the server renders on first request, several panoramas at once: be patient
         client = ClientConfig.for_base(server.url, timeout=120.0)
@@ -154,13 +156,13 @@ def run_localization(dataset: Path, queries_csv: Path, model: Path, out: Path,
     tuning = city_dir / "tuning.csv"
     if not tuning.is_file():
         write_queries(city, city_dir, n, folder="tuning", stream=DEMO_TUNING_STREAM,
-                      query_pano_width=2048)
+                      query_pano_width=2048, workers=os.cpu_count() or 1)
     unknown = city_dir / "unknown.csv"
     if not unknown.is_file():
         other = City(CityConfig(seed=city.config.seed + DEMO_UNKNOWN_SEED_OFFSET,
                                 blocks=city.config.blocks))
         write_queries(other, city_dir, max(n // 3, 10), folder="unknown",
-                      query_pano_width=2048)
+                      query_pano_width=2048, workers=os.cpu_count() or 1)
     loc = Localizer(model)
     conf = model / CONFIDENCE_FILE
     fitted = json.loads(conf.read_text()).get("fitted_on", {}) if conf.is_file() else {}

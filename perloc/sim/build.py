@@ -17,8 +17,10 @@ from __future__ import annotations
 import csv
 import io
 import json
+from collections import deque
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from perloc.errors import PerlocError
@@ -65,7 +67,7 @@ def streets_geojson(city: City) -> dict:
 
 
 def build_city(config: CityConfig, out: str | Path, n_queries: int = 0,
-               query_pano_width: int = 4096, progress: bool = True) -> City:
+               query_pano_width: int = 4096, progress: bool = True, workers: int = 1) -> City:
     out = Path(out)
     city = City(config)
     atomic_write_json(out / CITY_FILE, config.to_json())
@@ -75,33 +77,55 @@ def build_city(config: CityConfig, out: str | Path, n_queries: int = 0,
     write_image(out / "preview.png", city.render(first, 2))
     if n_queries:
         write_queries(city, out, n_queries, query_pano_width=query_pano_width,
-                      progress=progress)
+                      progress=progress, workers=workers)
     return city
 
 
 def write_queries(city: City, out: str | Path, n: int, folder: str = "queries",
                   stream: int = 5, query_pano_width: int = 4096, size: tuple[int, int] = (640, 480),
-                  progress: bool = True) -> Path:
+                  progress: bool = True, workers: int = 1) -> Path:
     """Render ``n`` query photos of ``city`` into ``out/folder/`` and their truth into
     ``out/folder.csv`` (file, position, yaw, pitch, roll, fov, condition); its path.
 
     ``stream`` 5 gives the reported queries; other streams give other photos of the same
-    city, e.g. tuning queries for settings and confidence maps.
+    city, e.g. tuning queries for settings and confidence maps. Photos already there are
+    kept (a photo is deterministic in the city, its stream and number), so an interrupted
+    run resumes; ``workers`` > 1 renders in that many processes.
     """
     out = Path(out)
-    rows = []
     prefix = "query" if folder == "queries" else folder.rstrip("s")
-    photos = city.queries(n, size=size, pano_width=query_pano_width, stream=stream,
-                          prefix=prefix)
-    for q in tqdm(photos, total=n, desc=f"{prefix} photos", disable=not progress):
-        write_image(out / folder / f"{q.name}.jpg", q.image)
-        rows.append({"file": f"{folder}/{q.name}.jpg", "lat": f"{q.lat:.8f}",
-                     "lng": f"{q.lng:.8f}", "x": f"{q.x:.3f}", "y": f"{q.y:.3f}",
-                     "height": f"{q.height:.2f}", "yaw": f"{q.yaw:.2f}",
-                     "pitch": f"{q.pitch:.2f}", "roll": f"{q.roll:.2f}",
-                     "fov": f"{q.fov:.2f}", "condition": q.condition, "date": q.date,
-                     "occluded": int(q.occluded)})
+    specs = city.query_specs(n, stream=stream, prefix=prefix)
+    todo = [q for q in specs if not (out / folder / f"{q.name}.jpg").is_file()]
+    bar = tqdm(total=n, initial=n - len(todo), desc=f"{prefix} photos", disable=not progress)
+    with bar:
+        if workers > 1 and len(todo) > 1:
+            from perloc.sim.pool import city_pool, run_in_worker
+
+            window = deque()  # a few photos ahead of the writer: memory stays bounded
+            with city_pool(city.config, workers) as pool:
+                for i, q in enumerate(todo):
+                    window.append((q, pool.submit(run_in_worker, _render_query, q, size,
+                                                  query_pano_width)))
+                    while window and (len(window) > 2 * workers or i == len(todo) - 1):
+                        done, future = window.popleft()
+                        write_image(out / folder / f"{done.name}.jpg", future.result())
+                        bar.update(1)
+        else:
+            for q in todo:
+                write_image(out / folder / f"{q.name}.jpg",
+                            _render_query(city, q, size, query_pano_width))
+                bar.update(1)
+    rows = [{"file": f"{folder}/{q.name}.jpg", "lat": f"{q.lat:.8f}",
+             "lng": f"{q.lng:.8f}", "x": f"{q.x:.3f}", "y": f"{q.y:.3f}",
+             "height": f"{q.height:.2f}", "yaw": f"{q.yaw:.2f}",
+             "pitch": f"{q.pitch:.2f}", "roll": f"{q.roll:.2f}",
+             "fov": f"{q.fov:.2f}", "condition": q.condition, "date": q.date,
+             "occluded": int(q.occluded)} for q in specs]
     return atomic_write_text(out / f"{folder}.csv", _csv(rows))
+
+
+def _render_query(city: City, spec, size: tuple[int, int], pano_width: int) -> np.ndarray:
+    return city.render_query(spec, size, pano_width).image
 
 
 def load_city(source: str | Path) -> tuple[City, Path | None]:

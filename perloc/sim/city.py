@@ -130,6 +130,29 @@ class PanoNode:
     history: list[str] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class QuerySpec:
+    """A query photo before it is rendered: where, which way, in which conditions."""
+
+    name: str
+    x: float
+    y: float
+    height: float
+    lat: float
+    lng: float
+    yaw: float
+    pitch: float
+    roll: float
+    fov: float
+    condition: str
+    date: str
+    occluder: tuple[float, ...] | None  # x, y, facing x, y, top, width of a plate in front
+
+    @property
+    def occluded(self) -> bool:
+        return self.occluder is not None
+
+
 @dataclass
 class QueryPhoto:
     name: str
@@ -545,10 +568,17 @@ class City:
         A generator: each photo is rendered when it is asked for. Another ``stream`` gives
         other photos of the same city (tuning queries apart from the reported ones).
         """
+        for spec in self.query_specs(n, stream, prefix):
+            yield self.render_query(spec, size, pano_width)
+
+    def query_specs(self, n: int, stream: int = 5, prefix: str = "query") -> list[QuerySpec]:
+        """Where, which way and in which conditions the ``n`` query photos of ``stream`` are
+        taken, without rendering them (:meth:`render_query` renders one)."""
         c = self.config
         rng = np.random.default_rng([c.seed, stream])
         segments = self._segments()
         conditions = list(QUERY_CONDITIONS)
+        specs = []
         for q in range(n):
             seg = segments[int(rng.integers(len(segments)))]
             x0, y0, length, ux, uy = self._segment_frame(seg)
@@ -564,24 +594,34 @@ class City:
             yaw = (base + float(rng.uniform(-35, 35))) % 360.0
             pitch, roll = float(rng.uniform(-4, 10)), float(rng.uniform(-3, 3))
             fov = float(rng.uniform(50, 70))
-            scene = self.visible_scene(condition, x, y)
-            occluded = rng.random() < 0.25
-            if occluded:  # someone or something close in front of the camera
+            occluder = None
+            if rng.random() < 0.25:  # someone or something close in front of the camera
                 d = float(rng.uniform(2.0, 4.0))
                 off = math.radians(yaw + float(rng.uniform(-15, 15)))
-                ox, oy = x + d * math.sin(off), y + d * math.cos(off)
-                extra = Walls.from_rows(_plate(ox, oy, -math.sin(off), -math.cos(off), 0.0,
-                                               float(rng.uniform(1.6, 2.2)),
-                                               float(rng.uniform(0.6, 1.5)),
-                                               self._static[2]["tex"]["metal"]))
-                scene = _with_walls(scene, extra)
-            image, _ = render_panorama(scene, (x, y, z), 0.0, pano_width, pano_width // 2,
-                                       QUERY_CONDITIONS[condition])
-            view = View(yaw, pitch, fov, size[0], size[1], roll)
-            photo = CutoutPlan(pano_width, pano_width // 2).cut_image(image, 0.0, view)
+                occluder = (x + d * math.sin(off), y + d * math.cos(off), -math.sin(off),
+                            -math.cos(off), float(rng.uniform(1.6, 2.2)),
+                            float(rng.uniform(0.6, 1.5)))
             lat, lng = self.to_latlng(x, y)
-            yield QueryPhoto(f"{prefix}_{q:04d}", photo, x, y, z, lat, lng, yaw, pitch, roll,
-                             fov, condition, "2025-01", occluded)
+            specs.append(QuerySpec(f"{prefix}_{q:04d}", x, y, z, lat, lng, yaw, pitch, roll,
+                                   fov, condition, "2025-01", occluder))
+        return specs
+
+    def render_query(self, spec: QuerySpec, size: tuple[int, int] = (640, 480),
+                     pano_width: int = 4096) -> QueryPhoto:
+        """The photo of one :class:`QuerySpec`."""
+        scene = self.visible_scene(spec.condition, spec.x, spec.y)
+        if spec.occluder is not None:
+            ox, oy, fx, fy, top, width = spec.occluder
+            extra = Walls.from_rows(_plate(ox, oy, fx, fy, 0.0, top, width,
+                                           self._static[2]["tex"]["metal"]))
+            scene = _with_walls(scene, extra)
+        image, _ = render_panorama(scene, (spec.x, spec.y, spec.height), 0.0, pano_width,
+                                   pano_width // 2, QUERY_CONDITIONS[spec.condition])
+        view = View(spec.yaw, spec.pitch, spec.fov, size[0], size[1], spec.roll)
+        photo = CutoutPlan(pano_width, pano_width // 2).cut_image(image, 0.0, view)
+        return QueryPhoto(spec.name, photo, spec.x, spec.y, spec.height, spec.lat, spec.lng,
+                          spec.yaw, spec.pitch, spec.roll, spec.fov, spec.condition,
+                          spec.date, spec.occluder is not None)
 
 
 def _with_walls(scene: Scene, extra: Walls) -> Scene:

@@ -38,7 +38,8 @@ import numpy as np
 from perloc.collect import streetview as sv
 from perloc.collect.panorama import TileGrid
 from perloc.io import atomic_write_bytes
-from perloc.sim.city import MAX_ZOOM, City, CityConfig
+from perloc.sim.city import MAX_ZOOM, City
+from perloc.sim.pool import city_pool, run_in_worker
 
 PUSHBACK_PAGE = (
     "<!DOCTYPE html><html><head><title>Sorry...</title></head><body>"
@@ -100,14 +101,7 @@ class CityService:
         self.cache_dir = Path(cache_dir) if cache_dir else None
         self._pool = None
         if render_workers > 0:
-            import multiprocessing
-            from concurrent.futures import ProcessPoolExecutor
-
-            # spawn, not fork: the server is threaded, and a forked lock can stay locked
-            self._pool = ProcessPoolExecutor(render_workers,
-                                             mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=_start_worker,
-                                             initargs=(city.config.to_json(),))
+            self._pool = city_pool(city.config, render_workers)
         self._meta = _LRU(8192)
         self._tiles = _LRU(1024)  # (pano, zoom) -> {(x, y): jpeg bytes}
         self._locks: dict[tuple, threading.Lock] = {}
@@ -157,7 +151,7 @@ class CityService:
             grid = TileGrid(*self.city.metadata_sizes(pano_id)[zoom])
             return {(x, y): (folder / f"{x}_{y}.jpg").read_bytes() for x, y in grid.tiles()}
         if self._pool is not None:  # another process renders: one panorama per core
-            out = self._pool.submit(_render_in_worker, pano_id, zoom).result()
+            out = self._pool.submit(run_in_worker, render_tiles, pano_id, zoom).result()
         else:
             out = render_tiles(self.city, pano_id, zoom)
         if folder is not None:
@@ -188,19 +182,6 @@ def render_tiles(city: City, pano_id: str, zoom: int) -> dict[tuple[int, int], b
         tile = padded[y * ts:(y + 1) * ts, x * ts:(x + 1) * ts]
         out[(x, y)] = cv2.imencode(".jpg", tile, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
     return out
-
-
-_WORKER_CITY: City | None = None
-
-
-def _start_worker(config: dict) -> None:
-    global _WORKER_CITY
-    cv2.setNumThreads(1)
-    _WORKER_CITY = City(CityConfig.from_json(config))
-
-
-def _render_in_worker(pano_id: str, zoom: int) -> dict[tuple[int, int], bytes]:
-    return render_tiles(_WORKER_CITY, pano_id, zoom)
 
 
 class _Faults:

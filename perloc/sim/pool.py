@@ -1,0 +1,38 @@
+"""Rendering a city in a pool of processes, one per core.
+
+Each worker process builds its own copy of the city from its configuration (the
+city is deterministic in it), so nothing large is pickled; tasks are module-level
+functions that take the worker's city as their first argument.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+
+import cv2
+
+from perloc.sim.city import City, CityConfig
+
+_WORKER_CITY: City | None = None
+
+
+def _start_worker(config: dict) -> None:
+    global _WORKER_CITY
+    cv2.setNumThreads(1)
+    _WORKER_CITY = City(CityConfig.from_json(config))
+
+
+def run_in_worker(task: Callable, *args):
+    """``task(city, *args)`` with the worker's city (submit this to a :func:`city_pool`)."""
+    return task(_WORKER_CITY, *args)
+
+
+def city_pool(config: CityConfig, workers: int) -> ProcessPoolExecutor:
+    """``workers`` processes, each holding the city of ``config``.
+
+    Spawned, not forked: the server is threaded, and a forked lock can stay locked.
+    """
+    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_start_worker, initargs=(config.to_json(),))
