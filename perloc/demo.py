@@ -34,14 +34,18 @@ DEMO_UNKNOWN_SEED_OFFSET = 1000  # the city whose photos are the unknown places
 
 
 def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = 2,
-             n_queries: int = 0, views: ViewConfig = DEMO_VIEWS) -> Path:
-    """Build, serve and crawl the demo city; return the dataset folder."""
+             n_queries: int = 0, views: ViewConfig = DEMO_VIEWS,
+             render_workers: int | None = None) -> Path:
+    """Build, serve and crawl the demo city; return the dataset folder.
+
+    ``render_workers``: processes rendering the query photos and the server's panoramas
+    (default: one per core)."""
     out = Path(out)
     city_dir = out / "city"
     if (city_dir / "city.json").is_file() and n_queries and \
             (city_dir / "queries.csv").is_file():
         n_queries = 0  # the query photos are there already
-    workers = os.cpu_count() or 1
+    workers = render_workers or os.cpu_count() or 1
     city = build_city(city_config, city_dir, n_queries=n_queries, query_pano_width=2048,
                       workers=workers)
     bx, by = city_config.blocks
@@ -55,7 +59,8 @@ def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = 2,
         # the server renders on first request, several panoramas at once: be patient
         client = ClientConfig.for_base(server.url, timeout=120.0)
         if (dataset / STATE_FILE).exists():
-            summary = resume(dataset, client)
+            # the same city, served again (on another port): what failed is tried again
+            summary = resume(dataset, client, moved=True, retry_failed=True)
         else:
             x0, y0, x1, y1 = city.extent
             lat, lng = city.to_latlng((x0 + x1) / 2, (y0 + y1) / 2)

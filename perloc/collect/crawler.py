@@ -359,8 +359,14 @@ def crawl(config: CrawlConfig, out: str | Path) -> CrawlSummary:
 
 
 def resume(out: str | Path, client: ClientConfig | None = None,
-           progress: bool = True) -> CrawlSummary:
-    """Continue the crawl in ``out`` with the parameters it was started with."""
+           progress: bool = True, moved: bool = False,
+           retry_failed: bool = False) -> CrawlSummary:
+    """Continue the crawl in ``out`` with the parameters it was started with.
+
+    ``client`` changes the transport (timeouts, rates) but not the service's address,
+    unless ``moved``: the same service now answers at ``client``'s address (a loopback
+    server started again on another port). ``retry_failed``: panoramas that failed before
+    (e.g. while the service was down) are queued again."""
     out = Path(out)
     path = out / st.STATE_FILE
     if not path.is_file():
@@ -372,10 +378,18 @@ def resume(out: str | Path, client: ClientConfig | None = None,
             config = CrawlConfig.from_json(state.params)
         except (KeyError, TypeError, ValueError) as exc:
             raise st.StateError(f"{path}: crawl parameters unreadable ({exc})") from None
-        if client is not None:  # transport may change between runs; the dataset may not
-            config = replace(config, client=replace(
-                client, photometa_base=config.client.photometa_base,
-                search_base=config.client.search_base, tiles_base=config.client.tiles_base))
+        if client is not None and not moved:
+            # transport may change between runs; the service (and so the dataset) may not
+            client = replace(client, photometa_base=config.client.photometa_base,
+                             search_base=config.client.search_base,
+                             tiles_base=config.client.tiles_base)
+        if client is not None:
+            config = replace(config, client=client)
+            if moved:  # the dataset records the address its panoramas now come from
+                state.set_params(config.to_json())
+        if retry_failed and state.failures():
+            state.mark([pid for pid, _ in state.failures()], st.QUEUED)
+            state.set_finished(False)
         config.progress = progress
         return Crawler(config, out, state).run()
     finally:

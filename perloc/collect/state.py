@@ -80,6 +80,11 @@ class CrawlState:
         row = self.db.execute("SELECT value FROM meta WHERE key='params'").fetchone()
         return json.loads(row[0])
 
+    def set_params(self, params: dict) -> None:
+        with self.db:
+            self.db.execute("UPDATE meta SET value=? WHERE key='params'",
+                            (json.dumps(params, sort_keys=True),))
+
     @property
     def finished(self) -> bool:
         return self.db.execute("SELECT value FROM meta WHERE key='finished'").fetchone()[0] == "1"

@@ -214,3 +214,47 @@ def test_unwritable_output_and_corrupt_state_lose_nothing(reference, crawl_serve
     assert rc == 2 and "--resume" in capsys.readouterr().err
     rc = main(["collect", "--resume", str(tmp_path / "nothing-here")])
     assert rc == 2 and "no crawl to resume" in capsys.readouterr().err
+
+
+def test_resume_after_the_service_was_down_at_a_new_address(reference, crawl_server, crawl_city,
+                                                             tmp_path):
+    """A crawl whose server goes away fails its remaining panoramas; resumed against the
+    same city served on another port (``moved``), with ``retry_failed``, it gives the
+    reference dataset."""
+    import threading
+
+    from perloc.collect.crawler import resume
+    from perloc.collect.state import CrawlState
+    from perloc.sim.server import FaultConfig, StreetViewServer
+
+    lat, lng, radius = area_of(crawl_city)
+    quick = {"retries": 1, "backoff": 0.01, "timeout": 5.0}
+    out = tmp_path / "ds"
+    with StreetViewServer(crawl_city, faults=FaultConfig(latency=0.05)) as first:
+        config = CrawlConfig(seeds=[f"{lat},{lng}"], area=Circle(lat, lng, radius),
+                             history=True, zoom=ZOOM, views=VIEWS,
+                             client=ClientConfig.for_base(first.url, **quick), progress=False)
+        result = {}
+        worker = threading.Thread(target=lambda: result.update(s=crawl(config, out)))
+        worker.start()
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # one panorama saved, then the server goes away
+            path = out / "crawl_state.sqlite"
+            if path.is_file():
+                try:
+                    if CrawlState(path).counts().get("done", 0) >= 1:
+                        break
+                except Exception:  # the crawler is still creating it
+                    pass
+            time.sleep(0.05)
+    worker.join(120)
+    summary = result["s"]
+    assert summary.counts.get("failed", 0) >= 1 and summary.counts.get("done", 0) >= 1
+    # without 'moved' the crawl keeps the address it was started with: nothing more saved
+    again = resume(out, ClientConfig.for_base(crawl_server.url, **quick), progress=False,
+                   retry_failed=True)
+    assert again.counts.get("done", 0) == summary.counts.get("done", 0)
+    done = resume(out, ClientConfig.for_base(crawl_server.url), progress=False, moved=True,
+                  retry_failed=True)
+    assert done.counts.get("failed", 0) == 0
+    assert dataset_digest(out) == dataset_digest(reference)

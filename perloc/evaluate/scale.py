@@ -1,0 +1,406 @@
+"""``perloc scale``: the whole pipeline at the thesis' scale, every stage timed and weighed.
+
+One synthetic city per size (``--blocks 8x8`` is about 2,200 panoramas with their
+history, 26,000 views) goes through every step a user runs: the city and its query
+photos, the crawl with history (the server rendering in a pool of processes), rootSIFT
+features on Dask, BOW100k (vocabulary from a sample) and FV128, per-location
+classifiers with the thesis' settings (500 hard negatives farther than 200 m, verified
+extra positives for BOW, p-value tables), and the evaluation with intervals. Each
+stage's wall time and the peak memory (RSS summed over perloc's processes: the Dask
+workers, the render pool) go into ``OUT/<size>/stages.json``; ``OUT/scale.md`` compares
+the sizes. Reruns skip finished stages and resume the unfinished one (each step resumes
+on its own); the time of an interrupted stage is the sum of its runs.
+
+The last stage checks that the work spread on Dask does not depend on the number of
+workers: the FV128 classifiers and p-value tables are trained again on a LocalCluster of
+one worker and compared with those of the main run (two workers), and the features of a
+sample of images are extracted again on one worker.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from perloc.collect.dataset import ViewConfig
+from perloc.errors import PerlocError
+from perloc.io import atomic_write_json, atomic_write_text
+from perloc.layout import FEATURES, MODELS
+
+STAGES_FILE = "stages.json"
+KS = (1, 5, 10, 20)
+
+
+class ScaleError(PerlocError):
+    """A scale run that cannot go on as configured."""
+
+
+@dataclass(frozen=True)
+class ScaleConfig:
+    blocks: tuple[int, int] = (8, 8)
+    seed: int = 200  # neither the benchmark's tuning city (100) nor its test cities
+    queries: int = 2000
+    zoom: int = 2
+    views: ViewConfig = ViewConfig(yaws=12, pitches=(8.0,), size=(640, 480))
+    encodings: tuple[str, ...] = ("bow100k", "fv128")
+    # the encoders' samples: 2M descriptors for the 100k words (bench_vocabulary's size)
+    samples: dict = field(default_factory=lambda: {"bow": (2000, 1000), "fv": (2000, 100)})
+    negative_radius: float = 200.0  # the thesis' settings
+    negative_count: int = 500
+    threshold: float = 20.0
+    workers: int = 2  # Dask workers (LocalCluster) of the main run
+    scheduler: str | None = None  # an existing Dask cluster instead
+    check_images: int = 200  # images whose features are extracted again on one worker
+    render_workers: int = 0  # 0: one per core
+
+    def validate(self) -> ScaleConfig:
+        if min(self.blocks) < 1:
+            raise ScaleError(f"--blocks {self.blocks[0]}x{self.blocks[1]}: at least 1x1")
+        if self.queries < 1:
+            raise ScaleError(f"--queries {self.queries}: at least 1")
+        if self.workers < 1:
+            raise ScaleError(f"--workers {self.workers}: at least 1")
+        return self
+
+    @property
+    def label(self) -> str:
+        return f"{self.blocks[0]}x{self.blocks[1]}"
+
+
+class StageMonitor:
+    """Wall time and peak RSS of one stage, for this process and all its children.
+
+    A thread samples the process tree every ``interval`` seconds; ``on_tick`` is called
+    with the elapsed time every ``heartbeat`` seconds so that a killed run still leaves
+    how long its unfinished stage ran.
+    """
+
+    def __init__(self, interval: float = 0.5, heartbeat: float = 30.0,
+                 on_tick: Callable[[float, int], None] | None = None) -> None:
+        self.interval, self.heartbeat, self.on_tick = interval, heartbeat, on_tick
+        self.peak_rss = 0
+        self.elapsed = 0.0
+        self._stop = threading.Event()
+
+    @staticmethod
+    def tree_rss() -> int:
+        import psutil
+
+        me = psutil.Process(os.getpid())
+        total = 0
+        for p in [me, *me.children(recursive=True)]:
+            try:
+                total += p.memory_info().rss
+            except (psutil.NoSuchProcess, psutil.AccessDenied):
+                pass
+        return total
+
+    def _run(self) -> None:
+        last_beat = time.monotonic()
+        while not self._stop.wait(self.interval):
+            self.peak_rss = max(self.peak_rss, self.tree_rss())
+            now = time.monotonic()
+            if self.on_tick and now - last_beat >= self.heartbeat:
+                last_beat = now
+                self.on_tick(now - self._t0, self.peak_rss)
+
+    def __enter__(self) -> StageMonitor:
+        self._t0 = time.monotonic()
+        self.peak_rss = self.tree_rss()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak_rss = max(self.peak_rss, self.tree_rss())
+        self.elapsed = time.monotonic() - self._t0
+
+
+class StageLog:
+    """``stages.json``: per stage its status, seconds (summed over runs), peak RSS, notes."""
+
+    def __init__(self, path: Path, config: ScaleConfig) -> None:
+        self.path = path
+        self.data = {"config": _config_json(config), "stages": {}}
+        if path.is_file():
+            stored = json.loads(path.read_text())
+            if stored.get("config") != self.data["config"]:
+                raise ScaleError(f"{path}: a run with other settings; use another output "
+                                 "folder")
+            self.data = stored
+        self._lock = threading.Lock()
+
+    def done(self, name: str) -> bool:
+        return self.data["stages"].get(name, {}).get("status") == "done"
+
+    def update(self, name: str, **fields) -> None:
+        with self._lock:
+            stage = self.data["stages"].setdefault(name, {"seconds_before": 0.0, "runs": 0})
+            stage.update(fields)
+            atomic_write_json(self.path, self.data)
+
+    def run(self, name: str, work: Callable[[], dict | None], progress: bool = True) -> None:
+        if self.done(name):
+            if progress:
+                print(f"scale: {name}: done before ({self.data['stages'][name]['seconds']:.0f} s)")
+            return
+        stage = self.data["stages"].get(name, {})
+        before = stage.get("seconds_before", 0.0) + stage.get("seconds_running", 0.0)
+        peak_before = stage.get("peak_rss", 0)
+        self.update(name, status="running", seconds_before=before, seconds_running=0.0,
+                    runs=stage.get("runs", 0) + 1)
+        if progress:
+            print(f"scale: {name} ...", flush=True)
+
+        def tick(elapsed: float, peak: int) -> None:
+            self.update(name, seconds_running=elapsed, peak_rss=max(peak, peak_before))
+
+        with StageMonitor(on_tick=tick) as monitor:
+            notes = work() or {}
+        seconds = before + monitor.elapsed
+        self.update(name, status="done", seconds=seconds, seconds_before=before,
+                    seconds_running=monitor.elapsed,
+                    peak_rss=max(monitor.peak_rss, peak_before), notes=notes)
+        if progress:
+            print(f"scale: {name}: {seconds:.0f} s, peak RSS "
+                  f"{max(monitor.peak_rss, peak_before) / 2**30:.2f} GiB", flush=True)
+
+
+def _config_json(config: ScaleConfig) -> dict:
+    d = asdict(config)
+    d["samples"] = {k: list(v) for k, v in config.samples.items()}
+    d.pop("scheduler")  # where the work runs does not change the results
+    d.pop("render_workers")
+    return json.loads(json.dumps(d))
+
+
+def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> dict:
+    """Every stage of one size into ``out``; the stage log."""
+    from perloc.demo import run_demo
+    from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
+    from perloc.features.encode import encode_dataset, encode_queries
+    from perloc.features.encoders import parse_method
+    from perloc.features.encoding import Encoding
+    from perloc.features.extract import extract_features
+    from perloc.features.images import list_images
+    from perloc.learn import NegativeConfig, TrainConfig
+    from perloc.learn.train import train
+    from perloc.sim.build import build_city
+    from perloc.sim.city import CityConfig
+
+    config = config.validate()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = StageLog(out / STAGES_FILE, config)
+    city_config = CityConfig(seed=config.seed, blocks=config.blocks)
+    city_dir, dataset = out / "city", out / "dataset"
+    workers = config.render_workers or os.cpu_count() or 1
+    queries_csv = city_dir / "queries.csv"
+
+    def city() -> dict:
+        c = build_city(city_config, city_dir, n_queries=config.queries,
+                       query_pano_width=2048, progress=progress, workers=workers)
+        return {"panoramas": len(c.nodes), "queries": config.queries}
+
+    def crawl() -> dict:
+        run_demo(out, city_config, zoom=config.zoom, views=config.views,
+                 render_workers=workers)
+        _, names = list_images(dataset)
+        return {"views": len(names)}
+
+    def features() -> dict:
+        root, names = list_images(dataset)
+        s = extract_features(root, names, dataset / FEATURES, scheduler=config.scheduler,
+                             n_workers=config.workers, progress=progress)
+        return {"images": len(names), "failed": len(s.failed),
+                "bytes": (dataset / FEATURES).stat().st_size}
+
+    def encode(name: str) -> Callable[[], dict]:
+        def work() -> dict:
+            method = parse_method(name)
+            enc = Encoding.of(dataset, method.name)
+            if not (enc.exists and enc.has_encoder):
+                n_images, per_image = config.samples[method.kind]
+                encode_dataset(dataset, method, sample_images=n_images, per_image=per_image,
+                               progress=progress)
+                enc = Encoding.of(dataset, method.name)
+            if not enc.has_queries:
+                encode_queries(enc, city_dir / "queries", progress=progress)
+            return {"dimension": int(enc.matrix().shape[1])}
+        return work
+
+    train_config = TrainConfig(negatives=NegativeConfig(radius=config.negative_radius,
+                                                        count=config.negative_count))
+
+    def train_one(name: str) -> Callable[[], dict]:
+        def work() -> dict:
+            model = train(dataset / "encodings" / name, dataset / MODELS / name, train_config,
+                          scheduler=config.scheduler, n_workers=config.workers,
+                          progress=progress)
+            manifest = json.loads((model / "manifest.json").read_text())
+            return {"timings": manifest.get("timings", {})}
+        return work
+
+    def evaluate() -> dict:
+        from perloc.evaluate.recall import load_results
+
+        eval_dir = out / "evaluation"
+        if not (eval_dir / "results.csv").is_file():
+            evaluate_models([dataset / MODELS / n for n in config.encodings], queries_csv,
+                            eval_dir, EvaluateOptions(ks=KS, threshold=config.threshold,
+                                                      confusers=False))
+        return {"methods": [r.method for r in load_results(eval_dir)]}
+
+    def check_workers() -> dict:
+        return workers_check(dataset, config, train_config, progress)
+
+    log.run("city and query photos", city, progress)
+    log.run("crawl with history and cut-outs", crawl, progress)
+    log.run("features (rootSIFT, Dask)", features, progress)
+    for name in config.encodings:
+        log.run(f"encode {name}", encode(name), progress)
+    for name in config.encodings:
+        log.run(f"train {name}", train_one(name), progress)
+    log.run("evaluate", evaluate, progress)
+    log.run("1 worker = 2 workers", check_workers, progress)
+    return log.data
+
+
+def workers_check(dataset: Path, config: ScaleConfig, train_config, progress: bool) -> dict:
+    """Train FV128's classifiers and p-value tables again on one worker and extract the
+    features of a sample of images again on one worker; compare with the main run's."""
+    from perloc.features.encoding import Encoding
+    from perloc.features.extract import extract_features
+    from perloc.features.images import list_images
+    from perloc.features.store import FeatureStore
+    from perloc.learn import build_problems, fit_calibrations, fit_classifiers, load_database
+    from perloc.learn.model import load_model
+    from perloc.learn.negatives import mine_negatives
+    from perloc.parallel import Runner
+
+    notes: dict = {}
+    dense = [n for n in config.encodings if n.startswith("fv")]
+    if dense:
+        name = dense[0]
+        stored = load_model(dataset / MODELS / name)
+        db = load_database(Encoding.of(dataset, name))
+        db.matrix = np.ascontiguousarray(db.matrix, dtype=np.float32)
+        with Runner(None, 1) as runner:
+            negatives = mine_negatives(db.matrix, db.positions, train_config.negatives)
+            problems = build_problems(len(db), negatives)
+            classifiers = fit_classifiers(db, problems, train_config, runner, progress)
+            calibrations = fit_calibrations(classifiers, db, train_config, runner, progress)
+        ours = stored.classifiers
+        notes[name] = {
+            "classifiers": len(db),
+            "weights_identical": bool(np.array_equal(ours.weights, classifiers.weights)),
+            "biases_identical": bool(np.array_equal(ours.biases, classifiers.biases)),
+            "pvalue_tables_identical": bool(np.array_equal(
+                stored.calibrations["pvalue"].table_, calibrations["pvalue"].table_)),
+        }
+    root, names = list_images(dataset)
+    rng = np.random.default_rng(0)
+    sample = sorted(rng.choice(names, size=min(config.check_images, len(names)),
+                               replace=False).tolist())
+    again = dataset.parent / "check" / "features-1-worker.h5"
+    again.unlink(missing_ok=True)
+    extract_features(root, sample, again, n_workers=1, progress=progress)
+    same = 0
+    with FeatureStore(dataset / FEATURES) as a, FeatureStore(again) as b:
+        for n in sample:
+            (ka, da), (kb, db_) = a.get(n), b.get(n)
+            same += bool(np.array_equal(ka, kb) and np.array_equal(da, db_))
+    notes["features"] = {"images": len(sample), "identical": same}
+    identical = same == len(sample) and all(
+        v for d in notes.values() if isinstance(d, dict) for k, v in d.items()
+        if k.endswith("identical"))
+    notes["all_identical"] = bool(identical)
+    if not identical:
+        raise ScaleError(f"one worker and {config.workers} workers differ: {notes}")
+    return notes
+
+
+def scale_table(runs: dict[str, dict]) -> str:
+    """The stages' time and peak memory per size, and how they grow from the first size to
+    the last (Markdown)."""
+    labels = list(runs)
+    stages = list(next(iter(runs.values()))["stages"])
+    views = [runs[s]["stages"].get("crawl with history and cut-outs", {}).get("notes", {})
+             .get("views", "?") for s in labels]
+    head = ["stage"] + [f"{lab} ({v} views): time, peak RSS" for lab, v in zip(labels, views,
+                                                                               strict=True)]
+    if len(labels) > 1:
+        head += [f"growth {labels[0]} -> {labels[-1]}: time, RSS"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    total = [0.0] * len(labels)
+    for stage in stages:
+        cells, secs, rss = [stage], [], []
+        for i, lab in enumerate(labels):
+            st = runs[lab]["stages"].get(stage, {})
+            if st.get("status") == "done":
+                secs.append(st["seconds"])
+                rss.append(st["peak_rss"])
+                total[i] += st["seconds"]
+                cells.append(f"{_duration(st['seconds'])}, {st['peak_rss'] / 2**30:.2f} GiB")
+            else:
+                secs.append(None)
+                rss.append(None)
+                ran = st.get("seconds_before", 0) + st.get("seconds_running", 0)
+                cells.append(f"unfinished ({_duration(ran)} so far)" if st else "not run")
+        if len(labels) > 1:
+            if secs[0] and secs[-1]:
+                cells.append(f"x{secs[-1] / secs[0]:.1f}, x{rss[-1] / rss[0]:.1f}")
+            else:
+                cells.append("")
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("| **total** | " + " | ".join(_duration(t) for t in total)
+                 + (" | |" if len(labels) > 1 else " |"))
+    return "\n".join(lines) + "\n"
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    if seconds >= 3600:
+        return f"{seconds // 3600} h {seconds % 3600 // 60:02d} min"
+    if seconds >= 60:
+        return f"{seconds // 60} min {seconds % 60:02d} s"
+    return f"{seconds} s"
+
+
+def run_sizes(config: ScaleConfig, sizes: list[tuple[int, int]], out: str | Path,
+              progress: bool = True) -> str:
+    """:func:`run_scale` for every size (smallest first), then ``OUT/scale.md``."""
+    from perloc.evaluate.recall import load_results
+    from perloc.evaluate.stats import intervals_markdown
+
+    out = Path(out)
+    runs, parts = {}, []
+    for blocks in sorted(sizes, key=lambda b: b[0] * b[1]):
+        cfg = replace(config, blocks=blocks)
+        runs[cfg.label] = run_scale(cfg, out / cfg.label, progress)
+        results = load_results(out / cfg.label / "evaluation")
+        parts.append(f"## {cfg.label} blocks: recall@K with 95% intervals\n\n"
+                     f"{intervals_markdown(results, KS)}")
+    text = (f"# perloc scale\n\nCity seed {config.seed}, {config.queries} query photos per "
+            f"size, {config.workers} Dask workers; training with {config.negative_count} "
+            f"negatives farther than {config.negative_radius:g} m.\n\n"
+            f"{scale_table(runs)}\n" + "\n".join(parts))
+    atomic_write_text(out / "scale.md", text)
+    return text
+
+
+def tiny(config: ScaleConfig = ScaleConfig()) -> ScaleConfig:
+    """A 1x1 city with small views and vocabularies: every stage in a couple of minutes."""
+    return replace(config, blocks=(1, 1), queries=12, zoom=1,
+                   views=ViewConfig(yaws=6, pitches=(8.0,), size=(320, 240)),
+                   encodings=("bow1k", "fv128"), samples={"bow": (100, 100), "fv": (100, 100)},
+                   negative_radius=25.0, negative_count=20, check_images=10)
