@@ -1,0 +1,62 @@
+"""perloc scale: every stage timed and weighed, reruns skip what is done, one worker = two."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from perloc.cli import main
+from perloc.evaluate.scale import ScaleConfig, ScaleError, StageLog, StageMonitor, scale_table
+
+
+def test_monitor_sees_memory_of_the_stage(tmp_path):
+    with StageMonitor(interval=0.05) as idle:
+        pass
+    with StageMonitor(interval=0.05) as busy:
+        block = np.ones(300 * 2**20 // 8)  # 300 MiB, touched
+        block += 1
+        del block
+    assert busy.peak_rss - idle.peak_rss > 200 * 2**20
+    assert busy.elapsed > 0
+
+
+def test_an_interrupted_stage_adds_its_earlier_time(tmp_path):
+    config = ScaleConfig(blocks=(1, 1))
+    log = StageLog(tmp_path / "stages.json", config)
+    # what a killed run leaves: the stage running, its heartbeat at 40 s
+    log.update("features", status="running", seconds_before=0.0, seconds_running=40.0,
+               runs=1, peak_rss=5 * 2**30)
+    again = StageLog(tmp_path / "stages.json", config)
+    again.run("features", lambda: {"images": 3}, progress=False)
+    stage = json.loads((tmp_path / "stages.json").read_text())["stages"]["features"]
+    assert stage["status"] == "done" and stage["runs"] == 2
+    assert 40.0 <= stage["seconds"] < 45.0 and stage["peak_rss"] == 5 * 2**30
+    calls = []
+    again.run("features", lambda: calls.append(1), progress=False)
+    assert not calls  # done: skipped
+    with pytest.raises(ScaleError, match="other settings"):
+        StageLog(tmp_path / "stages.json", ScaleConfig(blocks=(2, 2)))
+    table = scale_table({"1x1": again.data})
+    assert "| features | 40 s" in table
+
+
+def test_tiny_scale_run_every_stage(tmp_path, capsys):
+    out = tmp_path / "scale"
+    assert main(["scale", "--tiny", "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    log = json.loads((out / "1x1" / "stages.json").read_text())
+    stages = log["stages"]
+    assert all(s["status"] == "done" and s["peak_rss"] > 0 for s in stages.values())
+    assert {"features (rootSIFT, Dask)", "train fv128", "evaluate"} <= set(stages)
+    check = stages["1 worker = 2 workers"]["notes"]
+    assert check["all_identical"] and check["fv128"]["weights_identical"]
+    assert check["features"]["identical"] == check["features"]["images"] > 0
+    assert "| **total** |" in printed and "FV128 w-norm" in printed
+    seconds = {k: s["seconds"] for k, s in stages.items()}
+    assert main(["scale", "--tiny", "-o", str(out)]) == 0  # a rerun does nothing again
+    again = json.loads((out / "1x1" / "stages.json").read_text())["stages"]
+    assert {k: s["seconds"] for k, s in again.items()} == seconds
+    assert main(["scale", "--tiny", "--queries", "0", "-o", str(out)]) == 2
+    assert "--queries 0" in capsys.readouterr().err
