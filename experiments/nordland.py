@@ -1,12 +1,12 @@
 """Cross-season place recognition on real Nordland images (README: "Nordland results").
 
-Winter frames are the queries, summer frames the database; the same frame
-number is the same place (positions in frames, a match is correct within
-``--threshold`` frames). Dense rootSIFT on the 64x32 images (upscaled to
-128x64), Fisher vectors (PCA 64, GMM 256, then PCA to 128), per-location
-classifiers with negatives farther than ``--negative-radius`` frames; the
-results table compares raw FV, FV w-norm and FV p-value (and the other
-baselines). The images stay in ../shared: the workspace holds symbolic links.
+Winter frames are the queries, summer frames the database; the same frame number is
+the same place (positions in frames, right within 2 frames). The world is laid out by
+:func:`perloc.evaluate.worlds.prepare_nordland` (dense rootSIFT on the 64x32 images
+upscaled to 128x64, FV128, negatives farther than 50 frames); this script trains with
+C1 = 1, C2 = 0.1 (not tuned) and evaluates every method. ``perloc benchmark --nordland``
+runs the same world with the settings frozen on the tuning city. The images stay in
+../shared: the workspace holds symbolic links.
 
     python experiments/nordland.py [--out experiments/.work/nordland] [--frames 2400]
 """
@@ -20,20 +20,10 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 SOURCE = SHARED / "data/nordland_seqslam_64x32/datasets/nordland_trimmed"
 
 
-def link_frames(season: str, dest: Path, frames: int) -> list[str]:
-    dest.mkdir(parents=True, exist_ok=True)
-    names = sorted(p.name for p in (SOURCE / season).glob("images-*.png"))[:frames]
-    for n in names:
-        link = dest / n
-        if not link.exists():
-            link.symlink_to(SOURCE / season / n)
-    return names
-
-
 def main() -> None:
-    from perloc.evaluate import importers
     from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
     from perloc.evaluate.recall import results_markdown
+    from perloc.evaluate.worlds import prepare_nordland
     from perloc.features.encode import encode_dataset, encode_queries
     from perloc.features.encoders import parse_method
     from perloc.features.extract import extract_features
@@ -46,33 +36,27 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=str(Path(__file__).parent / ".work" / "nordland"))
     ap.add_argument("--frames", type=int, default=2400)
-    ap.add_argument("--threshold", type=float, default=2.0, help="frames")
-    ap.add_argument("--negative-radius", type=float, default=50.0, help="frames")
     args = ap.parse_args()
     if not SOURCE.is_dir():
         raise SystemExit(f"{SOURCE}: the shared Nordland images are needed")
-    out = Path(args.out)
-    db, queries = out / "database", out / "queries"
-    link_frames("summer", db, args.frames)
-    link_frames("winter", queries, args.frames)
-    importers.write_positions(importers.sequence(db), out / "database.csv")
-    importers.write_positions(importers.sequence(queries), out / "queries.csv")
+    world = prepare_nordland(SOURCE, args.out, args.frames)
+    db = world.database
     root, names = list_images(db)
-    config = SiftConfig(dense=True, dense_step=4, upscale_small=128)
-    print(extract_features(root, names, db / FEATURES, config))
+    print(extract_features(root, names, db / FEATURES, SiftConfig.from_json(world.sift)))
     enc = db / "encodings" / "fv128"
     if not (enc / "manifest.json").is_file():
-        enc = encode_dataset(db, parse_method("fv128"), sample_images=800, per_image=200)
+        enc = encode_dataset(db, parse_method("fv128"), sample_images=world.sample_images,
+                             per_image=world.per_image)
     if not (enc / "queries" / "manifest.json").is_file():
-        encode_queries(enc, queries)
+        encode_queries(enc, world.folder / "queries")
     model = db / "models" / "fv128"
     if not (model / "manifest.json").is_file():
-        train(enc, model, TrainConfig(negatives=NegativeConfig(radius=args.negative_radius)),
-              positions_csv=out / "database.csv")
-    results = evaluate_models([model], out / "queries.csv", out / "evaluation",
-                              EvaluateOptions(threshold=args.threshold))
+        train(enc, model, TrainConfig(negatives=NegativeConfig(radius=world.negative_radius)),
+              positions_csv=world.folder / "database.csv")
+    results = evaluate_models([model], world.queries_csv, world.folder / "evaluation",
+                              EvaluateOptions(threshold=world.threshold))
     print(results_markdown(results), end="")
-    print(f"report: {out / 'evaluation' / 'report.html'}")
+    print(f"report: {world.folder / 'evaluation' / 'report.html'}")
 
 
 if __name__ == "__main__":

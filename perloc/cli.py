@@ -349,7 +349,11 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     changes = {k: v for k, v in {
         "tuning_seed": args.tuning_seed,
         "test_seeds": tuple(int(s) for s in args.seeds) if args.seeds else None,
-        "blocks": args.blocks, "queries": args.queries}.items() if v is not None}
+        "blocks": args.blocks, "queries": args.queries, "nordland": args.nordland,
+        "imported": tuple(args.imported) if args.imported else None,
+        "localize_encoding": False if args.no_localize else None}.items() if v is not None}
+    if changes.get("localize_encoding") is False:
+        changes["localize_encoding"] = None
     summary = run_benchmark(replace(config, **changes), args.output)
     print(summary["markdown"], end="")
     return 0
@@ -701,6 +705,13 @@ def _parser_benchmark(sub) -> None:
     p.add_argument("--seeds", type=_float_list, help="test cities, e.g. 1,2,3")
     p.add_argument("--blocks", type=_size, metavar="XxY", help="city size in blocks, e.g. 2x2")
     p.add_argument("--queries", type=int, help="query photos per test city (default 480)")
+    p.add_argument("--nordland", metavar="DIR",
+                   help="real data: a folder with Nordland's summer/ and winter/ frames")
+    p.add_argument("--imported", metavar="DIR", action="append",
+                   help="an imported world (world.json, database/, queries/ and their CSVs); "
+                        "repeatable")
+    p.add_argument("--no-localize", action="store_true",
+                   help="leave out the localization step (verification, confidence)")
     p.add_argument("--tiny", action="store_true",
                    help="two 1x1 cities with few queries: the whole path in minutes")
     p.set_defaults(func=_cmd_benchmark)

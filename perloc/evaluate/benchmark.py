@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -30,6 +31,7 @@ from perloc.io import atomic_write_json, atomic_write_text
 from perloc.layout import FEATURES, MODELS, RANKS
 
 SETTINGS_FILE = "settings.json"
+CONFIDENCE_FILE = "confidence.json"  # the localization's map, fitted on the tuning city
 KS = (1, 5, 10, 20)
 
 
@@ -58,6 +60,14 @@ class BenchmarkConfig:
     sample_images: int = 600  # the encoders' training sample
     per_image: int = 150
     threshold: float = 20.0  # metres for a right answer
+    # the localization step: its confidence map is fitted on the tuning city and frozen;
+    # on every test city photos of another city (seed + 1000) are the unknown places
+    localize_encoding: str | None = "fv128"
+    unknown_photos: int = 160
+    unknown_seed_offset: int = 1000
+    imported: tuple[str, ...] = ()  # folders of imported worlds (perloc.evaluate.worlds)
+    nordland: str | None = None  # a folder with Nordland's summer/ and winter/ frames
+    nordland_frames: int = 2400
 
     def validate(self) -> BenchmarkConfig:
         if self.tuning_seed in self.test_seeds:
@@ -67,6 +77,14 @@ class BenchmarkConfig:
             raise BenchmarkError("no test cities (--seeds)")
         if self.queries < 1 or self.tuning_queries < 1:
             raise BenchmarkError("cities need query photos (--queries, --tuning-queries)")
+        if self.localize_encoding is not None and self.localize_encoding not in self.encodings:
+            raise BenchmarkError(f"localize encoding {self.localize_encoding}: not one of the "
+                                 f"benchmark's encodings {', '.join(self.encodings)}")
+        for seed in self.test_seeds:
+            if seed + self.unknown_seed_offset in (*self.test_seeds, self.tuning_seed):
+                raise BenchmarkError(f"city {seed}: its unknown places (seed "
+                                     f"{seed + self.unknown_seed_offset}) would be a "
+                                     "benchmark city")
         return self
 
 
@@ -257,6 +275,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
 
     config = config.validate()
     out = Path(out)
+    imported = imported_worlds(out, config)  # a world that cannot be used: say so first
     settings_path = out / SETTINGS_FILE
     if settings_path.is_file():
         frozen = FrozenSettings.load(settings_path)
@@ -270,23 +289,143 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
         frozen = choose_settings(dataset, queries, config, progress)
         frozen.save(settings_path)
     frozen.check(config.test_seeds, str(settings_path))
+    confidence = (frozen_confidence(out, config, frozen, progress)
+                  if config.localize_encoding else None)
     per_city: dict[int, tuple[list[MethodResult], list[str]]] = {}
+    localization: dict[str, dict] = {}
     for seed in config.test_seeds:
         city_dir = out / f"city{seed}"
         dataset, queries = prepare_city(city_dir, seed, config, config.queries, progress)
-        models = []
+        models = {}
         for name in config.encodings:
             model = dataset / MODELS / name
             train_config = _train_config(frozen.per_encoding[name])
             if not (model / "manifest.json").is_file():
                 train(dataset / "encodings" / name, model, train_config, progress=progress)
-            models.append(model)
+            models[name] = model
         eval_dir = city_dir / "evaluation"
         if not (eval_dir / "results.csv").is_file():
-            evaluate_models(models, queries, eval_dir,
+            evaluate_models(list(models.values()), queries, eval_dir,
                             EvaluateOptions(ks=KS, threshold=config.threshold))
-        per_city[seed] = _city_results(eval_dir, queries)
-    return write_tables(out, per_city, frozen, config)
+        results, conditions = _city_results(eval_dir, queries)
+        if confidence is not None:
+            summary = localize_city(city_dir, seed, models[config.localize_encoding],
+                                    confidence, config, progress)
+            localization[f"city {seed}"] = summary
+            results.append(_verified_result(summary))
+        per_city[seed] = (results, conditions)
+    worlds = {world.name: run_world(world, frozen, progress) for world in imported}
+    return write_tables(out, per_city, frozen, config, localization, worlds)
+
+
+def frozen_confidence(out: Path, config: BenchmarkConfig, frozen: FrozenSettings,
+                      progress: bool = True):
+    """The localization's confidence map, fitted on the tuning city's queries with its model
+    of the frozen settings, stored in ``OUT/confidence.json``: later used unchanged on the
+    test cities."""
+    from perloc.learn.train import train
+    from perloc.localize import ConfidenceMap, Localizer, fit_confidence
+
+    path = out / CONFIDENCE_FILE
+    if path.is_file():
+        return ConfidenceMap.load(path)
+    name = config.localize_encoding
+    tuning = out / f"tuning{config.tuning_seed}"
+    dataset, queries = tuning / "dataset", tuning / "city" / "queries.csv"
+    model = dataset / MODELS / name
+    if not (model / "manifest.json").is_file():
+        train(dataset / "encodings" / name, model, _train_config(frozen.per_encoding[name]),
+              progress=progress)
+    fitted = fit_confidence(Localizer(model), queries, n_workers=None, progress=progress,
+                            save=False)
+    fitted.fitted_on["tuning_seed"] = config.tuning_seed
+    fitted.save(path)
+    return fitted
+
+
+def localize_city(city_dir: Path, seed: int, model: Path, confidence, config: BenchmarkConfig,
+                  progress: bool = True) -> dict:
+    """``perloc localize`` on a test city's queries and unknown-place photos with the frozen
+    confidence map; its summary (kept in the city's evaluation folder)."""
+    from perloc.evaluate.localization import evaluate_localization, load_summary
+    from perloc.localize import Localizer
+    from perloc.sim.build import write_queries
+    from perloc.sim.city import City, CityConfig
+
+    eval_dir = city_dir / "evaluation"
+    try:
+        return load_summary(eval_dir)
+    except (OSError, ValueError):
+        pass
+    unknown = city_dir / "city" / "unknown.csv"
+    if not unknown.is_file():
+        other = City(CityConfig(seed=seed + config.unknown_seed_offset, blocks=config.blocks))
+        write_queries(other, city_dir / "city", config.unknown_photos, folder="unknown",
+                      query_pano_width=2048, progress=progress, workers=os.cpu_count() or 1)
+    return evaluate_localization(Localizer(model, confidence=confidence),
+                                 city_dir / "city" / "queries.csv", eval_dir,
+                                 unknown_csv=unknown, ks=KS, n_workers=None,
+                                 progress=progress)
+
+
+def _verified_result(summary: dict) -> MethodResult:
+    first = np.asarray(summary["first_rank_after"], np.int64)
+    return MethodResult(summary["method"], recall_from_ranks(first, KS), first, 0)
+
+
+def imported_worlds(out: Path, config: BenchmarkConfig) -> list:
+    from perloc.evaluate.worlds import ImportedWorld, prepare_nordland
+
+    worlds = [ImportedWorld.load(folder) for folder in config.imported]
+    if config.nordland:
+        worlds.insert(0, prepare_nordland(config.nordland, out / "nordland",
+                                          config.nordland_frames))
+    return worlds
+
+
+def run_world(world, frozen: FrozenSettings, progress: bool = True) -> list[MethodResult]:
+    """An imported world with the frozen settings of each of its encodings (its own
+    negative radius and threshold: its positions' units are not the cities' metres; no
+    extra positives, whose radius is in metres)."""
+    from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
+    from perloc.features.encode import encode_dataset, encode_queries
+    from perloc.features.encoders import parse_method
+    from perloc.features.encoding import Encoding
+    from perloc.features.extract import extract_features
+    from perloc.features.images import list_images
+    from perloc.features.sift import SiftConfig
+    from perloc.learn.train import train
+
+    db = world.database
+    root, names = list_images(db)
+    sift = SiftConfig.from_json({**SiftConfig().to_json(), **world.sift})
+    extract_features(root, names, db / FEATURES, sift, progress=progress)
+    models = []
+    for name in world.encodings:
+        if name not in frozen.per_encoding:
+            raise BenchmarkError(f"{world.folder}: encoding {name} has no frozen settings "
+                                 f"(the benchmark chose {', '.join(frozen.per_encoding)})")
+        method = parse_method(name)
+        enc = Encoding.of(db, method.name)
+        if not (enc.exists and enc.has_encoder):
+            encode_dataset(db, method, sample_images=world.sample_images,
+                           per_image=world.per_image, progress=progress)
+            enc = Encoding.of(db, method.name)
+        if not enc.has_queries:
+            encode_queries(enc, world.folder / "queries", progress=progress)
+        cfg = _train_config(frozen.per_encoding[name])
+        cfg = replace(cfg, negatives=replace(cfg.negatives, radius=world.negative_radius),
+                      use_positives=False)
+        model = db / MODELS / name
+        if not (model / "manifest.json").is_file():
+            train(enc.folder, model, cfg, positions_csv=world.folder / "database.csv",
+                  progress=progress)
+        models.append(model)
+    eval_dir = world.folder / "evaluation"
+    if not (eval_dir / "results.csv").is_file():
+        evaluate_models(models, world.queries_csv, eval_dir,
+                        EvaluateOptions(ks=KS, threshold=world.threshold))
+    return load_results(eval_dir)
 
 
 def _pooled(per_city: dict) -> tuple[list[MethodResult], list[str]]:
@@ -316,8 +455,68 @@ def _by_condition(results: list[MethodResult], conditions: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_tables(out: Path, per_city: dict, frozen: FrozenSettings,
-                 config: BenchmarkConfig) -> dict:
+def _answers(summary: dict) -> dict[str, np.ndarray]:
+    with open(Path(summary["folder"]) / "answers.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {"probability": np.array([float(r["probability"]) if r["probability"] else np.nan
+                                     for r in rows]),
+            "right": np.array([r["right"] == "1" for r in rows]),
+            "answered": np.array([r["verdict"] == "known" for r in rows])}
+
+
+def localization_markdown(localization: dict[str, dict]) -> str:
+    """Per test city and pooled: the frozen confidence map's AUC-PR and ECE (95% bootstrap
+    intervals), the share answered and their precision, unknown places rejected, the pose."""
+    from perloc.evaluate import answers as am
+
+    head = ["world", "queries", "AUC-PR [95% CI]", "ECE [95% CI]", "answered",
+            "precision of answers [95% CI]", "unknown places answered 'unknown'",
+            "right with a pose: median error"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    pooled = {k: [] for k in ("probability", "right", "answered")}
+    unknown = [0, 0]
+
+    def row(label: str, a: dict, rejected: tuple[int, int], pose: str) -> str:
+        p, y, ans = a["probability"], a["right"], a["answered"]
+        ok = np.isfinite(p)
+        auc = am.auc_pr(np.where(ok, p, -1.0), y)
+        auc_ci = am.bootstrap_interval(lambda p_, y_: am.auc_pr(np.where(np.isfinite(p_), p_,
+                                                                         -1.0), y_), p, y, n=300)
+        ece = am.expected_calibration_error(p[ok], y[ok]) if ok.any() else float("nan")
+        ece_ci = (am.bootstrap_interval(am.expected_calibration_error, p[ok], y[ok], n=300)
+                  if ok.any() else (float("nan"),) * 2)
+        prec = float(y[ans].mean()) if ans.any() else float("nan")
+        prec_ci = (am.bootstrap_interval(np.mean, y[ans].astype(float), n=300)
+                   if ans.any() else (float("nan"),) * 2)
+        unk = f"{100 * rejected[0] / rejected[1]:.1f}% of {rejected[1]}" if rejected[1] else "-"
+        return (f"| {label} | {len(p)} | {auc:.3f} [{auc_ci[0]:.3f}, {auc_ci[1]:.3f}] | "
+                f"{ece:.3f} [{ece_ci[0]:.3f}, {ece_ci[1]:.3f}] | {100 * ans.mean():.1f}% | "
+                f"{100 * prec:.1f} [{100 * prec_ci[0]:.1f}, {100 * prec_ci[1]:.1f}] | {unk} | "
+                f"{pose} |")
+
+    for label, summary in localization.items():
+        a = _answers(summary)
+        for k in pooled:
+            pooled[k].append(a[k])
+        u = summary.get("unknown_places") or {}
+        rej = (round((u.get("answered_unknown") or 0) * u.get("count", 0)), u.get("count", 0))
+        unknown = [unknown[0] + rej[0], unknown[1] + rej[1]]
+        ps = summary["pose"]
+        pose = (f"{100 * ps['share_of_queries']:.1f}% of queries: "
+                f"{ps.get('median_answered_m', float('nan')):.2f} m, "
+                f"{ps.get('median_heading_deg', float('nan')):.2f} deg")
+        lines.append(row(label, a, rej, pose))
+    if len(localization) > 1:
+        lines.append(row("pooled", {k: np.concatenate(v) for k, v in pooled.items()},
+                         tuple(unknown), ""))
+    return "\n".join(lines) + "\n"
+
+
+def write_tables(out: Path, per_city: dict, frozen: FrozenSettings, config: BenchmarkConfig,
+                 localization: dict[str, dict] | None = None,
+                 worlds: dict[str, list[MethodResult]] | None = None) -> dict:
+    from perloc.evaluate.benchmark_figures import condition_bars, recall_curves_with_bands
+
     pooled, conditions = _pooled(per_city)
     parts = [f"# perloc benchmark\n\nSettings chosen on city {frozen.tuning_seed} (its own "
              f"seed) and frozen in {SETTINGS_FILE}; test cities {list(per_city)}, "
@@ -328,14 +527,29 @@ def write_tables(out: Path, per_city: dict, frozen: FrozenSettings,
                  f"{intervals_markdown(pooled, KS)}")
     parts.append(f"## Recall@1 by query condition (pooled)\n\n"
                  f"{_by_condition(pooled, conditions)}")
+    if localization:
+        parts.append(f"## Localization with the confidence map of city {frozen.tuning_seed}"
+                     f"\n\nThe '+ verification' rows above; the map was fitted on the tuning "
+                     f"city and used unchanged ({CONFIDENCE_FILE}).\n\n"
+                     f"{localization_markdown(localization)}")
+    for name, results in (worlds or {}).items():
+        parts.append(f"## {name}\n\n{intervals_markdown(results, KS)}")
     text = "\n".join(parts)
+    groups = {f"city {s}": res for s, (res, _) in per_city.items()}
+    if len(per_city) > 1:
+        groups["pooled"] = pooled
+    recall_curves_with_bands(groups, out / "recall_curves.png", ks=(1, 2, 3, 5, 10, 15, 20),
+                             title="recall@K on the test cities (95% bootstrap bands)")
+    condition_bars(pooled, conditions, out / "recall_by_condition.png",
+                   title="recall@1 by query condition, pooled test cities")
     atomic_write_text(out / "benchmark.md", text)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["city", "method", *[f"recall@{k}" for k in KS],
                 *[f"recall@{k}_low" for k in KS], *[f"recall@{k}_high" for k in KS],
                 "vs_raw_difference", "vs_raw_low", "vs_raw_high", "mcnemar_p", "verdict"])
-    groups = [*((str(s), res) for s, (res, _) in per_city.items()), ("pooled", pooled)]
+    groups = [*((str(s), res) for s, (res, _) in per_city.items()), ("pooled", pooled),
+              *(worlds or {}).items()]
     for city, results in groups:
         raw = {r.method[:-4]: r for r in results if r.method.endswith(" raw")}
         for r in results:
@@ -349,7 +563,8 @@ def write_tables(out: Path, per_city: dict, frozen: FrozenSettings,
                           [f"{cmp.difference:.4f}", f"{cmp.low:.4f}", f"{cmp.high:.4f}",
                            f"{cmp.test.p_value:.4g}", cmp.verdict])])
     atomic_write_text(out / "benchmark.csv", buf.getvalue())
-    return {"markdown": text, "settings": asdict(frozen), "cities": list(per_city)}
+    return {"markdown": text, "settings": asdict(frozen), "cities": list(per_city),
+            "worlds": list(worlds or {})}
 
 
 def tiny(config: BenchmarkConfig = BenchmarkConfig()) -> BenchmarkConfig:
@@ -359,4 +574,4 @@ def tiny(config: BenchmarkConfig = BenchmarkConfig()) -> BenchmarkConfig:
                    views=ViewConfig(yaws=6, pitches=(8.0,), size=(320, 240)),
                    negative_radius=25.0, negative_radii=(25.0, 40.0), negative_counts=(20,),
                    grid_c1=(1.0,), grid_c2=(0.1,), pvalue_k=50, pvalue_ks=(20, 50),
-                   sample_images=100, per_image=100)
+                   sample_images=100, per_image=100, unknown_photos=6, nordland_frames=60)

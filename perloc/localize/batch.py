@@ -37,13 +37,14 @@ def read_photo(path: str | Path) -> np.ndarray:
     return image
 
 
-def _localize_chunk(model: str, dataset: str | None, confidence: str | None,
+def _localize_chunk(model: str, dataset: str | None, confidence_json: str | None,
                     config_json: str, paths: list[str]) -> list[Localization]:
-    key = (model, dataset, confidence, config_json)
+    key = (model, dataset, confidence_json, config_json)
     loc = _WORKER_LOCALIZERS.get(key)
     if loc is None:  # one per worker process, reused by its later chunks
-        loc = Localizer(model, _config_from_json(config_json), dataset,
-                        confidence if confidence else None)
+        confidence = (ConfidenceMap.from_json(json.loads(confidence_json))
+                      if confidence_json else None)
+        loc = Localizer(model, _config_from_json(config_json), dataset, confidence)
         _WORKER_LOCALIZERS.clear()
         _WORKER_LOCALIZERS[key] = loc
     out = []
@@ -75,7 +76,8 @@ def localize_photos(localizer: Localizer, paths: list[str | Path], runner: Runne
     """The answers for photo files, in order; on a Dask cluster unless ``n_workers=0``.
 
     An unreadable photo gets an "unknown" answer with the reason, not an exception.
-    ``confidence`` is the map workers load ("" = the model's own, None = none).
+    ``confidence``: "" = the localizer's own map (the model's, or one given to it, e.g.
+    fitted on another city), None = none, a path = that map.
     """
     paths = [str(p) for p in paths]
     runner, own = local_runner(runner, scheduler, n_workers)
@@ -88,9 +90,10 @@ def localize_photos(localizer: Localizer, paths: list[str | Path], runner: Runne
                                    progress=progress):
                 results.extend(part)
             return results
-        conf = (str(localizer.model.folder / CONFIDENCE_FILE)
-                if confidence == "" and localizer.confidence is not None else
-                (str(confidence) if confidence else None))
+        chosen = (localizer.confidence if confidence == "" else
+                  localizer._confidence(confidence) if confidence else None)
+        # the map itself travels to the workers: it may be in no file they can read
+        conf = json.dumps(chosen.to_json()) if chosen is not None else None
         args = [(str(localizer.model.folder),
                  str(localizer.dataset), conf, _config_to_json(localizer.config),
                  paths[i:i + chunk]) for i in range(0, len(paths), chunk)]

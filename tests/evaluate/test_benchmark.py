@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 
 import pytest
 
@@ -22,22 +23,61 @@ def test_settings_chosen_on_a_test_city_are_refused(tmp_path):
     again.check((1, 2))
 
 
-def test_tiny_benchmark_runs_the_whole_path(tmp_path, capsys):
-    out = tmp_path / "bench"
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "bench"
     assert main(["benchmark", "--tiny", "-o", str(out)]) == 0
-    printed = capsys.readouterr().out
-    assert "Pooled over 1 cities" in printed and "McNemar p" in printed
+    return out
+
+
+def test_tiny_benchmark_runs_the_whole_path(tiny_run, capsys):
+    out = tiny_run
     frozen = FrozenSettings.load(out / "settings.json")
     assert frozen.tuning_seed == 100 and set(frozen.per_encoding) == {"bow1k", "fv128"}
+    refined = frozen.chosen_on["fv128"]["refined"]
+    assert {"negative_radius", "extra_positives", "pvalue_k"} <= {k for r in refined for k in r}
     with open(out / "benchmark.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     methods = {r["method"] for r in rows}
-    assert {"FV128 raw", "FV128 w-norm", "BOW1K raw", "BOW1K p-value"} <= methods
+    assert {"FV128 raw", "FV128 w-norm", "BOW1K raw", "BOW1K p-value",
+            "FV128 w-norm + verification"} <= methods
     for r in rows:
         assert float(r["recall@1_low"]) <= float(r["recall@1"]) <= float(r["recall@1_high"])
-    # a rerun reuses the cities, models and evaluations
+    text = (out / "benchmark.md").read_text()
+    assert "Pooled over 1 cities" in text and "McNemar p" in text
+    assert "Localization with the confidence map of city 100" in text
+    confidence = json.loads((out / "confidence.json").read_text())
+    assert confidence["fitted_on"]["tuning_seed"] == 100
+    for figure in ("recall_curves.png", "recall_by_condition.png"):
+        assert (out / figure).stat().st_size > 10_000
+    # a rerun reuses the cities, models, evaluations and localizations
+    before = (out / "city1" / "evaluation" / "localization" / "summary.json").stat().st_mtime_ns
+    capsys.readouterr()
     assert main(["benchmark", "--tiny", "-o", str(out)]) == 0
     assert "Pooled over 1 cities" in capsys.readouterr().out
+    after = (out / "city1" / "evaluation" / "localization" / "summary.json").stat().st_mtime_ns
+    assert before == after
     # the settings of one tuning city are not reused for another
     assert main(["benchmark", "--tiny", "--tuning-seed", "7", "-o", str(out)]) == 2
     assert "chosen on city 100" in capsys.readouterr().err
+
+
+@pytest.mark.shared
+def test_tiny_benchmark_with_nordland(tiny_run, shared, capsys):
+    source = shared / "data/nordland_seqslam_64x32/datasets/nordland_trimmed"
+    assert main(["benchmark", "--tiny", "--nordland", str(source), "-o", str(tiny_run)]) == 0
+    text = (tiny_run / "benchmark.md").read_text()
+    assert "## Nordland (winter vs summer, 60 frames)" in text
+    with open(tiny_run / "benchmark.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["city"].startswith("Nordland")]
+    assert {r["method"] for r in rows} >= {"FV128 raw", "FV128 w-norm", "FV128 p-value"}
+    # the images stay in ../shared: the world holds links
+    link = next((tiny_run / "nordland" / "database").glob("images-*.png"))
+    assert link.is_symlink() and link.resolve().is_relative_to(source.resolve())
+
+
+def test_an_imported_world_names_what_it_lacks(tmp_path, capsys):
+    (tmp_path / "world").mkdir()
+    assert main(["benchmark", "--tiny", "--imported", str(tmp_path / "world"),
+                 "-o", str(tmp_path / "out")]) == 2
+    assert "not an imported world (no world.json)" in capsys.readouterr().err
