@@ -99,7 +99,7 @@ def _cmd_sim_serve(args: argparse.Namespace) -> int:
     try:
         server = StreetViewServer(city, port=args.port, faults=faults,
                                   cache_dir=(folder / "cache") if folder else None,
-                                  render_workers=args.render_workers)
+                                  render_workers=args.render_workers, protocol=args.protocol)
     except OSError as exc:
         raise UsageError(f"--port {args.port}: cannot listen ({exc.strerror})") from None
     print(f"serving {len(city.nodes)} panoramas at {server.url} (Ctrl-C to stop)", flush=True)
@@ -132,14 +132,30 @@ def _area(args: argparse.Namespace):
 def _client_config(args: argparse.Namespace):
     from perloc.collect.client import ClientConfig
 
-    kw = {"max_requests": args.max_requests, "max_rate": args.max_rate,
-          "timeout": args.timeout, "retries": args.retries}
+    kw = {"max_requests": args.max_requests, "timeout": args.timeout, "retries": args.retries,
+          "max_pause": args.max_pause}
+    if args.max_rate is not None:
+        kw["max_rate"] = args.max_rate or None  # 0: no cap
+    if args.user_agent:
+        kw["user_agent"] = args.user_agent
     return ClientConfig.for_base(args.base, **kw) if args.base else ClientConfig(**kw)
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
     from perloc.collect.crawler import CrawlConfig, crawl, resume
 
+    if args.check:
+        from perloc.collect.check import DEFAULT_SEED, check_service
+
+        lat, lng = DEFAULT_SEED
+        if args.seed:
+            try:
+                lat, lng = (float(v) for v in args.seed[0].split(","))
+            except ValueError:
+                raise UsageError(f"--seed {args.seed[0]}: --check needs LAT,LNG") from None
+        report = check_service(_client_config(args), lat, lng, args.search_radius)
+        print(report.text())
+        return report.exit_code
     if args.resume:
         summary = resume(args.resume, _client_config(args))
         print(summary)
@@ -474,7 +490,14 @@ def _parser_collect(sub) -> None:
                    help="metres a position seed's panorama may be away")
     p.add_argument("--panoramas-in-flight", type=int, default=8)
     p.add_argument("--max-requests", type=int, default=16, help="HTTP requests in flight")
-    p.add_argument("--max-rate", type=float, help="requests per second at most")
+    p.add_argument("--max-rate", type=float,
+                   help="requests per second at most (default 5 against a remote service, "
+                        "no cap on loopback; 0: no cap; raise it at your own risk)")
+    p.add_argument("--max-pause", type=float, default=600.0,
+                   help="seconds a block (403, captcha, consent page) may last before the "
+                        "crawl stops with its queue kept (default 600)")
+    p.add_argument("--user-agent", help="the User-Agent header (default: perloc's own, in "
+                                        "the 'compatible' form)")
     p.add_argument("--timeout", type=float, default=20.0)
     p.add_argument("--retries", type=int, default=8)
     p.add_argument("--base", metavar="URL",
@@ -488,6 +511,9 @@ def _parser_collect(sub) -> None:
     p.add_argument("--depth-dtype", choices=("float16", "float32"), default="float16")
     p.add_argument("--no-views", action="store_true", help="panoramas only, no cut-outs")
     p.add_argument("--resume", metavar="DIR", help="continue the crawl in DIR")
+    p.add_argument("--check", action="store_true",
+                   help="one search, metadata and tile request to the service (or --base): "
+                        "is the protocol still the one perloc speaks? Run it first")
     p.add_argument("--from-folder", metavar="DIR", help="build from your own panoramas")
     p.add_argument("--positions", metavar="CSV", help="with --from-folder: positions file")
     p.add_argument("-o", "--output", help="output folder")
@@ -678,6 +704,8 @@ def _parser_sim(sub) -> None:
     s.add_argument("--rate-429", type=float, default=0.0, help="share of HTTP 429 replies")
     s.add_argument("--pushback-rps", type=float, default=0.0,
                    help="captcha page above this many requests per second (0: off)")
+    s.add_argument("--protocol", choices=("current", "old"), default="current",
+                   help="answer today's request formats (default) or only the old ones")
     s.set_defaults(func=_cmd_sim_serve)
 
 

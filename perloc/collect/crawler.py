@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from perloc.collect import state as st
 from perloc.collect.area import Area, area_from_json, haversine
-from perloc.collect.client import ClientConfig, FetchError, StreetViewClient
+from perloc.collect.client import Blocked, ClientConfig, FetchError, StreetViewClient
 from perloc.collect.dataset import ViewConfig, metadata_record, save_panorama, write_tables
 from perloc.collect.depth import DepthPayloadError, decode_depth_payload
 from perloc.collect.panorama import PanoramaError, TileGrid, stitch_tiles
@@ -39,6 +39,12 @@ _DATE = re.compile(r"^\d{4}(-\d{2})?$")
 
 class CrawlError(PerlocError):
     """Bad crawl parameters (seeds, area, filters, output folder)."""
+
+
+class CrawlBlocked(PerlocError):
+    """The service blocked the crawl for longer than ``--max-pause``; the queue is kept."""
+
+    exit_code = 3
 
 
 @dataclass
@@ -193,7 +199,9 @@ class Crawler:
         except FetchError as exc:
             return _Outcome(st.FAILED, reason=str(exc))
         if result.status is not Status.FOUND or result.pano is None:
-            return _Outcome(st.FAILED, reason="no such panorama")
+            # final: another try gets the same answer (and a linked id that the service
+            # does not know is worth a look at the request format: collect --check)
+            return _Outcome(st.FAILED, reason=result.message or "no such panorama")
         meta = result.pano
         if c.area is not None and not c.area.contains(meta.lat, meta.lng):
             return _Outcome(st.OUTSIDE)
@@ -244,6 +252,7 @@ class Crawler:
         pano_pool = ThreadPoolExecutor(c.panoramas_in_flight, thread_name_prefix="pano")
         # more workers than request slots, so that a freed slot is taken at once
         tile_pool = ThreadPoolExecutor(2 * max(1, c.client.max_requests), thread_name_prefix="tile")
+        blocked: Blocked | None = None
         try:
             while True:
                 below = None
@@ -255,20 +264,26 @@ class Crawler:
                 busy = {pid for pid, _ in in_flight.values()}
                 free = c.panoramas_in_flight - len(in_flight)
                 ahead = self.state.next_queued(busy, free + c.panoramas_in_flight, below)
-                for pid, depth in ahead[:free]:
-                    job = pano_pool.submit(self._process, pid, tile_pool, prefetch.pop(pid, None))
-                    in_flight[job] = (pid, depth)
-                # Look the next panoramas' metadata up while these download their tiles, so
-                # that no request slot idles during a panorama's metadata round trip.
-                for pid, _ in ahead[free:]:
-                    if pid not in prefetch:
-                        prefetch[pid] = tile_pool.submit(self.client.metadata, pid)
+                if blocked is None:
+                    for pid, depth in ahead[:free]:
+                        job = pano_pool.submit(self._process, pid, tile_pool,
+                                               prefetch.pop(pid, None))
+                        in_flight[job] = (pid, depth)
+                    # Look the next panoramas' metadata up while these download their tiles,
+                    # so that no request slot idles during a panorama's metadata round trip.
+                    for pid, _ in ahead[free:]:
+                        if pid not in prefetch:
+                            prefetch[pid] = tile_pool.submit(self.client.metadata, pid)
                 if not in_flight:
                     break
                 done, _ = wait(list(in_flight), return_when=FIRST_COMPLETED)
                 for fut in done:
                     pid, depth = in_flight.pop(fut)
-                    outcome = fut.result()
+                    try:
+                        outcome = fut.result()
+                    except Blocked as exc:  # the panorama stays queued for --resume
+                        blocked = exc
+                        continue
                     self.state.finish(pid, outcome.status, outcome.record, outcome.files,
                                       outcome.reason, outcome.expand, depth)
                     bar.update(1)
@@ -284,6 +299,11 @@ class Crawler:
                          {"panoramas": counts.get(st.DONE, 0), "failed": counts.get(st.FAILED, 0),
                           "outside": counts.get(st.OUTSIDE, 0),
                           "filtered": counts.get(st.FILTERED, 0)})
+            if blocked is not None:  # what is done is written; the rest waits in the queue
+                raise CrawlBlocked(
+                    f"{self.out}: blocked: {blocked}; {counts.get(st.DONE, 0)} panoramas saved, "
+                    f"{counts.get(st.QUEUED, 0)} still queued. Resume later with "
+                    f"'perloc collect --resume {self.out}'")
             self.state.set_finished()
         except BaseException:
             for fut in [*in_flight, *prefetch.values()]:

@@ -8,6 +8,15 @@ location); the older cbk JSON metadata and the photometa temporal layout that
 the thesis documents (appendix A) are parsed too, since archived datasets
 hold such replies.
 
+Requests follow streetlevel 0.12.13 (sk-zk/streetlevel, 2026-10), the best-maintained
+open-source client: photometa's ``pb`` is its message with depth (``!4m60 ...
+!11m2!3m1!4b1``; Google Maps itself adds ``!1e17``, the imagery URL of new third-party
+ids, which perloc does not need), ``1e10`` for third-party ids, the search is the POST
+``$rpc/.../SingleImageSearch`` with a JSON array body (the JSONP GET is the fallback),
+and the headers are what the web client sends (``Accept``, ``Referer``; ``Origin`` on
+tiles). The User-Agent names perloc in the ``compatible`` form crawlers use rather
+than imitating a browser.
+
 Current reply layout (``pano`` is ``reply[1][0]`` for photometa and
 ``reply[1]`` for search; ``loc = pano[5][0]``)::
 
@@ -20,7 +29,11 @@ Current reply layout (``pano`` is ``reply[1][0]`` for photometa and
     loc[3][0]        neighbours: [[kind, id], ., [[., ., lat, lng], [elev], [h, t, r]]]
     loc[5][1][2]     depth payload (base64 of url-safe base64 of the binary model)
     loc[6]           spatial links: [neighbour index, [., ., ., yaw]]
-    loc[8]           historical panoramas: [neighbour index, [year, month]]
+    loc[8]           historical panoramas: [neighbour index, [year, month]]; a neighbour
+                     listed here is historical only, even when loc[6] lists it too
+    pano[0]          photometa status: [1] or [3] found, [2] not found (the "empty
+                     record" [[],[[[2],[2,id],..,[null,2]]]] the service also answers to
+                     request formats it no longer serves)
 """
 
 from __future__ import annotations
@@ -33,6 +46,7 @@ from enum import Enum
 from typing import Any
 from urllib.parse import urlencode
 
+from perloc import __version__
 from perloc.errors import PerlocError
 
 DEFAULT_BASES = {
@@ -42,7 +56,8 @@ DEFAULT_BASES = {
     "legacy": "https://cbk0.google.com",
 }
 PHOTOMETA_PATH = "/maps/photometa/v1"
-SEARCH_PATH = "/maps/api/js/GeoPhotoService.SingleImageSearch"
+SEARCH_PATH = "/$rpc/google.internal.maps.mapsjs.v1.MapsJsInternalService/SingleImageSearch"
+LEGACY_SEARCH_PATH = "/maps/api/js/GeoPhotoService.SingleImageSearch"  # the JSONP GET
 TILE_PATH = "/v1/tile"
 LEGACY_PATH = "/cbk"
 XSSI_PREFIX = ")]}'"
@@ -50,6 +65,14 @@ JSONP_CALLBACK = "callbackfunc"
 
 KIND_OFFICIAL = 2
 KIND_THIRD_PARTY = 10
+# what the web client sends (streetlevel 0.12.13 api.py:199-205, streetview.py:207-212)
+USER_AGENT = f"Mozilla/5.0 (compatible; perloc/{__version__}; place-recognition dataset builder)"
+PHOTOMETA_HEADERS = {"Accept": "*/*", "Referer": "https://www.google.com/"}
+TILE_HEADERS = {"Origin": "https://www.google.com", "Referer": "https://www.google.com/"}
+SEARCH_HEADERS = {"Content-Type": "application/json+protobuf"}  # api.py:176-178
+PB_CURRENT_TAIL = "!11m2!3m1!4b1"  # streetlevel since 2025-04 (api.py:161-163)
+EMPTY_RECORD = ("the service answered with an empty record (status 2): no such panorama, "
+                "or the request format is out of date")
 
 
 class ReplyError(PerlocError):
@@ -140,27 +163,64 @@ def _pb_escape(value: str) -> str:
     return value.replace("*", "*2A").replace("!", "*21")
 
 
+def is_third_party_id(pano_id: str) -> bool:
+    """Ids of user-contributed panoramas (streetlevel 0.12.13 streetview/util.py:11)."""
+    return pano_id.startswith("CIHM0og") or len(pano_id) > 22
+
+
+def photometa_pb(pano_id: str, lang: str = "en", country: str = "us") -> str:
+    """The ``pb`` of a photometa request: streetlevel 0.12.13's message with depth
+    (api.py:137-165), type 10 for third-party ids (api.py:92-93)."""
+    kind = KIND_THIRD_PARTY if is_third_party_id(pano_id) else KIND_OFFICIAL
+    return (f"!1m4!1smaps_sv.tactile!11m2!2m1!1b1!2m2!1s{lang}!2s{country}"
+            f"!3m3!1m2!1e{kind}!2s{_pb_escape(pano_id)}"
+            "!4m60!1e1!1e2!1e3!1e4!1e5!1e6!1e8!1e12!2m1!1e1!4m1!1i48!5m1!1e1!5m1!1e2"
+            "!6m1!1e1!6m1!1e2!9m36!1m3!1e2!2b1!3e2!1m3!1e2!2b0!3e3!1m3!1e3!2b1!3e2"
+            "!1m3!1e3!2b0!3e3!1m3!1e8!2b0!3e3!1m3!1e1!2b0!3e3!1m3!1e4!2b0!3e3"
+            "!1m3!1e10!2b1!3e2!1m3!1e10!2b0!3e3" + PB_CURRENT_TAIL)
+
+
 def photometa_url(pano_id: str, base: str | None = None, lang: str = "en",
                   country: str = "us") -> str:
     """Metadata of one panorama by id (photometa/v1), with links, history and depth."""
-    pb = (f"!1m4!1smaps_sv.tactile!11m2!2m1!1b1!2m2!1s{lang}!2s{country}"
-          f"!3m3!1m2!1e2!2s{_pb_escape(pano_id)}"
-          "!4m57!1e1!1e2!1e3!1e4!1e5!1e6!1e8!1e12!2m1!1e1!4m1!1i48!5m1!1e1!5m1!1e2"
-          "!6m1!1e1!6m1!1e2!9m36!1m3!1e2!2b1!3e2!1m3!1e2!2b0!3e3!1m3!1e3!2b1!3e2"
-          "!1m3!1e3!2b0!3e3!1m3!1e8!2b0!3e3!1m3!1e1!2b0!3e3!1m3!1e4!2b0!3e3"
-          "!1m3!1e10!2b1!3e2!1m3!1e10!2b0!3e3")
-    query = urlencode({"authuser": 0, "hl": lang, "gl": country, "pb": pb}, safe="!*")
+    query = urlencode({"authuser": 0, "hl": lang, "gl": country,
+                       "pb": photometa_pb(pano_id, lang, country)}, safe="!*")
     return f"{(base or DEFAULT_BASES['photometa']).rstrip('/')}{PHOTOMETA_PATH}?{query}"
+
+
+def search_request(lat: float, lng: float, radius: float = 50.0, base: str | None = None,
+                   lang: str = "en", country: str = "us", third_party: bool = False
+                   ) -> tuple[str, bytes]:
+    """(URL, body) of the POST SingleImageSearch: the nearest panorama to a position
+    within ``radius`` metres. The body is streetlevel 0.12.13's (api.py:62-88), written as
+    its ``json.dumps`` does; no depth (the search's depth is another encoding)."""
+    body = [["apiv3", None, None, None, "US"], [[None, None, float(lat), float(lng)],
+                                                 float(radius)],
+            [None, [lang, country], None, None, None, None, None, None, [2], None,
+             [[[KIND_THIRD_PARTY if third_party else KIND_OFFICIAL, True, 2]]]],
+            [[1, 2, 3, 4, 6, 8, 12], None, None, None, [], []]]
+    url = f"{(base or DEFAULT_BASES['search']).rstrip('/')}{SEARCH_PATH}"
+    return url, json.dumps(body).encode()
+
+
+def search_body_position(body: bytes | str) -> tuple[float, float, float] | None:
+    """(lat, lng, radius) of a POST search body; None when it is not one."""
+    try:
+        d = json.loads(body)
+        (_, _, lat, lng), radius = d[1][0], d[1][1]
+        return float(lat), float(lng), float(radius)
+    except (ValueError, TypeError, IndexError, KeyError):
+        return None
 
 
 def search_url(lat: float, lng: float, radius: float = 50.0, base: str | None = None,
                lang: str = "en", country: str = "GB") -> str:
-    """Nearest panorama to a position within ``radius`` metres (SingleImageSearch)."""
+    """The JSONP GET SingleImageSearch (the fallback; streetlevel used it until 0.12.12)."""
     pb = (f"!1m5!1sapiv3!5sUS!11m2!1m1!1b0!2m4!1m2!3d{lat!r}!4d{lng!r}!2d{radius:g}"
           f"!3m10!2m2!1s{lang}!2s{country}!9m1!1e2!11m4!1m3!1e2!2b1!3e2"
           "!4m10!1e1!1e2!1e3!1e4!1e8!1e6!5m1!1e2!6m1!1e2")
     query = urlencode({"pb": pb, "callback": JSONP_CALLBACK}, safe="!*")
-    return f"{(base or DEFAULT_BASES['search']).rstrip('/')}{SEARCH_PATH}?{query}"
+    return f"{(base or DEFAULT_BASES['search']).rstrip('/')}{LEGACY_SEARCH_PATH}?{query}"
 
 
 def tile_url(pano_id: str, x: int, y: int, zoom: int, base: str | None = None) -> str:
@@ -189,12 +249,19 @@ def parse_pb(pb: str) -> list[tuple[str, str, str]]:
 
 
 def pb_pano_id(pb: str) -> str | None:
-    """The panorama id a photometa ``pb`` asks for (the ``2s`` after ``1e2``)."""
+    """The panorama id a photometa ``pb`` asks for (the ``2s`` after ``1e2`` or ``1e10``)."""
     parts = parse_pb(pb)
     for (f1, t1, v1), (f2, t2, v2) in zip(parts, parts[1:], strict=False):
-        if (f1, t1, v1) == ("1", "e", "2") and (f2, t2) == ("2", "s"):
+        if (f1, t1) == ("1", "e") and v1 in ("2", "10") and (f2, t2) == ("2", "s"):
             return v2
     return None
+
+
+def pb_is_current(pb: str) -> bool:
+    """Whether a photometa ``pb`` is in the current format (what the service answers)."""
+    parts = parse_pb(pb)
+    return pb.endswith(PB_CURRENT_TAIL) and (("4", "m", "60") in parts
+                                            or ("4", "m", "61") in parts)
 
 
 def pb_search_position(pb: str) -> tuple[float, float, float] | None:
@@ -310,16 +377,22 @@ def _pano_from(pano: list) -> PanoMetadata:
         entry = _get(neighbours, index) if isinstance(index, int) else None
         return (_get(entry, 0, 1), _float(_get(entry, 2, 0, 2)), _float(_get(entry, 2, 0, 3)))
 
+    # a neighbour in loc[8] is historical only, even when loc[6] lists it too
+    # (streetlevel 0.12.13 parse.py:159-162)
+    historical = {_get(entry, 0) for entry in _get(loc, 8, default=[])}
     links = []
     for entry in _get(loc, 6, default=[]):
-        nid, nlat, nlng = neighbour(_get(entry, 0))
-        if isinstance(nid, str):
+        index = _get(entry, 0)
+        nid, nlat, nlng = neighbour(index)
+        if isinstance(nid, str) and index not in historical and nid != pano_id:
             yaw = _float(_get(entry, 1, 3))
+            if yaw is None and nlat is not None and nlng is not None:
+                yaw = bearing(lat, lng, nlat, nlng)  # parse.py:164-169
             links.append(Link(nid, yaw % 360.0 if yaw is not None else None, nlat, nlng))
     history = []
     for entry in _get(loc, 8, default=[]):
         nid, nlat, nlng = neighbour(_get(entry, 0))
-        if isinstance(nid, str):
+        if isinstance(nid, str) and nid != pano_id:
             hy, hm = _date(_get(entry, 1))
             history.append(HistoricalPano(nid, hy, hm, nlat, nlng))
     copyright_text = _get(pano, 4, 0, 0, 0, 0)
@@ -344,6 +417,21 @@ def _pano_from(pano: list) -> PanoMetadata:
     )
 
 
+_GEOD = None
+
+
+def bearing(lat1: float, lng1: float, lat2: float, lng2: float) -> float:
+    """Compass direction (degrees, -180..180) from one position to another on the WGS84
+    ellipsoid, as streetlevel computes a link's missing yaw (geo.py:146-157)."""
+    global _GEOD
+    if _GEOD is None:
+        from pyproj import Geod
+
+        _GEOD = Geod(ellps="WGS84")
+    forward, _, _ = _GEOD.inv(lng1, lat1, lng2, lat2)
+    return float(forward)
+
+
 def _status_of(head: Any) -> tuple[Status, str]:
     code = _get(head, 0)
     message = _get(head, 2, default="")
@@ -365,6 +453,11 @@ def parse_photometa(body: str | bytes | list) -> SearchResult:
     pano = _get(data, 1, 0)
     if not isinstance(pano, list):
         raise ReplyError("metadata reply: no panorama at [1][0]")
+    code = _get(pano, 0, 0)  # streetlevel 0.12.13 parse.py:14-22: 1 or 3 found, 2 not
+    if code == 2:
+        return SearchResult(Status.NOT_FOUND, None, EMPTY_RECORD)
+    if code not in (1, 3, None):
+        raise ReplyError(f"metadata reply: unknown status {code!r} at [1][0][0][0]")
     return SearchResult(Status.FOUND, _pano_from(pano))
 
 
@@ -489,17 +582,21 @@ def _pano_array(meta: PanoMetadata) -> list:
             [None, None, []], copyright_block, [loc], info]
 
 
-def write_photometa(meta: PanoMetadata | None) -> str:
-    """A photometa/v1 reply body (``None``: the not-found reply)."""
-    data = [[5, "generic", "Image not found."]] if meta is None else [[], [_pano_array(meta)]]
+def write_photometa(meta: PanoMetadata | None, pano_id: str = "") -> str:
+    """A photometa/v1 reply body; ``None``: the empty record (status 2) for ``pano_id``,
+    which the service sends for an id it does not know and for old request formats."""
+    data = ([[], [[[2], [KIND_OFFICIAL, pano_id], None, None, None, None, None, [None, 2]]]]
+            if meta is None else [[], [_pano_array(meta)]])
     return XSSI_PREFIX + "\n" + json.dumps(data, separators=(",", ":"))
 
 
-def write_search(meta: PanoMetadata | None, callback: str = JSONP_CALLBACK) -> str:
-    """A SingleImageSearch reply body, JSONP-wrapped as the service sends it."""
+def write_search(meta: PanoMetadata | None, callback: str | None = None) -> str:
+    """A SingleImageSearch reply body: plain JSON (the POST form), or JSONP-wrapped with a
+    ``callback`` (the GET form)."""
     data = ([[5, "generic", "Search returned no images."]] if meta is None
             else [[0], _pano_array(meta)])
-    return f"/**/{callback} && {callback}( {json.dumps(data, separators=(',', ':'))} )"
+    text = json.dumps(data, separators=(",", ":"))
+    return f"/**/{callback} && {callback}( {text} )" if callback else text
 
 
 __all__ = [
@@ -507,5 +604,6 @@ __all__ = [
     "Status", "legacy_metadata_url", "parse_legacy_metadata", "parse_legacy_temporal",
     "parse_pb", "parse_photometa", "parse_search", "pb_pano_id", "pb_search_position",
     "photometa_url", "reply_json", "repair_js_array", "search_url", "tile_url",
-    "write_photometa", "write_search",
+    "write_photometa", "write_search", "bearing", "is_third_party_id", "photometa_pb",
+    "pb_is_current", "search_body_position", "search_request",
 ]

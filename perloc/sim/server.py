@@ -30,7 +30,7 @@ from collections import OrderedDict, deque
 from dataclasses import asdict, dataclass, fields
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import parse_qs, quote, urlsplit
 
 import cv2
 import numpy as np
@@ -48,6 +48,20 @@ PUSHBACK_PAGE = (
 )
 
 
+BLOCKS = ("", "403", "sorry", "consent")
+SORRY_URL = "https://www.google.com/sorry/index?continue={}"
+CONSENT_URL = "https://consent.google.com/ml?continue={}"
+PROTOCOLS = ("current", "old")
+FORBIDDEN_PAGE = ("<!DOCTYPE html><html><head><title>403 Forbidden</title></head><body>"
+                  "<p>Your client does not have permission to get this URL.</p></body></html>")
+KINDS = {("GET", sv.PHOTOMETA_PATH): "photometa", ("POST", sv.SEARCH_PATH): "search",
+         ("GET", sv.LEGACY_SEARCH_PATH): "search-jsonp", ("GET", sv.TILE_PATH): "tile"}
+LOGGED_HEADERS = ("User-Agent", "Accept", "Referer", "Origin", "Content-Type")
+JSON = "application/json; charset=UTF-8"
+JSON_PROTOBUF = "application/json+protobuf; charset=UTF-8"
+JAVASCRIPT = "text/javascript; charset=UTF-8"
+
+
 @dataclass
 class FaultConfig:
     latency: float = 0.0  # seconds added to every reply
@@ -58,6 +72,12 @@ class FaultConfig:
     rate_429: float = 0.0  # share of replies that are HTTP 429
     pushback_rps: float = 0.0  # above this many requests per second: captcha page (0 = off)
     pushback_seconds: float = 2.0  # how long push-back lasts once triggered
+    # a block, as users of Google scrapers report them: "403" (Forbidden), "sorry" (302 to
+    # /sorry/index, the captcha) or "consent" (302 to consent.google.com); it starts after
+    # ``block_after`` requests and lasts ``block_seconds`` (0: until the faults change)
+    block: str = ""
+    block_after: int = 0
+    block_seconds: float = 0.0
     seed: int = 0
 
     @classmethod
@@ -66,6 +86,8 @@ class FaultConfig:
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"unknown fault settings: {', '.join(sorted(unknown))}")
+        if d.get("block", "") not in BLOCKS:
+            raise ValueError(f"block {d['block']!r}: use one of {', '.join(BLOCKS)}")
         return cls(**d)
 
 
@@ -126,11 +148,12 @@ class CityService:
         key = ("reply", pano_id)
         body = self._meta.get(key)
         if body is None:  # serialising the reply costs more than serving it: keep it
-            body = sv.write_photometa(self.metadata(pano_id) if pano_id else None).encode()
+            meta = self.metadata(pano_id) if pano_id else None
+            body = sv.write_photometa(meta, pano_id or "").encode()
             self._meta.put(key, body)
         return body
 
-    def search(self, lat: float, lng: float, radius: float, callback: str) -> str:
+    def search(self, lat: float, lng: float, radius: float, callback: str | None) -> str:
         pano = self.city.nearest(lat, lng, radius)
         return sv.write_search(self.metadata(pano) if pano else None, callback)
 
@@ -194,6 +217,8 @@ class _Faults:
             self.config = config
             self.rng = random.Random(config.seed)
             self.recent: deque[float] = deque()
+            self.count = 0
+            self.block_since: float | None = None
             self.pushback_until = 0.0
 
     def draw(self) -> tuple[str | None, float]:
@@ -202,6 +227,12 @@ class _Faults:
             c = self.config
             now = time.monotonic()
             delay = c.latency + (self.rng.uniform(0, c.latency_jitter) if c.latency_jitter else 0)
+            self.count += 1
+            if c.block and self.count > c.block_after:
+                if self.block_since is None:
+                    self.block_since = now
+                if not c.block_seconds or now - self.block_since < c.block_seconds:
+                    return f"block-{c.block}", delay
             if c.pushback_rps > 0:
                 self.recent.append(now)
                 while self.recent and self.recent[0] < now - 1.0:
@@ -224,7 +255,14 @@ class StreetViewServer:
 
     def __init__(self, city: City, port: int = 0, faults: FaultConfig | None = None,
                  cache_dir: str | Path | None = None, log_limit: int = 1_000_000,
-                 render_workers: int = 0) -> None:
+                 render_workers: int = 0, protocol: str = "current") -> None:
+        """``protocol`` "current": the requests of today's service only (streetlevel
+        0.12.13's formats and headers); anything older gets what the real service answers
+        it, the empty record. "old": the service as it was before (the JSONP search, the
+        ``!4m57`` metadata without headers), which today's requests do not reach."""
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol {protocol!r}: use one of {', '.join(PROTOCOLS)}")
+        self.protocol = protocol
         self.service = CityService(city, cache_dir, render_workers)
         self.faults = _Faults(faults or FaultConfig())
         self.log: deque[dict] = deque(maxlen=log_limit)
@@ -284,9 +322,12 @@ def _make_handler(server: StreetViewServer):
         def log_message(self, format: str, *args) -> None:  # noqa: A002 - silence stderr
             pass
 
-        def _send(self, status: int, body: bytes, ctype: str, truncate: bool = False) -> None:
+        def _send(self, status: int, body: bytes, ctype: str, headers: dict | None = None,
+                  truncate: bool = False) -> None:
             self.send_response(status)
             self.send_header("Content-Type", ctype)
+            for name, value in (headers or {}).items():
+                self.send_header(name, value)
             self.send_header("Content-Length", str(len(body)))
             if truncate:
                 self.send_header("Connection", "close")
@@ -312,19 +353,22 @@ def _make_handler(server: StreetViewServer):
                     server.log.clear()
                 self._send(200, b"{}", "application/json")
             else:
-                self._send(404, b"not found", "text/plain")
+                self._serve("POST", body)
 
         def do_GET(self) -> None:  # noqa: N802 - http.server's name
+            if urlsplit(self.path).path.startswith("/_perloc/"):
+                self._control(urlsplit(self.path).path)
+                return
+            self._serve("GET")
+
+        def _serve(self, method: str, body: bytes = b"") -> None:
             split = urlsplit(self.path)
             query = {k: v[0] for k, v in parse_qs(split.query).items()}
-            path = split.path
-            if path.startswith("/_perloc/"):
-                self._control(path)
-                return
-            kind = {sv.PHOTOMETA_PATH: "photometa", sv.SEARCH_PATH: "search",
-                    sv.TILE_PATH: "tile"}.get(path, "other")
+            kind = KINDS.get((method, split.path), "other")
             fault, delay = server.faults.draw()
-            entry = {"t": time.time(), "kind": kind, "path": self.path, "fault": fault}
+            entry = {"t": time.time(), "kind": kind, "method": method, "path": self.path,
+                     "fault": fault, "headers": {h: self.headers[h] for h in LOGGED_HEADERS
+                                                 if h in self.headers}}
             server.record(entry)
             if delay > 0:
                 time.sleep(delay)
@@ -339,27 +383,50 @@ def _make_handler(server: StreetViewServer):
                 self._send(503 if len(server.log) % 2 else 500, b"server error", "text/plain")
                 return
             if fault == "429":
-                self._send(429, b"Too Many Requests", "text/plain")
+                self._send(429, b"Too Many Requests", "text/plain", {"Retry-After": "1"})
                 return
             if fault == "pushback":
                 self._send(200, PUSHBACK_PAGE.encode(), "text/html; charset=UTF-8")
                 return
+            if fault == "block-403":
+                self._send(403, FORBIDDEN_PAGE.encode(), "text/html; charset=UTF-8")
+                return
+            if fault in ("block-sorry", "block-consent"):
+                target = SORRY_URL if fault == "block-sorry" else CONSENT_URL
+                self._send(302, b"", "text/html; charset=UTF-8",
+                           {"Location": target.format(quote(self.path, safe=""))})
+                return
             try:
-                status, body, ctype = self._answer(kind, query)
+                status, reply, ctype = self._answer(kind, query, body)
             except (ValueError, KeyError, sv.ReplyError) as exc:
-                status, body, ctype = 400, f"bad request: {exc}".encode(), "text/plain"
-            self._send(status, body, ctype, truncate=fault == "truncate")
+                status, reply, ctype = 400, f"bad request: {exc}".encode(), "text/plain"
+            self._send(status, reply, ctype, truncate=fault == "truncate")
 
-        def _answer(self, kind: str, query: dict) -> tuple[int, bytes, str]:
+        def _answer(self, kind: str, query: dict, body: bytes) -> tuple[int, bytes, str]:
+            current = server.protocol == "current"
             if kind == "photometa":
-                pano_id = sv.pb_pano_id(query.get("pb", ""))
-                return 200, service.photometa(pano_id), "application/json; charset=UTF-8"
-            if kind == "search":
+                pb = query.get("pb", "")
+                pano_id = sv.pb_pano_id(pb)
+                if sv.pb_is_current(pb) != current:
+                    # a request in the other era's format: the service's empty record
+                    # (streetlevel issue #40), not an error page
+                    return 200, sv.write_photometa(None, pano_id or "").encode(), JSON
+                return 200, service.photometa(pano_id), JSON
+            if kind == "search":  # POST, JSON array body
+                if not current:
+                    return 404, b"not found", "text/plain"
+                position = sv.search_body_position(body)
+                if position is None:
+                    raise ValueError("no position in the search body")
+                return 200, service.search(*position, None).encode(), JSON_PROTOBUF
+            if kind == "search-jsonp":  # the GET form
+                callback = query.get("callback", sv.JSONP_CALLBACK)
+                if current:  # answered, but with nothing
+                    return 200, sv.write_search(None, callback).encode(), JAVASCRIPT
                 position = sv.pb_search_position(query.get("pb", ""))
                 if position is None:
                     raise ValueError("no position in pb")
-                body = service.search(*position, query.get("callback", sv.JSONP_CALLBACK))
-                return 200, body.encode(), "text/javascript; charset=UTF-8"
+                return 200, service.search(*position, callback).encode(), JAVASCRIPT
             if kind == "tile":
                 data = service.tile(query["panoid"], int(query["x"]), int(query["y"]),
                                     int(query["zoom"]))

@@ -258,3 +258,38 @@ def test_resume_after_the_service_was_down_at_a_new_address(reference, crawl_ser
                   retry_failed=True)
     assert done.counts.get("failed", 0) == 0
     assert dataset_digest(out) == dataset_digest(reference)
+
+
+@pytest.mark.parametrize("block", ["403", "sorry"])
+def test_a_block_stops_the_crawl_with_its_queue_and_resume_completes_it(
+        block, reference, crawl_server, crawl_city, tmp_path, capsys):
+    out = tmp_path / "ds"
+    set_faults(crawl_server, block=block, block_after=60)
+    try:
+        code = main(crawl_args(crawl_server, crawl_city, out) + ["--max-pause", "1.5"])
+    finally:
+        set_faults(crawl_server)
+    err = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()
+    message = [line for line in err if line.startswith("perloc:")]  # the rest: progress
+    assert code == 3 and len(message) == 1 and message == err[-1:]
+    assert "blocked" in message[0] and f"perloc collect --resume {out}" in message[0]
+    with sqlite3.connect(out / "crawl_state.sqlite") as db:
+        statuses = dict(db.execute("SELECT status, count(*) FROM panos GROUP BY status"))
+    assert statuses.get("queued", 0) > 0 and "failed" not in statuses  # nothing lost
+    with open(out / "panoramas.csv") as f:  # what was saved is in the tables already
+        assert sum(1 for _ in f) - 1 == statuses.get("done", 0)
+    assert main(["collect", "--resume", str(out)]) == 0
+    assert dataset_digest(out) == dataset_digest(reference)
+
+
+def test_a_block_shorter_than_max_pause_is_only_a_pause(reference, crawl_server, crawl_city,
+                                                        tmp_path):
+    out = tmp_path / "ds"
+    set_faults(crawl_server, block="consent", block_after=40, block_seconds=1.0)
+    try:
+        assert main(crawl_args(crawl_server, crawl_city, out)) == 0
+        pushed = [r for r in crawl_server.requests() if r["fault"] == "block-consent"]
+    finally:
+        set_faults(crawl_server)
+    assert pushed  # the block happened, and the crawl waited it out
+    assert dataset_digest(out) == dataset_digest(reference)

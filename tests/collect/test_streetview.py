@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import math
 from urllib.parse import parse_qs, urlsplit
 
 import pytest
@@ -42,7 +43,10 @@ def test_every_recorded_quirk(shared):
     assert len(nepal.links) == 2 and all(lk.lat is None for lk in nepal.links)
     assert nepal.links[1].yaw == pytest.approx(-112.6307830810547 % 360)
     no_yaw = sv.parse_photometa(streetlevel(shared, "missing_link_direction.json")).pano
-    assert [lk.yaw for lk in no_yaw.links] == [None, 180.0]
+    # a link without a yaw points at its neighbour: streetlevel's test pins 0.07641416505750565
+    # rad for it (WGS84 bearing, streetlevel 0.12.13 geo.py:146-157, parse.py:164-169)
+    assert no_yaw.links[0].yaw == pytest.approx(math.degrees(0.07641416505750565), abs=1e-9)
+    assert no_yaw.links[1].yaw == 180.0
     undated = sv.parse_photometa(streetlevel(shared, "missing_date.json")).pano
     assert undated.year is None and undated.date is None and undated.links == []
     old = sv.parse_photometa(streetlevel(shared, "missing_historical_date.json")).pano
@@ -57,6 +61,10 @@ def test_every_recorded_quirk(shared):
         assert len(pano.pano_id) == 22 and pano.links and pano.year
     names = sv.parse_photometa(streetlevel(shared, "street_names.json")).pano
     assert len(names.history) == 6 and (names.history[0].year, names.history[0].month) == (2021, 6)
+    # index 48 is in loc[6] and in loc[8]: a historical panorama, not a step along the street
+    # (streetlevel 0.12.13 parse.py:159-162)
+    assert "Qf6yh_Fu6xZsEYQQXd3acA" in {h.pano_id for h in names.history}
+    assert "Qf6yh_Fu6xZsEYQQXd3acA" not in {lk.pano_id for lk in names.links}
     with pytest.raises(sv.ReplyError, match="status"):
         sv.parse_photometa(streetlevel(shared, "coverage_tile.json"))
 
@@ -130,6 +138,58 @@ def test_legacy_metadata_and_temporal_layout():
     temporal = sv.parse_legacy_temporal(reply)
     assert [(h.pano_id, h.year, h.month) for h in temporal] == [("old1", 2012, 5),
                                                                 ("old2", 2015, 8)]
+
+
+# photometa for n-Zd6bDDL_XOc_jkNgFsGg as streetlevel 0.12.13 builds it with depth and
+# locale "en-US" (api.py:137-167); perloc sends the country in lower case, as Google Maps does
+STREETLEVEL_PB = (
+    "!1m4!1smaps_sv.tactile!11m2!2m1!1b1!2m2!1sen!2sUS!3m3!1m2!1e2!2sn-Zd6bDDL_XOc_jkNgFsGg"
+    "!4m60!1e1!1e2!1e3!1e4!1e5!1e6!1e8!1e12!2m1!1e1!4m1!1i48!5m1!1e1!5m1!1e2!6m1!1e1!6m1!1e2"
+    "!9m36!1m3!1e2!2b1!3e2!1m3!1e2!2b0!3e3!1m3!1e3!2b1!3e2!1m3!1e3!2b0!3e3!1m3!1e8!2b0!3e3"
+    "!1m3!1e1!2b0!3e3!1m3!1e4!2b0!3e3!1m3!1e10!2b1!3e2!1m3!1e10!2b0!3e3!11m2!3m1!4b1")
+# the POST search body of streetlevel 0.12.13 for find_panorama(47.15048822721601,
+# 11.13385612403307) with its defaults (api.py:62-88, json.dumps)
+STREETLEVEL_SEARCH = (
+    '[["apiv3", null, null, null, "US"], [[null, null, 47.15048822721601, 11.13385612403307], '
+    '50.0], [null, ["en", "en"], null, null, null, null, null, null, [2], null, '
+    '[[[2, true, 2]]]], [[1, 2, 3, 4, 6, 8, 12], null, null, null, [], []]]')
+
+
+def test_requests_are_streetlevels_byte_for_byte():
+    assert sv.photometa_pb("n-Zd6bDDL_XOc_jkNgFsGg", "en", "US") == STREETLEVEL_PB
+    url = sv.photometa_url("n-Zd6bDDL_XOc_jkNgFsGg")
+    assert url == ("https://www.google.com/maps/photometa/v1?authuser=0&hl=en&gl=us&pb="
+                   + STREETLEVEL_PB.replace("!2sUS", "!2sus"))
+    # third-party ids ask for type 10 (streetlevel 0.12.13 api.py:92-93, util.py:11)
+    third = sv.photometa_pb("CIHM0ogKEICAgIDb_uDdaw")
+    assert "!3m3!1m2!1e10!2sCIHM0ogKEICAgIDb_uDdaw!4m60" in third
+    assert sv.pb_pano_id(third) == "CIHM0ogKEICAgIDb_uDdaw" and sv.pb_is_current(third)
+    url, body = sv.search_request(47.15048822721601, 11.13385612403307, 50, country="en")
+    assert url == ("https://maps.googleapis.com/$rpc/google.internal.maps.mapsjs.v1."
+                   "MapsJsInternalService/SingleImageSearch")
+    assert body.decode() == STREETLEVEL_SEARCH
+    assert sv.search_body_position(body) == (47.15048822721601, 11.13385612403307, 50.0)
+    assert sv.SEARCH_HEADERS == {"Content-Type": "application/json+protobuf"}
+    assert sv.PHOTOMETA_HEADERS["Referer"] == "https://www.google.com/"
+    assert sv.TILE_HEADERS["Origin"] == "https://www.google.com"
+    # the request perloc sent before: the old message, which the service answers with the
+    # empty record (streetlevel issue #40)
+    old = STREETLEVEL_PB.replace("!4m60", "!4m57").removesuffix("!11m2!3m1!4b1")
+    assert not sv.pb_is_current(old) and sv.pb_is_current(STREETLEVEL_PB)
+
+
+def test_the_empty_record_is_not_found_and_says_why():
+    # the stub the service sent for an id that exists (streetlevel issue #40, 2026-06)
+    stub = '[[],[[[2],[2,"P2soabaB6xbJSKg6tP_aAw"],null,null,null,null,null,[null,2]]]]'
+    result = sv.parse_photometa(stub)
+    assert result.status is sv.Status.NOT_FOUND and "request format" in result.message
+    assert sv.parse_photometa(sv.write_photometa(None, "P2soabaB6xbJSKg6tP_aAw")).message == \
+        result.message
+    with pytest.raises(sv.ReplyError, match="unknown status 7"):
+        sv.parse_photometa('[[],[[[7],[2,"x"]]]]')
+    # the POST search reply is plain JSON: [[0], pano] or [[5, ...]]
+    assert sv.parse_search('[[5,"generic","Search returned no images."]]').status is \
+        sv.Status.NOT_FOUND
 
 
 def test_requests_point_anywhere_and_say_what_they_ask():

@@ -31,6 +31,21 @@ def get(url: str, timeout: float = 30) -> tuple[int, bytes, str]:
         return e.code, e.read(), e.headers.get("Content-Type", "")
 
 
+def post(url: str, body: bytes, headers: dict | None = None) -> tuple[int, bytes, str]:
+    req = urllib.request.Request(url, data=body, method="POST",
+                                 headers=headers or dict(sv.SEARCH_HEADERS))
+    try:
+        with urllib.request.urlopen(req, timeout=30) as r:
+            return r.status, r.read(), r.headers.get("Content-Type", "")
+    except urllib.error.HTTPError as e:
+        return e.code, e.read(), e.headers.get("Content-Type", "")
+
+
+def search(server, lat: float, lng: float, radius: float) -> sv.SearchResult:
+    url, body = sv.search_request(lat, lng, radius, base=server.url)
+    return sv.parse_search(post(url, body)[1])
+
+
 def set_faults(server, **kw) -> None:
     req = urllib.request.Request(f"{server.url}/_perloc/faults", data=json.dumps(kw).encode(),
                                  method="POST")
@@ -57,13 +72,60 @@ def test_metadata_reply_parses_into_the_city_record(server, small_city):
 def test_search_honours_the_radius(server, small_city):
     pid, node = next((p, n) for p, n in small_city.nodes.items() if n.street[0] == "h")
     lat, lng = small_city.to_latlng(node.x, node.y + 4.0)  # 4 m beside the panorama
-    found = sv.parse_search(get(sv.search_url(lat, lng, 6, base=server.url))[1])
+    found = search(server, lat, lng, 6)
     assert found.status is sv.Status.FOUND
     hit = small_city.nodes[found.pano.pano_id]
     assert math.hypot(hit.x - node.x, hit.y - node.y - 4.0) <= 6
     lat, lng = small_city.to_latlng(node.x, node.y + 7.5)  # mid-block: no panorama within 2 m
-    missed = sv.parse_search(get(sv.search_url(lat, lng, 2, base=server.url))[1])
+    missed = search(server, lat, lng, 2)
     assert missed.status is sv.Status.NOT_FOUND
+
+
+def test_the_server_answers_only_todays_formats(small_city):
+    """The current protocol mode answers the formats of streetlevel 0.12.13 and gives the
+    requests perloc sent before what the real service gave them; the old mode the reverse."""
+    pid, node = next((p, n) for p, n in small_city.nodes.items() if n.street[0] == "h")
+    lat, lng = small_city.to_latlng(node.x, node.y)
+    old_pb = sv.photometa_pb(pid).replace("!4m60", "!4m57").removesuffix(sv.PB_CURRENT_TAIL)
+    for protocol in ("current", "old"):
+        with StreetViewServer(small_city, protocol=protocol) as server:
+            new_meta = sv.parse_photometa(get(sv.photometa_url(pid, base=server.url))[1])
+            old_meta = sv.parse_photometa(get(
+                f"{server.url}{sv.PHOTOMETA_PATH}?pb={old_pb}")[1])
+            url, body = sv.search_request(lat, lng, 10, base=server.url)
+            status, reply, _ = post(url, body)
+            jsonp = sv.parse_search(get(sv.search_url(lat, lng, 10, base=server.url))[1])
+        if protocol == "current":
+            assert new_meta.status is sv.Status.FOUND and new_meta.pano.pano_id == pid
+            assert old_meta.status is sv.Status.NOT_FOUND and "request format" in \
+                old_meta.message
+            assert status == 200 and sv.parse_search(reply).pano.pano_id == pid
+            assert jsonp.status is sv.Status.NOT_FOUND
+        else:
+            assert new_meta.status is sv.Status.NOT_FOUND
+            assert old_meta.status is sv.Status.FOUND
+            assert status == 404 and jsonp.pano.pano_id == pid
+
+
+def test_blocks_as_users_of_scrapers_report_them(server, small_city):
+    pid = next(iter(small_city.nodes))
+    url = sv.photometa_url(pid, base=server.url)
+    set_faults(server, block="403", block_after=2)
+    statuses = [get(url)[0] for _ in range(4)]
+    assert statuses == [200, 200, 403, 403]
+    for kind, where in (("sorry", "www.google.com/sorry/index"), ("consent", "consent.google.com")):
+        set_faults(server, block=kind, block_seconds=0.3)
+        conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=10)
+        conn.request("GET", url.removeprefix(server.url))
+        reply = conn.getresponse()
+        reply.read()
+        conn.close()
+        assert reply.status == 302 and where in reply.getheader("Location")
+        time.sleep(0.35)  # the block is over
+        assert get(url)[0] == 200
+    set_faults(server)
+    with pytest.raises(urllib.error.HTTPError, match="400"):
+        set_faults(server, block="teapot")
 
 
 def test_tiles_grid_padding_and_black_out_of_range(server, small_city):
