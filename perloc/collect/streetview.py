@@ -224,8 +224,9 @@ def search_url(lat: float, lng: float, radius: float = 50.0, base: str | None = 
 
 
 def tile_url(pano_id: str, x: int, y: int, zoom: int, base: str | None = None) -> str:
+    """One tile: x = column, y = row (streetlevel 0.12.13 streetview.py:255)."""
     query = urlencode({"cb_client": "maps_sv.tactile", "panoid": pano_id, "x": x, "y": y,
-                       "zoom": zoom, "nbt": 1, "fover": 2})
+                       "zoom": zoom})
     return f"{(base or DEFAULT_BASES['tiles']).rstrip('/')}{TILE_PATH}?{query}"
 
 

@@ -172,6 +172,9 @@ def test_requests_are_streetlevels_byte_for_byte():
     assert sv.SEARCH_HEADERS == {"Content-Type": "application/json+protobuf"}
     assert sv.PHOTOMETA_HEADERS["Referer"] == "https://www.google.com/"
     assert sv.TILE_HEADERS["Origin"] == "https://www.google.com"
+    assert sv.tile_url("n-Zd6bDDL_XOc_jkNgFsGg", 3, 1, 2) == (  # streetview.py:255
+        "https://streetviewpixels-pa.googleapis.com/v1/tile?cb_client=maps_sv.tactile"
+        "&panoid=n-Zd6bDDL_XOc_jkNgFsGg&x=3&y=1&zoom=2")
     # the request perloc sent before: the old message, which the service answers with the
     # empty record (streetlevel issue #40)
     old = STREETLEVEL_PB.replace("!4m60", "!4m57").removesuffix("!11m2!3m1!4b1")
