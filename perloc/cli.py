@@ -392,6 +392,23 @@ def _cmd_scale(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from perloc.app.server import ServeConfig, serve
+
+    if not (Path(args.model) / "manifest.json").is_file():
+        raise UsageError(f"{args.model}: not a trained model folder (no manifest.json)")
+    if args.workers < 1:
+        raise UsageError(f"--workers {args.workers}: at least 1")
+    config = ServeConfig(model=str(Path(args.model).resolve()), dataset=args.dataset,
+                         max_upload_mb=args.max_upload_mb, max_pixels=args.max_pixels,
+                         token=args.token, top=args.top, streets=args.streets)
+    print(f"perloc serve: {args.model} at http://{args.host}:{args.port}/ "
+          f"({args.workers} worker{'s' if args.workers > 1 else ''}; Ctrl-C to stop)",
+          flush=True)
+    serve(config, args.host, args.port, args.workers)
+    return 0
+
+
 def _cmd_import_positions(args: argparse.Namespace) -> int:
     from perloc.evaluate import importers
 
@@ -709,6 +726,24 @@ def _parser_sim(sub) -> None:
     s.set_defaults(func=_cmd_sim_serve)
 
 
+def _parser_serve(sub) -> None:
+    p = sub.add_parser("serve", help="a web page and JSON API that localize photos with a "
+                                     "model, loaded once")
+    p.add_argument("model", help="a trained model folder")
+    p.add_argument("--dataset", help="the dataset of its images (default: recorded)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default loopback only)")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--workers", type=int, default=1, help="processes answering (default 1)")
+    p.add_argument("--token", help="require 'Authorization: Bearer TOKEN' on the API")
+    p.add_argument("--max-upload-mb", type=float, default=20.0)
+    p.add_argument("--max-pixels", type=int, default=50_000_000)
+    p.add_argument("--top", type=int, default=10, help="database views in each answer")
+    p.add_argument("--streets", metavar="GEOJSON",
+                   help="street lines for the map (default: the synthetic city's)")
+    p.set_defaults(func=_cmd_serve)
+
+
 def _parser_scale(sub) -> None:
     p = sub.add_parser("scale", help="the whole pipeline on a city of the thesis' size, "
                                      "each stage timed with its peak memory")
@@ -772,6 +807,7 @@ def build_parser() -> argparse.ArgumentParser:
     _parser_sim(sub)
     _parser_benchmark(sub)
     _parser_scale(sub)
+    _parser_serve(sub)
     _parser_demo(sub)
     return parser
 

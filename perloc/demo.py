@@ -139,6 +139,8 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
     report = write_report(results, out, title="perloc demo: the synthetic city",
                           localization=[summary])
     print(f"report:  {report}")
+    print(f"serve:   perloc serve {dataset / MODELS / 'fv128'}   "
+          "(a page and an API at http://127.0.0.1:8000/ to localize your own photos)")
     return report
 
 
