@@ -255,16 +255,20 @@ def choose_training(db, queries, config: BenchmarkConfig, runner, progress: bool
                     "refined": refined}
 
 
+def _query_order(eval_dir: Path, results: list[MethodResult]) -> list[str]:
+    from perloc.evaluate.recall import slug
+
+    with open(eval_dir / RANKS / f"{slug(results[0].method)}.csv", newline="") as f:
+        return [r["query"] for r in csv.DictReader(f)]
+
+
 def _city_results(eval_dir: Path, queries_csv: Path) -> tuple[list[MethodResult], list[str]]:
     """The methods' results of one city (from its evaluation folder) and the conditions of
     its queries in the ranks' order."""
     results = load_results(eval_dir)
     with open(queries_csv, newline="") as f:
         cond = {Path(r["file"]).name: r.get("condition", "") for r in csv.DictReader(f)}
-    from perloc.evaluate.recall import slug
-
-    with open(eval_dir / RANKS / f"{slug(results[0].method)}.csv", newline="") as f:
-        names = [r["query"] for r in csv.DictReader(f)]
+    names = _query_order(eval_dir, results)
     return results, [cond.get(Path(n).name, "") for n in names]
 
 
@@ -312,7 +316,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
             summary = localize_city(city_dir, seed, models[config.localize_encoding],
                                     confidence, config, progress)
             localization[f"city {seed}"] = summary
-            results.append(_verified_result(summary))
+            results.append(_verified_result(summary, _query_order(eval_dir, results)))
         per_city[seed] = (results, conditions)
     worlds = {world.name: run_world(world, frozen, progress) for world in imported}
     return write_tables(out, per_city, frozen, config, localization, worlds)
@@ -368,8 +372,13 @@ def localize_city(city_dir: Path, seed: int, model: Path, confidence, config: Be
                                  progress=progress)
 
 
-def _verified_result(summary: dict) -> MethodResult:
-    first = np.asarray(summary["first_rank_after"], np.int64)
+def _verified_result(summary: dict, order: list[str]) -> MethodResult:
+    """The localization's ranks as a method, in the evaluation's query ``order`` (file
+    names), so that it is paired with the other methods query by query."""
+    with open(Path(summary["folder"]) / "answers.csv", newline="") as f:
+        files = [Path(r["file"]).name for r in csv.DictReader(f)]
+    by_name = dict(zip(files, summary["first_rank_after"], strict=True))
+    first = np.asarray([by_name[Path(n).name] for n in order], np.int64)
     return MethodResult(summary["method"], recall_from_ranks(first, KS), first, 0)
 
 
@@ -509,6 +518,9 @@ def localization_markdown(localization: dict[str, dict]) -> str:
     if len(localization) > 1:
         lines.append(row("pooled", {k: np.concatenate(v) for k, v in pooled.items()},
                          tuple(unknown), ""))
+    lines += ["", "Intervals: percentiles of the statistic over 300 resamplings of the "
+                  "queries. The ECE of a resample is biased upward (its bins hold noise), so "
+                  "its interval can lie above the estimate."]
     return "\n".join(lines) + "\n"
 
 
@@ -522,9 +534,9 @@ def write_tables(out: Path, per_city: dict, frozen: FrozenSettings, config: Benc
              f"seed) and frozen in {SETTINGS_FILE}; test cities {list(per_city)}, "
              f"{config.blocks[0]}x{config.blocks[1]} blocks, {config.queries} queries each.\n"]
     for seed, (results, _) in per_city.items():
-        parts.append(f"## City {seed}\n\n{intervals_markdown(results, KS)}")
+        parts.append(f"## City {seed}\n\n{intervals_markdown(results, KS, None)}")
     parts.append(f"## Pooled over {len(per_city)} cities ({len(conditions)} queries)\n\n"
-                 f"{intervals_markdown(pooled, KS)}")
+                 f"{intervals_markdown(pooled, KS, None)}")
     parts.append(f"## Recall@1 by query condition (pooled)\n\n"
                  f"{_by_condition(pooled, conditions)}")
     if localization:

@@ -81,14 +81,14 @@ def compare(right_a: np.ndarray, right_b: np.ndarray, alpha: float = 0.05, n: in
     return Comparison(float(d.mean()), lo, hi, test, verdict)
 
 
-def intervals_markdown(results: list, ks=(1, 5, 10, 20), suffix_apart: str = " + verification"
-                       ) -> str:
+def intervals_markdown(results: list, ks=(1, 5, 10, 20),
+                       suffix_apart: str | None = " + verification") -> str:
     """recall@K with 95% intervals for every method, and recall@1 against the raw descriptor
     of the same encoding (paired difference, its interval, exact McNemar p, verdict).
 
     ``results`` are :class:`perloc.evaluate.recall.MethodResult` on the same queries; rows
     whose name ends with ``suffix_apart`` are scored on their own query order and are not
-    paired."""
+    paired (None: every row is in the same query order, all are paired)."""
     ks = [k for k in ks if k in results[0].recall]
     head = ["method"] + [f"r@{k} [95% CI]" for k in ks] + ["r@1 vs raw [95% CI]", "McNemar p",
                                                             "verdict"]
@@ -99,7 +99,7 @@ def intervals_markdown(results: list, ks=(1, 5, 10, 20), suffix_apart: str = " +
         cells = [r.method] + [f"{100 * r.recall[k]:.1f} [{100 * ci[k][0]:.1f}, "
                               f"{100 * ci[k][1]:.1f}]" for k in ks]
         base = next((b for enc, b in raw.items() if r.method.startswith(enc + " ")), None)
-        if base is None or base is r or r.method.endswith(suffix_apart):
+        if base is None or base is r or (suffix_apart and r.method.endswith(suffix_apart)):
             cells += ["-", "-", "-"]
         else:
             c = compare(r.first_rank == 1, base.first_rank == 1)
