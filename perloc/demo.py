@@ -21,6 +21,7 @@ from perloc.collect.client import ClientConfig
 from perloc.collect.crawler import CrawlConfig, crawl, resume
 from perloc.collect.dataset import ViewConfig
 from perloc.collect.state import STATE_FILE
+from perloc.locks import writing
 from perloc.sim.build import build_city
 from perloc.sim.city import CityConfig
 from perloc.sim.server import StreetViewServer
@@ -41,35 +42,36 @@ def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = 2,
     ``render_workers``: processes rendering the query photos and the server's panoramas
     (default: one per core)."""
     out = Path(out)
-    city_dir = out / "city"
-    if (city_dir / "city.json").is_file() and n_queries and \
-            (city_dir / "queries.csv").is_file():
-        n_queries = 0  # the query photos are there already
-    workers = render_workers or os.cpu_count() or 1
-    city = build_city(city_config, city_dir, n_queries=n_queries, query_pano_width=2048,
-                      workers=workers)
-    bx, by = city_config.blocks
-    print(f"city:    {len(city.nodes)} panoramas in {len(city.config.captures)} captures "
-          f"({bx}x{by} blocks, seed {city_config.seed}) -> {city_dir}")
-    dataset = out / "dataset"
-    # rendering in one process per core: the crawl waits for the renderer, not the network
-    with StreetViewServer(city, cache_dir=city_dir / "cache",
-                          render_workers=workers) as server:
-        print(f"server:  {server.url} (Street View protocol on loopback)")
-        # the server renders on first request, several panoramas at once: be patient
-        client = ClientConfig.for_base(server.url, timeout=120.0)
-        if (dataset / STATE_FILE).exists():
-            # the same city, served again (on another port): what failed is tried again
-            summary = resume(dataset, client, moved=True, retry_failed=True)
-        else:
-            x0, y0, x1, y1 = city.extent
-            lat, lng = city.to_latlng((x0 + x1) / 2, (y0 + y1) / 2)
-            radius = 0.5 * ((x1 - x0) ** 2 + (y1 - y0) ** 2) ** 0.5 + 20
-            config = CrawlConfig(seeds=[f"{lat},{lng}"], area=Circle(lat, lng, radius),
-                                 history=True, zoom=zoom, views=views, client=client)
-            summary = crawl(config, dataset)
-    print(f"dataset: {summary}")
-    return dataset
+    with writing(out, "perloc demo"):
+        city_dir = out / "city"
+        if (city_dir / "city.json").is_file() and n_queries and \
+                (city_dir / "queries.csv").is_file():
+            n_queries = 0  # the query photos are there already
+        workers = render_workers or os.cpu_count() or 1
+        city = build_city(city_config, city_dir, n_queries=n_queries, query_pano_width=2048,
+                          workers=workers)
+        bx, by = city_config.blocks
+        print(f"city:    {len(city.nodes)} panoramas in {len(city.config.captures)} captures "
+              f"({bx}x{by} blocks, seed {city_config.seed}) -> {city_dir}")
+        dataset = out / "dataset"
+        # rendering in one process per core: the crawl waits for the renderer, not the network
+        with StreetViewServer(city, cache_dir=city_dir / "cache",
+                              render_workers=workers) as server:
+            print(f"server:  {server.url} (Street View protocol on loopback)")
+            # the server renders on first request, several panoramas at once: be patient
+            client = ClientConfig.for_base(server.url, timeout=120.0)
+            if (dataset / STATE_FILE).exists():
+                # the same city, served again (on another port): what failed is tried again
+                summary = resume(dataset, client, moved=True, retry_failed=True)
+            else:
+                x0, y0, x1, y1 = city.extent
+                lat, lng = city.to_latlng((x0 + x1) / 2, (y0 + y1) / 2)
+                radius = 0.5 * ((x1 - x0) ** 2 + (y1 - y0) ** 2) ** 0.5 + 20
+                config = CrawlConfig(seeds=[f"{lat},{lng}"], area=Circle(lat, lng, radius),
+                                     history=True, zoom=zoom, views=views, client=client)
+                summary = crawl(config, dataset)
+        print(f"dataset: {summary}")
+        return dataset
 
 
 def _trained_with(model: Path, config) -> bool:

@@ -7,6 +7,7 @@ target (``os.replace`` is atomic on POSIX).
 
 from __future__ import annotations
 
+import errno
 import io
 import json
 import os
@@ -26,24 +27,38 @@ class OutputError(PerlocError):
     """An output path that cannot be written."""
 
 
+NO_SPACE = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+
+
+def write_error(path: str | Path, exc: OSError) -> OutputError:
+    """The one-line error for a failed write; a full disk says how to go on."""
+    reason = exc.strerror or str(exc)
+    if exc.errno in NO_SPACE:
+        return OutputError(f"{path}: cannot write ({reason}); nothing written is lost: free "
+                           "some space and run the same command again")
+    return OutputError(f"{path}: cannot write ({reason})")
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TMP_SUFFIX)
     except OSError as exc:
-        raise OutputError(f"{path}: cannot write ({exc.strerror})") from None
+        raise write_error(path, exc) from None
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(exc, OSError):
+            raise write_error(path, exc) from None
         raise
     return path
 

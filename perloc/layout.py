@@ -15,6 +15,9 @@
 
 from __future__ import annotations
 
+# in every folder a step writes: its one writer's lock (perloc.locks)
+LOCK_FILE = ".perloc.lock"
+
 # a dataset
 DATASET_MANIFEST = "dataset.json"
 PANORAMAS_TABLE = "panoramas.csv"

@@ -8,24 +8,98 @@ notebooks, small jobs).
 
 from __future__ import annotations
 
+import ast
 import logging
 import os
+import sys
 from collections.abc import Callable
+from functools import lru_cache
 from typing import Any
 
 from tqdm import tqdm
 
 
+def _is_main_test(test: ast.expr) -> bool:
+    """``__name__ == "__main__"`` (either way round)."""
+    if not (isinstance(test, ast.Compare) and len(test.ops) == 1
+            and isinstance(test.ops[0], ast.Eq)):
+        return False
+    sides = [test.left, test.comparators[0]]
+    return (any(isinstance(s, ast.Name) and s.id == "__name__" for s in sides)
+            and any(isinstance(s, ast.Constant) and s.value == "__main__" for s in sides))
+
+
+@lru_cache(maxsize=8)
+def _guarded_lines(path: str, mtime: float) -> tuple[tuple[int, int], ...]:
+    try:
+        with open(path, encoding="utf-8") as f:
+            tree = ast.parse(f.read(), path)
+    except (OSError, SyntaxError, ValueError):
+        return ((0, sys.maxsize),)  # cannot tell: assume guarded
+    return tuple((node.lineno, node.end_lineno or node.lineno) for node in ast.walk(tree)
+                 if isinstance(node, ast.If) and _is_main_test(node.test))
+
+
+def unguarded_call() -> str | None:
+    """``"script.py:LINE"`` when this call comes from a script's top-level code outside
+    ``if __name__ == "__main__":``, ``"<stdin>"`` for a script read from standard input,
+    None otherwise (a guarded script, a notebook, ``python -c``).
+
+    Worker processes are spawned: each one imports the main script again, and an
+    unguarded call in it would start a cluster inside every worker; a script without a
+    file cannot be imported again at all."""
+    main = sys.modules.get("__main__")
+    path = getattr(main, "__file__", None)
+    if not path:
+        return None  # a notebook, python -c: nothing to import again
+    if not os.path.isfile(path):
+        return path
+    frame = sys._getframe(1)
+    while frame is not None and not (frame.f_code.co_name == "<module>"
+                                     and frame.f_globals is vars(main)):
+        frame = frame.f_back
+    if frame is None:
+        return None
+    line = frame.f_lineno
+    if any(a <= line <= b for a, b in _guarded_lines(path, os.path.getmtime(path))):
+        return None
+    return f"{path}:{line}"
+
+
+def warn_if_unguarded(workers: str) -> str | None:
+    """:func:`unguarded_call`, with a one-line warning on stderr when there is one: the
+    caller then runs its ``workers`` as threads of this process instead."""
+    where = unguarded_call()
+    if where and ":" not in where:
+        print(f"perloc: warning: a script read from {where} cannot be imported by {workers}; "
+              "they run as threads of this process. Save it as a file to run them as "
+              "processes.", file=sys.stderr)
+    elif where:
+        print(f"perloc: warning: {where} starts {workers} outside 'if __name__ == "
+              "\"__main__\":'; they run as threads of this process. Put the call under the "
+              "guard to run them as processes.", file=sys.stderr)
+    return where
+
+
 def make_client(scheduler: str | None = None, n_workers: int | None = None):
     """(client, cluster): on ``scheduler`` if given (cluster None), else on a new local
-    cluster of ``n_workers`` single-threaded worker processes."""
+    cluster of ``n_workers`` single-threaded worker processes.
+
+    Called from a script's top level without the ``__main__`` guard, the local workers
+    are threads of this process instead (spawned processes would run the script again),
+    with a one-line warning that names the fix."""
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
         return Client(scheduler), None
+    where = warn_if_unguarded("Dask workers")
+    from perloc.watchdog import PRELOAD
+
+    # worker processes exit with this one (their nannies live in it), even after kill -9
+    preload = {} if where else {"preload": [PRELOAD]}
     cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1, threads_per_worker=1,
-                           processes=True, dashboard_address=None,
-                           silence_logs=logging.CRITICAL)
+                           processes=not where, dashboard_address=None,
+                           silence_logs=logging.CRITICAL, **preload)
     return Client(cluster), cluster
 
 

@@ -32,6 +32,7 @@ from perloc.collect.panorama import PanoramaError, TileGrid, stitch_tiles
 from perloc.collect.streetview import Status
 from perloc.errors import PerlocError
 from perloc.io import TMP_SUFFIX, OutputError, atomic_write_bytes
+from perloc.locks import writing
 
 _PANO_ID = re.compile(r"^[A-Za-z0-9_-]{10,64}$")
 _DATE = re.compile(r"^\d{4}(-\d{2})?$")
@@ -368,14 +369,15 @@ def crawl(config: CrawlConfig, out: str | Path) -> CrawlSummary:
     if (out / st.STATE_FILE).exists():
         raise CrawlError(f"{out} already holds a crawl: continue it with --resume {out}")
     _check_writable(out)
-    with StreetViewClient(config.client) as client:
-        seeds = _resolve_seeds(config, client)
-    state = st.CrawlState(out / st.STATE_FILE, config.to_json())
-    try:
-        state.enqueue(seeds, 0)
-        return Crawler(config, out, state).run()
-    finally:
-        state.close()
+    with writing(out, "perloc collect"):
+        with StreetViewClient(config.client) as client:
+            seeds = _resolve_seeds(config, client)
+        state = st.CrawlState(out / st.STATE_FILE, config.to_json())
+        try:
+            state.enqueue(seeds, 0)
+            return Crawler(config, out, state).run()
+        finally:
+            state.close()
 
 
 def resume(out: str | Path, client: ClientConfig | None = None,
@@ -392,6 +394,12 @@ def resume(out: str | Path, client: ClientConfig | None = None,
     if not path.is_file():
         raise CrawlError(f"{out}: no crawl to resume (no {st.STATE_FILE})")
     _check_writable(out)
+    with writing(out, "perloc collect --resume"):
+        return _resume(out, path, client, progress, moved, retry_failed)
+
+
+def _resume(out: Path, path: Path, client: ClientConfig | None, progress: bool, moved: bool,
+            retry_failed: bool) -> CrawlSummary:
     state = st.CrawlState(path)
     try:
         try:

@@ -25,6 +25,7 @@ from perloc.collect.dataset import ViewConfig, metadata_record, save_panorama, w
 from perloc.collect.panorama import check_equirectangular
 from perloc.collect.streetview import HistoricalPano, PanoMetadata
 from perloc.errors import PerlocError
+from perloc.locks import writing
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 _GPANO_HEADING = re.compile(rb'GPano:PoseHeadingDegrees(?:="|>)\s*(-?[0-9.]+)')
@@ -142,51 +143,52 @@ def collect_folder(folder: str | Path, out: str | Path, positions: str | Path | 
             skipped.append(str(exc))
             continue
         panos.append((_pano_id(path), pano))
-    records = []
-    plans: dict = {}
-    for pano_id, pano in panos:
-        history = []
-        for other_id, other in panos:
-            if (other.year, other.month) == (pano.year, pano.month):
+    with writing(out, "perloc collect --from-folder"):
+        records = []
+        plans: dict = {}
+        for pano_id, pano in panos:
+            history = []
+            for other_id, other in panos:
+                if (other.year, other.month) == (pano.year, pano.month):
+                    continue
+                if haversine(pano.lat, pano.lng, other.lat, other.lng) <= same_place:
+                    history.append(HistoricalPano(other_id, other.year, other.month,
+                                                  other.lat, other.lng))
+            # only the nearest panorama of each other date is the same place
+            nearest: dict = {}
+            for h in history:
+                key = (h.year, h.month)
+                d = haversine(pano.lat, pano.lng, h.lat, h.lng)
+                if key not in nearest or d < nearest[key][0]:
+                    nearest[key] = (d, h)
+            image = cv2.imread(str(pano.path), cv2.IMREAD_COLOR)
+            if image is None:
+                skipped.append(f"{pano.path}: not a readable image")
                 continue
-            if haversine(pano.lat, pano.lng, other.lat, other.lng) <= same_place:
-                history.append(HistoricalPano(other_id, other.year, other.month,
-                                              other.lat, other.lng))
-        # only the nearest panorama of each other date is the same place
-        nearest: dict = {}
-        for h in history:
-            key = (h.year, h.month)
-            d = haversine(pano.lat, pano.lng, h.lat, h.lng)
-            if key not in nearest or d < nearest[key][0]:
-                nearest[key] = (d, h)
-        image = cv2.imread(str(pano.path), cv2.IMREAD_COLOR)
-        if image is None:
-            skipped.append(f"{pano.path}: not a readable image")
-            continue
-        try:
-            check_equirectangular(image.shape[1], image.shape[0], str(pano.path))
-        except PerlocError as exc:
-            skipped.append(str(exc))
-            continue
-        meta = PanoMetadata(pano_id=pano_id, lat=pano.lat, lng=pano.lng, heading=pano.heading,
-                            year=pano.year, month=pano.month,
-                            image_sizes=[(image.shape[1], image.shape[0])],
-                            history=[h for _, h in sorted(nearest.values(),
-                                                          key=lambda t: t[1].pano_id)],
-                            source=f"local:{pano.path.name}")
-        files_written, view_rows = save_panorama(out, meta, image, None, views, plans)
-        rec = metadata_record(meta, 0, (image.shape[1], image.shape[0]))
-        rec["views"] = view_rows
-        records.append((pano_id, rec, files_written))
-    if not records:
-        raise LocalError(f"{folder}: no usable panorama ({len(skipped)} skipped: "
-                         f"{skipped[0] if skipped else ''})")
-    write_tables(out, records, {"from_folder": str(folder), "positions": str(positions or "")},
-                 {"panoramas": len(records), "skipped": len(skipped)})
-    text = f"{out}: {len(records)} panoramas from {folder}, {len(skipped)} skipped"
-    for reason in skipped[:5]:
-        text += f"\n  skipped {reason}"
-    return text
+            try:
+                check_equirectangular(image.shape[1], image.shape[0], str(pano.path))
+            except PerlocError as exc:
+                skipped.append(str(exc))
+                continue
+            meta = PanoMetadata(pano_id=pano_id, lat=pano.lat, lng=pano.lng, heading=pano.heading,
+                                year=pano.year, month=pano.month,
+                                image_sizes=[(image.shape[1], image.shape[0])],
+                                history=[h for _, h in sorted(nearest.values(),
+                                                              key=lambda t: t[1].pano_id)],
+                                source=f"local:{pano.path.name}")
+            files_written, view_rows = save_panorama(out, meta, image, None, views, plans)
+            rec = metadata_record(meta, 0, (image.shape[1], image.shape[0]))
+            rec["views"] = view_rows
+            records.append((pano_id, rec, files_written))
+        if not records:
+            raise LocalError(f"{folder}: no usable panorama ({len(skipped)} skipped: "
+                             f"{skipped[0] if skipped else ''})")
+        write_tables(out, records, {"from_folder": str(folder), "positions": str(positions or "")},
+                     {"panoramas": len(records), "skipped": len(skipped)})
+        text = f"{out}: {len(records)} panoramas from {folder}, {len(skipped)} skipped"
+        for reason in skipped[:5]:
+            text += f"\n  skipped {reason}"
+        return text
 
 
 def write_gpano_jpeg(path: Path, image: np.ndarray, lat: float, lng: float, heading: float,

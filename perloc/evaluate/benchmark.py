@@ -29,6 +29,7 @@ from perloc.evaluate.recall import MethodResult, load_results, recall_from_ranks
 from perloc.evaluate.stats import compare, intervals_markdown, recall_intervals
 from perloc.io import atomic_write_json, atomic_write_text
 from perloc.layout import FEATURES, MODELS, RANKS
+from perloc.locks import writing
 
 SETTINGS_FILE = "settings.json"
 CONFIDENCE_FILE = "confidence.json"  # the localization's map, fitted on the tuning city
@@ -279,47 +280,48 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
 
     config = config.validate()
     out = Path(out)
-    imported = imported_worlds(out, config)  # a world that cannot be used: say so first
-    settings_path = out / SETTINGS_FILE
-    if settings_path.is_file():
-        frozen = FrozenSettings.load(settings_path)
-        if frozen.tuning_seed != config.tuning_seed:
-            raise BenchmarkError(f"{settings_path}: chosen on city {frozen.tuning_seed}, not "
-                                 f"{config.tuning_seed}; use another output folder")
-    else:
-        dataset, queries = prepare_city(out / f"tuning{config.tuning_seed}",
-                                        config.tuning_seed, config, config.tuning_queries,
-                                        progress)
-        frozen = choose_settings(dataset, queries, config, progress)
-        frozen.save(settings_path)
-    frozen.check(config.test_seeds, str(settings_path))
-    confidence = (frozen_confidence(out, config, frozen, progress)
-                  if config.localize_encoding else None)
-    per_city: dict[int, tuple[list[MethodResult], list[str]]] = {}
-    localization: dict[str, dict] = {}
-    for seed in config.test_seeds:
-        city_dir = out / f"city{seed}"
-        dataset, queries = prepare_city(city_dir, seed, config, config.queries, progress)
-        models = {}
-        for name in config.encodings:
-            model = dataset / MODELS / name
-            train_config = _train_config(frozen.per_encoding[name])
-            if not (model / "manifest.json").is_file():
-                train(dataset / "encodings" / name, model, train_config, progress=progress)
-            models[name] = model
-        eval_dir = city_dir / "evaluation"
-        if not (eval_dir / "results.csv").is_file():
-            evaluate_models(list(models.values()), queries, eval_dir,
-                            EvaluateOptions(ks=KS, threshold=config.threshold))
-        results, conditions = _city_results(eval_dir, queries)
-        if confidence is not None:
-            summary = localize_city(city_dir, seed, models[config.localize_encoding],
-                                    confidence, config, progress)
-            localization[f"city {seed}"] = summary
-            results.append(_verified_result(summary, _query_order(eval_dir, results)))
-        per_city[seed] = (results, conditions)
-    worlds = {world.name: run_world(world, frozen, progress) for world in imported}
-    return write_tables(out, per_city, frozen, config, localization, worlds)
+    with writing(out, "perloc benchmark"):
+        imported = imported_worlds(out, config)  # a world that cannot be used: say so first
+        settings_path = out / SETTINGS_FILE
+        if settings_path.is_file():
+            frozen = FrozenSettings.load(settings_path)
+            if frozen.tuning_seed != config.tuning_seed:
+                raise BenchmarkError(f"{settings_path}: chosen on city {frozen.tuning_seed}, not "
+                                     f"{config.tuning_seed}; use another output folder")
+        else:
+            dataset, queries = prepare_city(out / f"tuning{config.tuning_seed}",
+                                            config.tuning_seed, config, config.tuning_queries,
+                                            progress)
+            frozen = choose_settings(dataset, queries, config, progress)
+            frozen.save(settings_path)
+        frozen.check(config.test_seeds, str(settings_path))
+        confidence = (frozen_confidence(out, config, frozen, progress)
+                      if config.localize_encoding else None)
+        per_city: dict[int, tuple[list[MethodResult], list[str]]] = {}
+        localization: dict[str, dict] = {}
+        for seed in config.test_seeds:
+            city_dir = out / f"city{seed}"
+            dataset, queries = prepare_city(city_dir, seed, config, config.queries, progress)
+            models = {}
+            for name in config.encodings:
+                model = dataset / MODELS / name
+                train_config = _train_config(frozen.per_encoding[name])
+                if not (model / "manifest.json").is_file():
+                    train(dataset / "encodings" / name, model, train_config, progress=progress)
+                models[name] = model
+            eval_dir = city_dir / "evaluation"
+            if not (eval_dir / "results.csv").is_file():
+                evaluate_models(list(models.values()), queries, eval_dir,
+                                EvaluateOptions(ks=KS, threshold=config.threshold))
+            results, conditions = _city_results(eval_dir, queries)
+            if confidence is not None:
+                summary = localize_city(city_dir, seed, models[config.localize_encoding],
+                                        confidence, config, progress)
+                localization[f"city {seed}"] = summary
+                results.append(_verified_result(summary, _query_order(eval_dir, results)))
+            per_city[seed] = (results, conditions)
+        worlds = {world.name: run_world(world, frozen, progress) for world in imported}
+        return write_tables(out, per_city, frozen, config, localization, worlds)
 
 
 def frozen_confidence(out: Path, config: BenchmarkConfig, frozen: FrozenSettings,

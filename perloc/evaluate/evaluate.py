@@ -42,6 +42,7 @@ from perloc.io import atomic_write_json, atomic_write_text, write_sparse
 from perloc.layout import CACHE, FEATURES, RANKS, RESULTS_CSV, RESULTS_INTERVALS, RESULTS_TABLE
 from perloc.learn.calibration import CALIBRATIONS, rank
 from perloc.learn.model import Model, load_model
+from perloc.locks import writing
 
 
 class EvaluateError(PerlocError):
@@ -311,22 +312,23 @@ def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str 
 
     out = Path(out)
     options = options.validate()
-    streets_file = options.streets or default_streets(Path(queries_csv))
-    streets = list(read_streets(streets_file)) if streets_file else []
-    results: list[MethodResult] = []
-    figures: list[tuple[Path, str]] = []
-    for folder in models:
-        results += _evaluate_model(folder, Path(queries_csv), out, options, streets, figures)
-    if not results:
-        raise EvaluateError("no model to evaluate")
-    summaries = [localize_model(folder, queries_csv, out, options, len(models) > 1)
-                 for folder in models] if options.localize else []
-    results += [verified_result(s, results[0].unanswerable, options.ks) for s in summaries]
-    atomic_write_text(out / RESULTS_TABLE, results_markdown(results, options.ks))
-    atomic_write_text(out / RESULTS_CSV, results_csv(results, options.ks))
-    atomic_write_text(out / RESULTS_INTERVALS, intervals_markdown(results, options.ks))
-    write_report(results, out, ks=options.ks, extra_figures=figures, localization=summaries)
-    return results
+    with writing(out, "perloc evaluate"):
+        streets_file = options.streets or default_streets(Path(queries_csv))
+        streets = list(read_streets(streets_file)) if streets_file else []
+        results: list[MethodResult] = []
+        figures: list[tuple[Path, str]] = []
+        for folder in models:
+            results += _evaluate_model(folder, Path(queries_csv), out, options, streets, figures)
+        if not results:
+            raise EvaluateError("no model to evaluate")
+        summaries = [localize_model(folder, queries_csv, out, options, len(models) > 1)
+                     for folder in models] if options.localize else []
+        results += [verified_result(s, results[0].unanswerable, options.ks) for s in summaries]
+        atomic_write_text(out / RESULTS_TABLE, results_markdown(results, options.ks))
+        atomic_write_text(out / RESULTS_CSV, results_csv(results, options.ks))
+        atomic_write_text(out / RESULTS_INTERVALS, intervals_markdown(results, options.ks))
+        write_report(results, out, ks=options.ks, extra_figures=figures, localization=summaries)
+        return results
 
 
 def localize_model(folder: str | Path, queries_csv: str | Path, out: Path,

@@ -33,6 +33,7 @@ from perloc.collect.dataset import ViewConfig
 from perloc.errors import PerlocError
 from perloc.io import atomic_write_json, atomic_write_text
 from perloc.layout import FEATURES, MODELS
+from perloc.locks import writing
 
 STAGES_FILE = "stages.json"
 KS = (1, 5, 10, 20)
@@ -200,79 +201,80 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
     config = config.validate()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    log = StageLog(out / STAGES_FILE, config)
-    city_config = CityConfig(seed=config.seed, blocks=config.blocks)
-    city_dir, dataset = out / "city", out / "dataset"
-    workers = config.render_workers or os.cpu_count() or 1
-    queries_csv = city_dir / "queries.csv"
+    with writing(out, "perloc scale"):
+        log = StageLog(out / STAGES_FILE, config)
+        city_config = CityConfig(seed=config.seed, blocks=config.blocks)
+        city_dir, dataset = out / "city", out / "dataset"
+        workers = config.render_workers or os.cpu_count() or 1
+        queries_csv = city_dir / "queries.csv"
 
-    def city() -> dict:
-        c = build_city(city_config, city_dir, n_queries=config.queries,
-                       query_pano_width=2048, progress=progress, workers=workers)
-        return {"panoramas": len(c.nodes), "queries": config.queries}
+        def city() -> dict:
+            c = build_city(city_config, city_dir, n_queries=config.queries,
+                           query_pano_width=2048, progress=progress, workers=workers)
+            return {"panoramas": len(c.nodes), "queries": config.queries}
 
-    def crawl() -> dict:
-        run_demo(out, city_config, zoom=config.zoom, views=config.views,
-                 render_workers=workers)
-        _, names = list_images(dataset)
-        return {"views": len(names)}
+        def crawl() -> dict:
+            run_demo(out, city_config, zoom=config.zoom, views=config.views,
+                     render_workers=workers)
+            _, names = list_images(dataset)
+            return {"views": len(names)}
 
-    def features() -> dict:
-        root, names = list_images(dataset)
-        s = extract_features(root, names, dataset / FEATURES, scheduler=config.scheduler,
-                             n_workers=config.workers, progress=progress)
-        return {"images": len(names), "failed": len(s.failed),
-                "bytes": (dataset / FEATURES).stat().st_size}
+        def features() -> dict:
+            root, names = list_images(dataset)
+            s = extract_features(root, names, dataset / FEATURES, scheduler=config.scheduler,
+                                 n_workers=config.workers, progress=progress)
+            return {"images": len(names), "failed": len(s.failed),
+                    "bytes": (dataset / FEATURES).stat().st_size}
 
-    def encode(name: str) -> Callable[[], dict]:
-        def work() -> dict:
-            method = parse_method(name)
-            enc = Encoding.of(dataset, method.name)
-            if not (enc.exists and enc.has_encoder):
-                n_images, per_image = config.samples[method.kind]
-                encode_dataset(dataset, method, sample_images=n_images, per_image=per_image,
-                               progress=progress)
+        def encode(name: str) -> Callable[[], dict]:
+            def work() -> dict:
+                method = parse_method(name)
                 enc = Encoding.of(dataset, method.name)
-            if not enc.has_queries:
-                encode_queries(enc, city_dir / "queries", progress=progress)
-            return {"dimension": int(enc.matrix().shape[1])}
-        return work
+                if not (enc.exists and enc.has_encoder):
+                    n_images, per_image = config.samples[method.kind]
+                    encode_dataset(dataset, method, sample_images=n_images, per_image=per_image,
+                                   progress=progress)
+                    enc = Encoding.of(dataset, method.name)
+                if not enc.has_queries:
+                    encode_queries(enc, city_dir / "queries", progress=progress)
+                return {"dimension": int(enc.matrix().shape[1])}
+            return work
 
-    train_config = TrainConfig(negatives=NegativeConfig(radius=config.negative_radius,
-                                                        count=config.negative_count))
+        train_config = TrainConfig(negatives=NegativeConfig(radius=config.negative_radius,
+                                                            count=config.negative_count))
 
-    def train_one(name: str) -> Callable[[], dict]:
-        def work() -> dict:
-            model = train(dataset / "encodings" / name, dataset / MODELS / name, train_config,
-                          scheduler=config.scheduler, n_workers=config.workers,
-                          progress=progress)
-            manifest = json.loads((model / "manifest.json").read_text())
-            return {"timings": manifest.get("timings", {})}
-        return work
+        def train_one(name: str) -> Callable[[], dict]:
+            def work() -> dict:
+                model = train(dataset / "encodings" / name, dataset / MODELS / name, train_config,
+                              scheduler=config.scheduler, n_workers=config.workers,
+                              progress=progress)
+                manifest = json.loads((model / "manifest.json").read_text())
+                return {"timings": manifest.get("timings", {})}
+            return work
 
-    def evaluate() -> dict:
-        from perloc.evaluate.recall import load_results
+        def evaluate() -> dict:
+            from perloc.evaluate.recall import load_results
 
-        eval_dir = out / "evaluation"
-        if not (eval_dir / "results.csv").is_file():
-            evaluate_models([dataset / MODELS / n for n in config.encodings], queries_csv,
-                            eval_dir, EvaluateOptions(ks=KS, threshold=config.threshold,
-                                                      confusers=False))
-        return {"methods": [r.method for r in load_results(eval_dir)]}
+            eval_dir = out / "evaluation"
+            if not (eval_dir / "results.csv").is_file():
+                evaluate_models([dataset / MODELS / n for n in config.encodings], queries_csv,
+                                eval_dir, EvaluateOptions(ks=KS, threshold=config.threshold,
+                                                          confusers=False))
+            return {"methods": [r.method for r in load_results(eval_dir)]}
 
-    def check_workers() -> dict:
-        return workers_check(dataset, config, train_config, progress)
+        def check_workers() -> dict:
+            return workers_check(dataset, config, train_config, progress)
 
-    log.run("city and query photos", city, progress)
-    log.run("crawl with history and cut-outs", crawl, progress)
-    log.run("features (rootSIFT, Dask)", features, progress)
-    for name in config.encodings:
-        log.run(f"encode {name}", encode(name), progress)
-    for name in config.encodings:
-        log.run(f"train {name}", train_one(name), progress)
-    log.run("evaluate", evaluate, progress)
-    log.run("1 worker = 2 workers", check_workers, progress)
-    return log.data
+        log.run("city and query photos", city, progress)
+        log.run("crawl with history and cut-outs", crawl, progress)
+        log.run("features (rootSIFT, Dask)", features, progress)
+        for name in config.encodings:
+            log.run(f"encode {name}", encode(name), progress)
+        for name in config.encodings:
+            log.run(f"train {name}", train_one(name), progress)
+        log.run("evaluate", evaluate, progress)
+        log.run("1 worker = 2 workers", check_workers, progress)
+        return log.data
 
 
 def workers_check(dataset: Path, config: ScaleConfig, train_config, progress: bool) -> dict:
@@ -383,19 +385,20 @@ def run_sizes(config: ScaleConfig, sizes: list[tuple[int, int]], out: str | Path
     from perloc.evaluate.stats import intervals_markdown
 
     out = Path(out)
-    runs, parts = {}, []
-    for blocks in sorted(sizes, key=lambda b: b[0] * b[1]):
-        cfg = replace(config, blocks=blocks)
-        runs[cfg.label] = run_scale(cfg, out / cfg.label, progress)
-        results = load_results(out / cfg.label / "evaluation")
-        parts.append(f"## {cfg.label} blocks: recall@K with 95% intervals\n\n"
-                     f"{intervals_markdown(results, KS)}")
-    text = (f"# perloc scale\n\nCity seed {config.seed}, {config.queries} query photos per "
-            f"size, {config.workers} Dask workers; training with {config.negative_count} "
-            f"negatives farther than {config.negative_radius:g} m.\n\n"
-            f"{scale_table(runs)}\n" + "\n".join(parts))
-    atomic_write_text(out / "scale.md", text)
-    return text
+    with writing(out, "perloc scale"):
+        runs, parts = {}, []
+        for blocks in sorted(sizes, key=lambda b: b[0] * b[1]):
+            cfg = replace(config, blocks=blocks)
+            runs[cfg.label] = run_scale(cfg, out / cfg.label, progress)
+            results = load_results(out / cfg.label / "evaluation")
+            parts.append(f"## {cfg.label} blocks: recall@K with 95% intervals\n\n"
+                         f"{intervals_markdown(results, KS)}")
+        text = (f"# perloc scale\n\nCity seed {config.seed}, {config.queries} query photos per "
+                f"size, {config.workers} Dask workers; training with {config.negative_count} "
+                f"negatives farther than {config.negative_radius:g} m.\n\n"
+                f"{scale_table(runs)}\n" + "\n".join(parts))
+        atomic_write_text(out / "scale.md", text)
+        return text
 
 
 def tiny(config: ScaleConfig = ScaleConfig()) -> ScaleConfig:

@@ -20,6 +20,7 @@ from perloc.features.encoding import Encoding
 from perloc.features.images import list_images
 from perloc.features.store import FeatureStore
 from perloc.layout import FEATURES
+from perloc.locks import writing
 
 __all__ = ["EncodeError", "encode_dataset", "encode_images", "encode_queries",
            "import_descriptors", "import_query_descriptors"]
@@ -64,20 +65,21 @@ def encode_dataset(dataset: str | Path, method: ImageEncoder, features: str | Pa
         raise EncodeError(f"{features}: no features; run 'perloc features {dataset}' first")
     _, names = list_images(dataset)
     method.seed = seed
-    with FeatureStore(features) as store:
-        missing = [n for n in names if n not in store]
-        names = [n for n in names if n in store]
-        if not names:
-            raise EncodeError(f"{features}: none of the dataset's images has features")
-        sample = _sample_descriptors(store, names, sample_images, per_image, seed)
-        with tqdm(total=len(names), desc=f"encode {method.name}", unit="img",
-                  disable=not progress) as bar:
-            matrix = method.fit_encode(sample, _DescriptorLists(store, names, bar))
-        method.sift_ = store.config
-    encoding = Encoding.of(dataset, method.name).write(
-        method, matrix, names, missing_features=len(missing),
-        sample_descriptors=int(len(sample)))
-    return encoding.folder
+    with writing(Encoding.of(dataset, method.name).folder, "perloc encode"):
+        with FeatureStore(features) as store:
+            missing = [n for n in names if n not in store]
+            names = [n for n in names if n in store]
+            if not names:
+                raise EncodeError(f"{features}: none of the dataset's images has features")
+            sample = _sample_descriptors(store, names, sample_images, per_image, seed)
+            with tqdm(total=len(names), desc=f"encode {method.name}", unit="img",
+                      disable=not progress) as bar:
+                matrix = method.fit_encode(sample, _DescriptorLists(store, names, bar))
+            method.sift_ = store.config
+        encoding = Encoding.of(dataset, method.name).write(
+            method, matrix, names, missing_features=len(missing),
+            sample_descriptors=int(len(sample)))
+        return encoding.folder
 
 
 def encode_images(encoder: ImageEncoder, images: list[np.ndarray]) -> Matrix:
@@ -89,20 +91,21 @@ def encode_queries(encoding: str | Path | Encoding, folder: str | Path,
                    progress: bool = True) -> Path:
     """Encode a folder of query images with a fitted encoding; write its ``queries/``."""
     encoding = encoding if isinstance(encoding, Encoding) else Encoding(Path(encoding))
-    encoder = encoding.encoder()
-    root, names = list_images(folder)
-    images, kept, failed = [], [], []
-    for name in tqdm(names, desc="queries", unit="img", disable=not progress):
-        image = cv2.imread(str(Path(root) / name), cv2.IMREAD_COLOR)
-        if image is None:
-            failed.append(name)
-            continue
-        images.append(image)
-        kept.append(name)
-    if not images:
-        raise EncodeError(f"{folder}: no readable query image")
-    matrix = encoder.encode_images(images)
-    return encoding.write_queries(matrix, kept, folder=str(folder), unreadable=failed)
+    with writing(encoding.folder, "perloc encode --queries"):
+        encoder = encoding.encoder()
+        root, names = list_images(folder)
+        images, kept, failed = [], [], []
+        for name in tqdm(names, desc="queries", unit="img", disable=not progress):
+            image = cv2.imread(str(Path(root) / name), cv2.IMREAD_COLOR)
+            if image is None:
+                failed.append(name)
+                continue
+            images.append(image)
+            kept.append(name)
+        if not images:
+            raise EncodeError(f"{folder}: no readable query image")
+        matrix = encoder.encode_images(images)
+        return encoding.write_queries(matrix, kept, folder=str(folder), unreadable=failed)
 
 
 def _read_descriptors(file: Path, names_file: str | Path | None, names: list[str]
@@ -150,10 +153,11 @@ def import_descriptors(dataset: str | Path, file: str | Path,
     """Store global descriptors computed elsewhere (``.npy`` + names, or HDF5 by image name)."""
     dataset, file = Path(dataset), Path(file)
     _, names = list_images(dataset)
-    matrix = _read_descriptors(file, names_file, names)
-    encoding = Encoding.of(dataset, name).write(ImportedDescriptors(name, str(file)), matrix,
-                                                names)
-    return encoding.folder
+    with writing(Encoding.of(dataset, name).folder, "perloc encode --import"):
+        matrix = _read_descriptors(file, names_file, names)
+        encoding = Encoding.of(dataset, name).write(ImportedDescriptors(name, str(file)), matrix,
+                                                    names)
+        return encoding.folder
 
 
 def import_query_descriptors(encoding: str | Path | Encoding, folder: str | Path,
@@ -168,11 +172,12 @@ def import_query_descriptors(encoding: str | Path | Encoding, folder: str | Path
     if info.get("kind") != "import":
         raise EncodeError(f"{encoding.folder}: a {info.get('method')} encoding encodes its "
                           "queries itself ('perloc encode DATASET --queries FOLDER')")
-    root, names = list_images(folder)
-    matrix = _read_descriptors(file, names_file, names)
-    dimension = int(info["dimension"])
-    if matrix.shape[1] != dimension:
-        raise EncodeError(f"{file}: {matrix.shape[1]}-dimensional descriptors for a "
-                          f"{dimension}-dimensional encoding ({encoding.folder})")
-    return encoding.write_queries(matrix, names, folder=str(root), unreadable=[],
-                                  source=str(file))
+    with writing(encoding.folder, "perloc encode --import --queries"):
+        root, names = list_images(folder)
+        matrix = _read_descriptors(file, names_file, names)
+        dimension = int(info["dimension"])
+        if matrix.shape[1] != dimension:
+            raise EncodeError(f"{file}: {matrix.shape[1]}-dimensional descriptors for a "
+                              f"{dimension}-dimensional encoding ({encoding.folder})")
+        return encoding.write_queries(matrix, names, folder=str(root), unreadable=[],
+                                      source=str(file))

@@ -85,6 +85,16 @@ def read_names(folder: Path) -> list[str]:
     return [line for line in path.read_text().splitlines() if line]
 
 
+def read_rows(folder: Path) -> tuple[Matrix, list[str]]:
+    """The matrix and its names (one per row), checked against each other."""
+    matrix, names = read_matrix(folder), read_names(folder)
+    rows = matrix.shape[0] if matrix.ndim == 2 else 0
+    if matrix.ndim != 2 or rows != len(names):
+        raise EncodeError(f"{folder / NAMES}: {len(names)} names for the {rows} rows of "
+                          f"{matrix_file(folder).name}: damaged; run 'perloc encode' again")
+    return matrix, names
+
+
 def save_encoder(folder: Path, encoder: ImageEncoder) -> None:
     """``encoder.json`` (kind, parameters, SIFT settings) and ``encoder.npz`` (arrays)."""
     parameters, arrays = encoder.state()
@@ -261,7 +271,7 @@ class Encoding:
         if not folder.is_dir():
             raise EncodeError(f"{folder}: no encoded queries; run 'perloc encode "
                               f"{self.dataset} --queries FOLDER' first")
-        matrix, names = read_matrix(folder), read_names(folder)
+        matrix, names = read_rows(folder)
         table = positions_from_csv(positions_csv)
         by_base = {Path(k).name: v for k, v in table.items()}
         try:

@@ -10,6 +10,7 @@ an interrupted run resumes. Unreadable images are reported and skipped.
 from __future__ import annotations
 
 import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,8 +18,11 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from perloc.errors import PerlocError
 from perloc.features.sift import SiftConfig, extract
-from perloc.features.store import FeatureStore
+from perloc.features.store import FeatureStore, FeatureStoreError
+from perloc.io import TMP_SUFFIX
+from perloc.locks import writing
 from perloc.parallel import close_client, make_client
 
 BATCH = 8
@@ -60,45 +64,139 @@ def _extract_batch(root: str, names: list[str], config: SiftConfig) -> list[tupl
     return out
 
 
+PART_IMAGES = 64  # images per part file: what a kill can cost to extract again
+
+
+def parts_folder(out: Path) -> Path:
+    """Where an unfinished run keeps what it extracted: ``features.h5.parts/``."""
+    return out.with_name(out.name + ".parts")
+
+
+class _PartWriter:
+    """New features go to small part files, each written under a temporary name and renamed
+    when complete, so that a kill at any moment loses at most one part and never damages
+    what is stored; :func:`_merge` folds them into the feature file at the end."""
+
+    def __init__(self, folder: Path, config: dict, size: int) -> None:
+        self.folder, self.config, self.size = folder, config, size
+        self.store: FeatureStore | None = None
+        self.count = 0
+        self.index = max((int(p.stem.split("-")[1]) for p in self.folder.glob("part-*.h5")),
+                         default=0)
+
+    def put(self, name: str, keypoints: np.ndarray, descriptors: np.ndarray) -> None:
+        if self.store is None:
+            self.index += 1
+            self.folder.mkdir(parents=True, exist_ok=True)
+            tmp = self.folder / f".part-{self.index:06d}.h5{TMP_SUFFIX}"
+            self.store = FeatureStore(tmp, "w", config=self.config)
+        self.store.put(name, keypoints, descriptors)
+        self.count += 1
+        if self.count == self.size:
+            self.commit()
+
+    def commit(self) -> None:
+        if self.store is not None:
+            self.store.close()
+            os.replace(self.store.path, self.folder / f"part-{self.index:06d}.h5")
+            self.store, self.count = None, 0
+
+    def discard(self) -> None:
+        if self.store is not None:
+            try:
+                self.store.close()
+            except PerlocError:
+                pass  # a part that could not be written (a full disk): dropped anyway
+            self.store.path.unlink(missing_ok=True)
+            self.store = None
+
+
+def _stored_names(out: Path, parts: Path, config: dict | None) -> tuple[set[str], dict | None]:
+    """The images already extracted (in ``out`` and in complete parts) and their settings."""
+    done: set[str] = set()
+    for path in ([out] if out.is_file() else []) + sorted(parts.glob("part-*.h5")):
+        with FeatureStore(path) as store:
+            if config is None:
+                config = store.config
+            elif store.config != config:
+                raise FeatureStoreError(f"{path}: holds features made with other settings; "
+                                        "delete it or use the same settings")
+            done.update(store.names())
+    return done, config
+
+
+def _merge(out: Path, parts: Path, config: dict) -> None:
+    """``out`` and the parts, image by image in name order, into a new file renamed over
+    ``out``: the file's bytes depend on its images only, not on how the runs went."""
+    sources = ([out] if out.is_file() else []) + sorted(parts.glob("part-*.h5"))
+    stores = [FeatureStore(p) for p in sources]
+    tmp = out.with_name(f".{out.name}.merge{TMP_SUFFIX}")
+    try:
+        owner = {name: store for store in stores for name in store.names()}
+        with FeatureStore(tmp, "w", config=config) as merged:
+            for name in sorted(owner):
+                merged.copy_from(owner[name], name)
+            merged.fsync()
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    finally:
+        for store in stores:
+            store.close()
+    os.replace(tmp, out)
+    shutil.rmtree(parts, ignore_errors=True)
+
+
 def extract_features(root: str | Path, names: list[str], out: str | Path,
                      config: SiftConfig | None = None, scheduler: str | None = None,
-                     n_workers: int | None = None, progress: bool = True) -> ExtractSummary:
-    """Extract what ``out`` lacks; ``config=None`` keeps the settings of an existing file."""
-    out = Path(out)
-    if config is None and out.is_file():
-        with FeatureStore(out) as existing:
-            config = SiftConfig.from_json(existing.config)
-    config = config or SiftConfig()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    store = FeatureStore(out, "a", config=config.to_json())
-    try:
-        todo = [n for n in names if n not in store]
-        summary = ExtractSummary(out, 0, len(names) - len(todo))
-        if not todo:
-            return summary
-        from dask.distributed import as_completed
+                     n_workers: int | None = None, progress: bool = True,
+                     part_images: int = PART_IMAGES) -> ExtractSummary:
+    """Extract what ``out`` lacks; ``config=None`` keeps the settings of an existing file.
 
-        client, cluster = make_client(scheduler, n_workers)
-        try:
-            batches = [todo[i:i + BATCH] for i in range(0, len(todo), BATCH)]
-            futures = client.map(_extract_batch, [str(root)] * len(batches), batches,
-                                 [config] * len(batches), pure=False)
-            bar = tqdm(total=len(todo), desc="features", unit="img", disable=not progress)
-            for k, future in enumerate(as_completed(futures)):
+    Interrupted (Ctrl-C, ``kill -9``, a full disk), the same call resumes: what was
+    extracted is kept in ``out``'s part folder until the run completes."""
+    out = Path(out)
+    with writing(out.parent, "perloc features"):
+        parts = parts_folder(out)
+        wanted = config.to_json() if config is not None else None
+        done, stored = _stored_names(out, parts, wanted)
+        config = SiftConfig.from_json(stored) if config is None and stored else \
+            (config or SiftConfig())
+        todo = [n for n in names if n not in done]
+        summary = ExtractSummary(out, 0, len(names) - len(todo))
+        if todo:
+            writer = _PartWriter(parts, config.to_json(), part_images)
+            try:
+                _extract_into(writer, root, todo, config, scheduler, n_workers, progress,
+                              summary)
+                writer.commit()
+            finally:
+                writer.discard()
+        if todo or parts.is_dir() or not out.is_file():
+            _merge(out, parts, config.to_json())
+        summary.failed.sort()
+        return summary
+
+
+def _extract_into(writer: _PartWriter, root: str | Path, todo: list[str], config: SiftConfig,
+                  scheduler: str | None, n_workers: int | None, progress: bool,
+                  summary: ExtractSummary) -> None:
+    from dask.distributed import as_completed
+
+    client, cluster = make_client(scheduler, n_workers)
+    try:
+        batches = [todo[i:i + BATCH] for i in range(0, len(todo), BATCH)]
+        futures = client.map(_extract_batch, [str(root)] * len(batches), batches,
+                             [config] * len(batches), pure=False)
+        with tqdm(total=len(todo), desc="features", unit="img", disable=not progress) as bar:
+            for future in as_completed(futures):
                 for name, kp, desc, error in future.result():
                     if error:
                         summary.failed.append((name, error))
                     else:
-                        store.put(name, kp, desc)
+                        writer.put(name, kp, desc)
                         summary.extracted += 1
                     bar.update(1)
-                if k % 16 == 15:
-                    store.flush()  # what is flushed survives an interruption
                 future.release()
-            bar.close()
-        finally:
-            close_client(client, cluster)
-        summary.failed.sort()
-        return summary
     finally:
-        store.close()
+        close_client(client, cluster)

@@ -34,6 +34,15 @@ def _name(key: str) -> str:
     return key.replace("%2F", "/").replace("%25", "%")
 
 
+def _hdf5_errno(exc: Exception) -> int:
+    """The errno of a failed HDF5 write (its message says ``errno = 28``), else EIO."""
+    import errno
+    import re
+
+    found = re.search(r"errno = (\d+)", str(exc))
+    return int(found.group(1)) if found else errno.EIO
+
+
 class FeatureStore:
     def __init__(self, path: str | Path, mode: str = "r", config: dict | None = None) -> None:
         self.path = Path(path)
@@ -63,21 +72,51 @@ class FeatureStore:
     def names(self) -> list[str]:
         return sorted(_name(k) for k in self.h5.keys())
 
+    def copy_from(self, other: FeatureStore, name: str) -> None:
+        """Store ``other``'s features of image ``name`` as they are stored there."""
+        self.put(name, *other.stored(name))
+
     def put(self, name: str, keypoints: np.ndarray, descriptors: np.ndarray) -> None:
         key = _key(name)
-        if key in self.h5:
-            del self.h5[key]
-        group = self.h5.create_group(key)
-        group.create_dataset("keypoints", data=keypoints.astype(np.float32))
-        dtype = np.uint8 if descriptors.dtype == np.uint8 else np.float16
-        group.create_dataset("descriptors", data=descriptors.astype(dtype))
+        try:
+            if key in self.h5:
+                del self.h5[key]
+            group = self.h5.create_group(key)
+            group.create_dataset("keypoints", data=keypoints.astype(np.float32))
+            dtype = np.uint8 if descriptors.dtype == np.uint8 else np.float16
+            group.create_dataset("descriptors", data=descriptors.astype(dtype))
+        except (OSError, RuntimeError) as exc:
+            raise self._write_error(exc) from None
 
-    def get(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+    def _write_error(self, exc: Exception) -> PerlocError:
+        import os
+
+        from perloc.io import write_error
+
+        # h5py's message is HDF5's whole error stack: keep its errno only
+        code = _hdf5_errno(exc)
+        return write_error(self.path, OSError(code, os.strerror(code)))
+
+    def stored(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(keypoints, descriptors) as stored (descriptors float16 or uint8), checked."""
         try:
             group = self.h5[_key(name)]
+            kp, desc = group["keypoints"][()], group["descriptors"][()]
         except KeyError:
             raise FeatureStoreError(f"{self.path}: no features for image {name!r}") from None
-        return group["keypoints"][()], group["descriptors"][()].astype(np.float32)
+        except (OSError, RuntimeError, ValueError, TypeError, AttributeError) as exc:
+            raise FeatureStoreError(f"{self.path}: features of image {name!r} unreadable "
+                                    f"({exc})") from None
+        if (kp.ndim != 2 or kp.shape[1] != 4 or desc.ndim != 2 or desc.shape[1] != 128
+                or len(kp) != len(desc)):
+            raise FeatureStoreError(
+                f"{self.path}: features of image {name!r} have shapes {kp.shape} and "
+                f"{desc.shape}, not (N, 4) keypoints and (N, 128) descriptors")
+        return kp, desc
+
+    def get(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        kp, desc = self.stored(name)
+        return kp, desc.astype(np.float32)
 
     def descriptors(self, name: str) -> np.ndarray:
         return self.get(name)[1]
@@ -90,7 +129,21 @@ class FeatureStore:
         self.h5.flush()
 
     def close(self) -> None:
-        self.h5.close()
+        try:
+            self.h5.close()
+        except (OSError, RuntimeError) as exc:
+            raise self._write_error(exc) from None
+
+    def fsync(self) -> None:
+        """Flush and have the OS write the file to disk."""
+        import os
+
+        self.h5.flush()
+        fd = os.open(self.path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
     def __enter__(self) -> FeatureStore:
         return self

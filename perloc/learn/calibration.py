@@ -62,8 +62,9 @@ class Calibration(ABC):
         return []
 
     @classmethod
-    def load(cls, folder: Path) -> Calibration | None:
-        """The calibration stored in ``folder``, or None when its files are not there."""
+    def load(cls, folder: Path, n_classifiers: int) -> Calibration | None:
+        """The calibration stored in ``folder`` for ``n_classifiers`` classifiers, or None
+        when its files are not there; files that do not fit raise ValueError."""
         return cls()
 
     @abstractmethod
@@ -135,12 +136,19 @@ class PValueCalibration(Calibration):
         return [PVALUE_TABLES]
 
     @classmethod
-    def load(cls, folder: Path) -> PValueCalibration | None:
+    def load(cls, folder: Path, n_classifiers: int) -> PValueCalibration | None:
         if not (folder / PVALUE_TABLES).is_file():
             return None
         with np.load(folder / PVALUE_TABLES, allow_pickle=False) as z:
-            cal = cls(int(z["table"].shape[1]))
-            cal.table_, cal.counts_ = z["table"], z["counts"].astype(np.float64)
+            table, counts = z["table"], z["counts"]
+        if table.ndim != 2 or table.shape[0] != n_classifiers or table.shape[1] < 1:
+            raise ValueError(f"table of shape {table.shape} for {n_classifiers} classifiers")
+        if counts.shape != (n_classifiers,):
+            raise ValueError(f"counts of shape {counts.shape} for {n_classifiers} classifiers")
+        if not (np.isfinite(table).all() and np.isfinite(counts).all()):
+            raise ValueError("scores that are not finite numbers")
+        cal = cls(int(table.shape[1]))
+        cal.table_, cal.counts_ = table, counts.astype(np.float64)
         return cal
 
     def calibrate(self, sim, raw, queries):

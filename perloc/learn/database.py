@@ -15,8 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from perloc.collect.positions import image_latlng, image_positions
-from perloc.features.encoders import EncodeError
-from perloc.features.encoding import Encoding
+from perloc.features.encoding import Encoding, read_rows
 
 
 @dataclass
@@ -65,9 +64,7 @@ def load_database(encoding: str | Path | Encoding, positions_csv: str | Path | N
     """An encoding's matrix and names with the positions of its images."""
     enc = encoding if isinstance(encoding, Encoding) else Encoding(Path(encoding))
     kind = enc.manifest.get("kind", "import")
-    matrix, names = enc.matrix(), enc.names()
-    if matrix.shape[0] != len(names):
-        raise EncodeError(f"{enc.folder}: {matrix.shape[0]} rows but {len(names)} names")
+    matrix, names = read_rows(enc.folder)
     positions = image_positions(enc.dataset, names,
                                 Path(positions_csv) if positions_csv else None)
     return Database(enc, matrix, names, positions, kind, enc.checksum(), source=enc)

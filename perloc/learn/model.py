@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -240,15 +241,7 @@ def load_model(folder: str | Path, positions_csv: str | Path | None = None,
     path = folder / MANIFEST
     if not path.is_file():
         raise ModelError(f"{folder}: not a model folder (no {MANIFEST}); run 'perloc train'")
-    try:
-        manifest = json.loads(path.read_text())
-    except ValueError:
-        raise ModelError(f"{path}: not valid JSON") from None
-    if manifest.get("format") != FORMAT:
-        raise ModelError(f"{path}: not a perloc model manifest")
-    if manifest.get("version") != FORMAT_VERSION:
-        raise ModelError(f"{folder}: a model of an older perloc (format version "
-                         f"{manifest.get('version')}); retrain it with 'perloc train'")
+    manifest = _read_manifest(path)
     if verify:
         for name, digest in manifest["files"].items():
             if not (folder / name).is_file() or file_digest(folder / name) != digest:
@@ -263,16 +256,62 @@ def load_model(folder: str | Path, positions_csv: str | Path | None = None,
                  else np.load(folder / POSITIONS))  # as in training
     database = Database(carried, carried.matrix(), names, positions, info["kind"],
                         info["checksum"], source=source)
-    biases, norms = np.load(folder / BIASES), np.load(folder / NORMS)
-    if len(biases) != len(database):
-        raise ModelError(f"{folder}: {len(biases)} classifiers for {len(database)} images")
+    n, dim = len(database), database.matrix.shape[1]
+    biases = _array(folder / BIASES, lambda a: a.shape == (n,), f"({n},)")
+    norms = _array(folder / NORMS, lambda a: a.shape == (n,), f"({n},)")
     if (folder / CLASSIFIERS).is_file():
-        weights = np.load(folder / CLASSIFIERS, mmap_mode="r")
+        weights = _array(folder / CLASSIFIERS, lambda a: a.shape == (n, dim), f"({n}, {dim})")
     else:
-        weights = sp.load_npz(folder / COEFFICIENTS).tocsc()
-    cals = {name: cal for name, c in CALIBRATIONS.items() if (cal := c.load(folder)) is not None}
+        weights = _array(folder / COEFFICIENTS, lambda a: a.shape == (n, n), f"({n}, {n})")
+    cals = {}
+    for name, c in CALIBRATIONS.items():
+        try:
+            cal = c.load(folder, n)
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+            where = folder / (c.files[0] if c.files else MANIFEST)
+            raise ModelError(f"{where}: unreadable ({exc})") from None
+        if cal is not None:
+            cals[name] = cal
     return Model(database, Classifiers(weights, norms, biases), cals,
                  manifest["parameters"]["calibration"], folder, manifest)
+
+
+def _read_manifest(path: Path) -> dict:
+    """A model's manifest, its structure checked (a damaged one is refused, not used)."""
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError):
+        raise ModelError(f"{path}: not valid JSON") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise ModelError(f"{path}: not a perloc model manifest")
+    if manifest.get("version") != FORMAT_VERSION:
+        raise ModelError(f"{path.parent}: a model of an older perloc (format version "
+                         f"{manifest.get('version')}); retrain it with 'perloc train'")
+    files, encoding, params = (manifest.get(k) for k in ("files", "encoding", "parameters"))
+    problem = None
+    if not (isinstance(files, dict) and all(isinstance(k, str) and isinstance(v, str)
+                                            for k, v in files.items())):
+        problem = "'files' is not a table of file names and checksums"
+    elif not (isinstance(encoding, dict) and all(isinstance(encoding.get(k), str)
+                                                 for k in ("path", "checksum", "kind"))):
+        problem = "'encoding' lacks its path, checksum or kind"
+    elif not (isinstance(params, dict) and params.get("calibration") in CALIBRATIONS):
+        problem = "'parameters' lacks a known calibration"
+    if problem:
+        raise ModelError(f"{path}: damaged manifest ({problem}); retrain with 'perloc train'")
+    return manifest
+
+
+def _array(path: Path, ok, shape: str):
+    """A model's array (``.npy`` memory-mapped, or sparse ``.npz``), its shape checked."""
+    try:
+        array = (np.load(path, mmap_mode="r", allow_pickle=False) if path.suffix == ".npy"
+                 else sp.load_npz(path).tocsc())
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        raise ModelError(f"{path}: unreadable ({exc})") from None
+    if not ok(array):
+        raise ModelError(f"{path}: shape {array.shape}, expected {shape}; the model is damaged")
+    return array if path.suffix != ".npy" or path.name == CLASSIFIERS else np.array(array)
 
 
 def relative_path(target: Path, start: Path) -> str:

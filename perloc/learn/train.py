@@ -67,6 +67,7 @@ from perloc.learn.positives import (
     verify_batch,
 )
 from perloc.learn.svm import ExemplarSVM, Problems, dual_coefficients, gram_factors
+from perloc.locks import writing
 from perloc.parallel import Runner, local_runner
 
 _SVM = ExemplarSVM()
@@ -317,72 +318,73 @@ def train(encoding: str | Path | Encoding, out: str | Path | None = None,
     config.validate()
     db = load_database(encoding, positions_csv)
     out = Path(out) if out else db.encoding.dataset / MODELS / db.encoding.name
-    out.mkdir(parents=True, exist_ok=True)
-    calibration = config.default_calibration(db.sparse)
-    if not CALIBRATIONS[calibration].wanted(config):
-        raise TrainError(f"--calibration {calibration} needs its tables (drop --no-"
-                         f"{calibration})")
-    use_pos = config.wants_positives(db.sparse)
-    timings: dict[str, float] = {}
-    if not db.sparse:
-        db.matrix = np.ascontiguousarray(db.matrix, dtype=np.float32)
-    with Runner(scheduler, n_workers) as runner:
-        t0 = time.perf_counter()
-        negatives = _stored_negatives(db, out, config.negatives, progress)
-        timings["negatives"] = time.perf_counter() - t0
-        extra, graph = None, None
-        if use_pos:
+    with writing(out, "perloc train"):
+        out.mkdir(parents=True, exist_ok=True)
+        calibration = config.default_calibration(db.sparse)
+        if not CALIBRATIONS[calibration].wanted(config):
+            raise TrainError(f"--calibration {calibration} needs its tables (drop --no-"
+                             f"{calibration})")
+        use_pos = config.wants_positives(db.sparse)
+        timings: dict[str, float] = {}
+        if not db.sparse:
+            db.matrix = np.ascontiguousarray(db.matrix, dtype=np.float32)
+        with Runner(scheduler, n_workers) as runner:
             t0 = time.perf_counter()
-            extra, graph = _stored_positives(db, out, config.positives, runner, progress)
-            timings["positives"] = time.perf_counter() - t0
-        problems = build_problems(len(db), negatives, extra)
-        tuning = None
-        if select is not None:
-            t0 = time.perf_counter()
-            config, tuning = select(db, problems, config, runner)
-            timings["tune"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        classifiers = fit_classifiers(db, problems, config, runner, progress, out / "svm")
-        timings["svm"] = time.perf_counter() - t0
-        files = [BIASES, NORMS, NEGATIVES]
-        write_npy(out / BIASES, classifiers.biases)
-        write_npy(out / NORMS, classifiers.norms)
-        if classifiers.dual:
-            write_sparse(out / COEFFICIENTS, classifiers.weights)
-            files.append(COEFFICIENTS)
-            (out / CLASSIFIERS).unlink(missing_ok=True)
-        else:
-            write_npy(out / CLASSIFIERS, classifiers.weights)
-            files.append(CLASSIFIERS)
-            (out / COEFFICIENTS).unlink(missing_ok=True)
-        for name, cal in CALIBRATIONS.items():
-            if not cal.files:
-                continue
-            if cal.wanted(config):
+            negatives = _stored_negatives(db, out, config.negatives, progress)
+            timings["negatives"] = time.perf_counter() - t0
+            extra, graph = None, None
+            if use_pos:
                 t0 = time.perf_counter()
-                files += cal().train(classifiers, db, config, runner, progress).save(out)
-                timings[name] = time.perf_counter() - t0
+                extra, graph = _stored_positives(db, out, config.positives, runner, progress)
+                timings["positives"] = time.perf_counter() - t0
+            problems = build_problems(len(db), negatives, extra)
+            tuning = None
+            if select is not None:
+                t0 = time.perf_counter()
+                config, tuning = select(db, problems, config, runner)
+                timings["tune"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            classifiers = fit_classifiers(db, problems, config, runner, progress, out / "svm")
+            timings["svm"] = time.perf_counter() - t0
+            files = [BIASES, NORMS, NEGATIVES]
+            write_npy(out / BIASES, classifiers.biases)
+            write_npy(out / NORMS, classifiers.norms)
+            if classifiers.dual:
+                write_sparse(out / COEFFICIENTS, classifiers.weights)
+                files.append(COEFFICIENTS)
+                (out / CLASSIFIERS).unlink(missing_ok=True)
             else:
-                for f in cal.files:
-                    (out / f).unlink(missing_ok=True)
-    if use_pos:
-        files.append(POSITIVES)
-    storage = sum((out / f).stat().st_size for f in files if f not in (NEGATIVES, POSITIVES))
-    files += carry_encoding(db, out)
-    params = {**asdict(config), "calibration": calibration, "use_positives": bool(use_pos)}
-    manifest = {
-        "format": FORMAT, "version": FORMAT_VERSION, "versions": versions(),
-        "parameters": params,
-        "positions": relative_path(Path(positions_csv), out) if positions_csv else None,
-        "encoding": {"path": relative_path(db.encoding.folder, out), "checksum": db.checksum,
-                     "kind": db.kind, "images": len(db),
-                     "dimension": int(db.matrix.shape[1])},
-        "files": checksums(out, files), "timings_s": timings,
-        "bytes_per_image": storage / max(len(db), 1),
-        "positives": graph, "tuning": tuning,
-    }
-    atomic_write_json(out / MANIFEST, manifest)
-    return out
+                write_npy(out / CLASSIFIERS, classifiers.weights)
+                files.append(CLASSIFIERS)
+                (out / COEFFICIENTS).unlink(missing_ok=True)
+            for name, cal in CALIBRATIONS.items():
+                if not cal.files:
+                    continue
+                if cal.wanted(config):
+                    t0 = time.perf_counter()
+                    files += cal().train(classifiers, db, config, runner, progress).save(out)
+                    timings[name] = time.perf_counter() - t0
+                else:
+                    for f in cal.files:
+                        (out / f).unlink(missing_ok=True)
+        if use_pos:
+            files.append(POSITIVES)
+        storage = sum((out / f).stat().st_size for f in files if f not in (NEGATIVES, POSITIVES))
+        files += carry_encoding(db, out)
+        params = {**asdict(config), "calibration": calibration, "use_positives": bool(use_pos)}
+        manifest = {
+            "format": FORMAT, "version": FORMAT_VERSION, "versions": versions(),
+            "parameters": params,
+            "positions": relative_path(Path(positions_csv), out) if positions_csv else None,
+            "encoding": {"path": relative_path(db.encoding.folder, out), "checksum": db.checksum,
+                         "kind": db.kind, "images": len(db),
+                         "dimension": int(db.matrix.shape[1])},
+            "files": checksums(out, files), "timings_s": timings,
+            "bytes_per_image": storage / max(len(db), 1),
+            "positives": graph, "tuning": tuning,
+        }
+        atomic_write_json(out / MANIFEST, manifest)
+        return out
 
 
 __all__ = ["TrainConfig", "TrainError", "build_problems", "fit_calibrations",

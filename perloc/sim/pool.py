@@ -9,17 +9,21 @@ from __future__ import annotations
 
 import multiprocessing
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 
 import cv2
 
+from perloc.parallel import warn_if_unguarded
 from perloc.sim.city import City, CityConfig
+from perloc.watchdog import exit_with_parent
 
 _WORKER_CITY: City | None = None
 
 
-def _start_worker(config: dict) -> None:
+def _start_worker(config: dict, process: bool = True) -> None:
     global _WORKER_CITY
+    if process:
+        exit_with_parent()  # not left rendering after a kill -9 of the server's process
     cv2.setNumThreads(1)
     _WORKER_CITY = City(CityConfig.from_json(config))
 
@@ -29,10 +33,15 @@ def run_in_worker(task: Callable, *args):
     return task(_WORKER_CITY, *args)
 
 
-def city_pool(config: CityConfig, workers: int) -> ProcessPoolExecutor:
+def city_pool(config: CityConfig, workers: int) -> Executor:
     """``workers`` processes, each holding the city of ``config``.
 
     Spawned, not forked: the server is threaded, and a forked lock can stay locked.
+    Called from a script's top level without the ``__main__`` guard, one thread of this
+    process instead (a spawned process would run the script again).
     """
+    if warn_if_unguarded("render processes"):
+        return ThreadPoolExecutor(1, initializer=_start_worker,
+                                  initargs=(config.to_json(), False))
     return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                initializer=_start_worker, initargs=(config.to_json(),))

@@ -1,0 +1,158 @@
+"""The Python API in scripts: Dask-backed steps with and without the ``__main__`` guard."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from perloc.features.store import FeatureStore
+
+ROOT = Path(__file__).resolve().parents[1]
+
+EXTRACT = """
+from perloc.features.extract import extract_features
+from perloc.features.sift import SiftConfig
+names = sorted(p.name for p in __import__("pathlib").Path({images!r}).glob("*.png"))
+extract_features({images!r}, names, {out!r}, SiftConfig(max_keypoints=300), n_workers=2,
+                 progress=False)
+print("done")
+"""
+
+
+@pytest.fixture(scope="module")
+def images(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("images")
+    rng = np.random.default_rng(3)
+    for i in range(6):
+        noise = cv2.GaussianBlur(rng.integers(0, 255, (160, 200), dtype=np.uint8), (0, 0), 2)
+        cv2.imwrite(str(folder / f"img{i}.png"), cv2.equalizeHist(noise))
+    return folder
+
+
+def _run(code: str, tmp_path: Path, how: str = "file") -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    kw = {"env": env, "capture_output": True, "text": True, "timeout": 300, "cwd": tmp_path}
+    if how == "file":
+        script = tmp_path / "script.py"
+        script.write_text(code)
+        return subprocess.run([sys.executable, str(script)], **kw)
+    if how == "stdin":
+        return subprocess.run([sys.executable, "-"], input=code, **kw)
+    return subprocess.run([sys.executable, "-c", code], **kw)
+
+
+def _features(path: Path) -> dict[str, np.ndarray]:
+    with FeatureStore(path) as store:
+        return {name: np.concatenate([k.ravel(), d.ravel()]) for name, k, d in store.items()}
+
+
+def test_script_without_main_guard_works_on_threads_and_says_so(images, tmp_path):
+    unguarded = _run(EXTRACT.format(images=str(images), out=str(tmp_path / "a.h5")), tmp_path)
+    assert unguarded.returncode == 0, unguarded.stderr
+    assert unguarded.stdout.count("done") == 1  # the script ran once, not once per worker
+    warnings = [line for line in unguarded.stderr.splitlines() if "warning" in line]
+    script = tmp_path / "script.py"
+    assert warnings == [f"perloc: warning: {script}:5 starts Dask workers outside 'if "
+                        "__name__ == \"__main__\":'; they run as threads of this process. "
+                        "Put the call under the guard to run them as processes."]
+    assert "Traceback" not in unguarded.stderr and "Nanny" not in unguarded.stderr
+
+    guarded_code = ("if __name__ == '__main__':\n"
+                    + textwrap.indent(EXTRACT.format(images=str(images),
+                                                     out=str(tmp_path / "b.h5")), "    "))
+    guarded = _run(guarded_code, tmp_path)
+    assert guarded.returncode == 0, guarded.stderr
+    assert "warning" not in guarded.stderr
+    a, b = _features(tmp_path / "a.h5"), _features(tmp_path / "b.h5")
+    assert a.keys() == b.keys() and len(a) == 6
+    assert all(np.array_equal(a[k], b[k]) for k in a)  # threads = processes, bit for bit
+
+
+def test_code_without_a_main_file(images, tmp_path):
+    """``python -c`` (as a notebook): nothing to import again, worker processes work. A
+    script on stdin cannot be imported again: threads, and a warning."""
+    run = _run(EXTRACT.format(images=str(images), out=str(tmp_path / "c.h5")), tmp_path, "-c")
+    assert run.returncode == 0, run.stderr
+    assert "warning" not in run.stderr and run.stdout.count("done") == 1
+    assert len(_features(tmp_path / "c.h5")) == 6
+    run = _run(EXTRACT.format(images=str(images), out=str(tmp_path / "d.h5")), tmp_path,
+               "stdin")
+    assert run.returncode == 0, run.stderr
+    assert "perloc: warning: a script read from <stdin> cannot be imported" in run.stderr
+    assert "Traceback" not in run.stderr
+    assert _features(tmp_path / "d.h5").keys() == _features(tmp_path / "c.h5").keys()
+
+
+def test_unguarded_script_renders_query_photos_in_this_process(tmp_path):
+    code = textwrap.dedent(f"""
+        from perloc.sim.build import build_city
+        from perloc.sim.city import CityConfig
+        build_city(CityConfig(seed=5, blocks=(1, 1)), {str(tmp_path / 'city')!r},
+                   n_queries=2, query_pano_width=512, progress=False, workers=2)
+        print("done")
+    """)
+    run = _run(code, tmp_path)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.count("done") == 1
+    assert "starts render processes outside" in run.stderr
+    assert len(list((tmp_path / "city" / "queries").glob("*.jpg"))) == 2
+
+
+@pytest.mark.parametrize(("source", "guarded"), [
+    ("if __name__ == '__main__':\n    x = 1\n", True),
+    ("if '__main__' == __name__:\n    x = 1\n", True),
+    ("x = 1\n", False),
+    ("if __name__ != '__main__':\n    x = 1\n", False),
+    ("def f():\n    x = 1\n", False),
+])
+def test_guard_detection(source, guarded, tmp_path):
+    from perloc.parallel import _guarded_lines
+
+    path = tmp_path / "s.py"
+    path.write_text(source)
+    lines = _guarded_lines(str(path), path.stat().st_mtime)
+    assert any(a <= 2 <= b for a, b in lines) == guarded
+
+
+def _process_tree(pid: int) -> list[int]:
+    kids = [int(k) for k in subprocess.run(["pgrep", "-P", str(pid)], capture_output=True,
+                                           text=True).stdout.split()]
+    return kids + [g for k in kids for g in _process_tree(k)]
+
+
+HOLDS_WORKERS = """
+import os, time
+from perloc.parallel import make_client
+if __name__ == "__main__":
+    client, cluster = make_client(n_workers=2)
+    client.wait_for_workers(2)
+    print(os.getpid(), flush=True)
+    time.sleep(600)
+"""
+
+
+def test_worker_processes_end_with_a_killed_parent(tmp_path):
+    script = tmp_path / "hold.py"
+    script.write_text(HOLDS_WORKERS)
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        pid = int(proc.stdout.readline())
+        tree = _process_tree(pid)
+        assert len(tree) >= 2  # the two workers (and multiprocessing's resource tracker)
+    finally:
+        proc.kill()
+        proc.wait()
+    deadline = time.time() + 10
+    while time.time() < deadline and any(Path(f"/proc/{p}").exists() for p in tree):
+        time.sleep(0.1)
+    assert not [p for p in tree if Path(f"/proc/{p}").exists()]
