@@ -12,6 +12,7 @@ from perloc.layout import LOCK_FILE
 from tests.interrupt import digest, disk_full_run, exists, glob, interrupt, leftovers, timed_run
 
 FEATURES = ["--max-keypoints", "500", "--workers", "2"]
+IMAGES = 100  # two part files of 64 images
 
 
 def _copy(city_dataset, tmp_path, name, keep_features=False):
@@ -24,19 +25,23 @@ def _copy(city_dataset, tmp_path, name, keep_features=False):
 def test_features_killed_three_times_and_interrupted_resume_to_the_same_file(city_dataset,
                                                                             tmp_path):
     reference = _copy(city_dataset, tmp_path, "reference")
-    seconds = timed_run(["features", str(reference), *FEATURES])
+    images = tmp_path / "images.csv"
+    with open(reference / "views.csv") as f:
+        images.write_text("".join(f.readline() for _ in range(IMAGES + 1)))
+    seconds = timed_run(["features", str(reference), "--csv", str(images), *FEATURES])
     out = _copy(city_dataset, tmp_path, "stopped")
+    args = ["features", str(out), "--csv", str(images), *FEATURES]
     parts = out / "features.h5.parts"
     started, extracting = exists(out / LOCK_FILE), glob(parts, "part-*.h5")
-    disk_full_run(["features", str(out), *FEATURES], 1 << 20)
+    disk_full_run(args, 1 << 20)
     early, late = 0.6 * seconds, 0.3 * seconds
-    codes = interrupt(["features", str(out), *FEATURES],
+    codes = interrupt(args,
                       [(signal.SIGKILL, started, early), (signal.SIGKILL, extracting, late),
                        (signal.SIGINT, extracting, late), (signal.SIGKILL, extracting, late)],
                       random.Random(11))
     assert codes.count(-signal.SIGKILL) >= 2, codes  # the kills landed mid-run
     assert not (out / "features.h5").exists() or codes[-1] == 0
-    assert main(["features", str(out), *FEATURES]) == 0
+    assert main(args) == 0
     assert (out / "features.h5").read_bytes() == (reference / "features.h5").read_bytes()
     assert not leftovers(out)
 
