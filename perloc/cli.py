@@ -6,6 +6,7 @@ Every user error becomes one line on stderr and exit code 2.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -397,15 +398,18 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     if not (Path(args.model) / "manifest.json").is_file():
         raise UsageError(f"{args.model}: not a trained model folder (no manifest.json)")
-    if args.workers < 1:
+    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    if workers < 1:
         raise UsageError(f"--workers {args.workers}: at least 1")
+    if args.threads < 1:
+        raise UsageError(f"--threads {args.threads}: at least 1")
     config = ServeConfig(model=str(Path(args.model).resolve()), dataset=args.dataset,
                          max_upload_mb=args.max_upload_mb, max_pixels=args.max_pixels,
-                         token=args.token, top=args.top, streets=args.streets)
+                         token=args.token, top=args.top, streets=args.streets,
+                         threads=args.threads)
     print(f"perloc serve: {args.model} at http://{args.host}:{args.port}/ "
-          f"({args.workers} worker{'s' if args.workers > 1 else ''}; Ctrl-C to stop)",
-          flush=True)
-    serve(config, args.host, args.port, args.workers)
+          f"({workers} worker{'s' if workers > 1 else ''}; Ctrl-C to stop)", flush=True)
+    serve(config, args.host, args.port, workers)
     return 0
 
 
@@ -734,7 +738,10 @@ def _parser_serve(sub) -> None:
     p.add_argument("--host", default="127.0.0.1",
                    help="address to listen on (default loopback only)")
     p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--workers", type=int, default=1, help="processes answering (default 1)")
+    p.add_argument("--workers", type=int,
+                   help="processes answering, each one photo at a time (default: one per core)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="compute threads per worker (default 1: the workers use the cores)")
     p.add_argument("--token", help="require 'Authorization: Bearer TOKEN' on the API")
     p.add_argument("--max-upload-mb", type=float, default=20.0)
     p.add_argument("--max-pixels", type=int, default=50_000_000)
@@ -828,8 +835,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("perloc: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:  # the reader of the output stopped early (| head): not an error
-        import os
-
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
 

@@ -110,6 +110,9 @@ def writing(folder: str | Path, step: str) -> Iterator[Path]:
             entry[1] -= 1
             if entry[1] == 0:
                 del _held[key]
+                # emptied, not removed: removing a lock file lets two writers hold two
+                # inodes; empty, a finished folder's lock file is the same after any run
+                os.ftruncate(entry[0], 0)
                 fcntl.flock(entry[0], fcntl.LOCK_UN)
                 os.close(entry[0])
 

@@ -93,10 +93,11 @@ def make_client(scheduler: str | None = None, n_workers: int | None = None):
     if scheduler:
         return Client(scheduler), None
     where = warn_if_unguarded("Dask workers")
-    from perloc.watchdog import PRELOAD
+    from perloc.watchdog import PARENT_ENV, PRELOAD
 
     # worker processes exit with this one (their nannies live in it), even after kill -9
     preload = {} if where else {"preload": [PRELOAD]}
+    os.environ[PARENT_ENV] = str(os.getpid())  # spawned workers inherit the environment
     cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1, threads_per_worker=1,
                            processes=not where, dashboard_address=None,
                            silence_logs=logging.CRITICAL, **preload)

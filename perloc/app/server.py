@@ -17,6 +17,7 @@ reaches the client. Uploads are bounded in bytes and pixels before they are deco
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import io
 import json
@@ -59,6 +60,7 @@ class ServeConfig:
     token: str | None = None
     top: int = 10  # database views returned per answer
     streets: str | None = None  # a GeoJSON of street lines (default: the synthetic city's)
+    threads: int = 1  # compute threads of each worker process (OpenCV, BLAS, faiss)
 
     def to_env(self) -> str:
         return json.dumps(asdict(self))
@@ -94,17 +96,40 @@ def read_upload(data: bytes, config: ServeConfig) -> np.ndarray:
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
 
 
+def limit_threads(threads: int):
+    """Cap this process's compute threads (OpenCV, BLAS/OpenMP, faiss): a worker process
+    per core then scales with the cores instead of competing for them."""
+    from threadpoolctl import threadpool_limits
+
+    cv2.setNumThreads(threads)
+    try:
+        import faiss
+
+        faiss.omp_set_num_threads(threads)
+    except ImportError:
+        pass
+    return threadpool_limits(threads)
+
+
 class LocalizeService:
-    """The loaded model and localizer; one photo at a time per process (a localization
-    uses one core; processes run side by side, ``--workers``)."""
+    """The loaded model and localizer; one photo at a time per process, on one thread of
+    its own (``executor``), with ``config.threads`` compute threads: processes run side
+    by side (``--workers``, one per core by default).
+
+    One thread does all the work so that its memory comes from one malloc arena: with a
+    thread pool, each thread's arena keeps its peak, and memory grows with the requests."""
 
     def __init__(self, config: ServeConfig) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
         from perloc.localize import Localizer
 
         self.config = config
+        self._limits = limit_threads(config.threads)
         self.localizer = Localizer(config.model, dataset=config.dataset)
         self.model = self.localizer.model
         self._lock = threading.Lock()
+        self.executor = ThreadPoolExecutor(1, thread_name_prefix="perloc-localize")
         db = self.model.database
         self.names = list(db.names)
         self.latlng = np.asarray(self.localizer.latlng, np.float64)
@@ -236,17 +261,21 @@ def create_app(config: ServeConfig, service: LocalizeService | None = None):
     def model() -> dict:
         return service.describe()
 
-    @app.post("/api/localize")
-    def localize(image: Annotated[UploadFile, File(description="the photo")],
-                 shortlist: int | None = None, top: int | None = None) -> dict:
+    def answer(data: bytes, photo: str, shortlist: int | None, top: int | None) -> dict:
         t = time.perf_counter()
-        data = image.file.read(int((config.max_upload_mb + 1) * 2**20))
         pixels = read_upload(data, config)
         decode = time.perf_counter() - t
-        answer = service.localize(pixels, image.filename or "photo", shortlist, top)
+        answer = service.localize(pixels, photo, shortlist, top)
         answer["timings"]["decode"] = decode
         answer["timings"]["total"] = time.perf_counter() - t
         return answer
+
+    @app.post("/api/localize")
+    async def localize(image: Annotated[UploadFile, File(description="the photo")],
+                       shortlist: int | None = None, top: int | None = None) -> dict:
+        data = await image.read(int((config.max_upload_mb + 1) * 2**20))
+        return await asyncio.get_running_loop().run_in_executor(
+            service.executor, answer, data, image.filename or "photo", shortlist, top)
 
     @app.get("/api/thumbnail/{index}")
     def thumbnail(index: int):

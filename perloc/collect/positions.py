@@ -96,5 +96,10 @@ def _by_name(names: list[str], table: dict[str, tuple[float, float]],
 
 def image_latlng(root: str | Path, names: list[str]) -> np.ndarray:
     """(N, 2) lat/lng of ``names`` where known (views.csv or @UTM@ names), NaN elsewhere."""
-    table = {r["file"]: (float(r["lat"]), float(r["lng"])) for r in read_views(root) or []}
+    table = {}
+    for r in read_views(root) or []:
+        try:
+            table[r["file"]] = (float(r["lat"]), float(r["lng"]))
+        except (KeyError, TypeError, ValueError):
+            pass  # a hand-made table without lat/lng: unknown, as the docstring says
     return _by_name(names, table, ("lat", "lng"))

@@ -8,6 +8,7 @@ functions that take the worker's city as their first argument.
 from __future__ import annotations
 
 import multiprocessing
+import os
 from collections.abc import Callable
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 
@@ -20,10 +21,10 @@ from perloc.watchdog import exit_with_parent
 _WORKER_CITY: City | None = None
 
 
-def _start_worker(config: dict, process: bool = True) -> None:
+def _start_worker(config: dict, parent: int | None = None) -> None:
     global _WORKER_CITY
-    if process:
-        exit_with_parent()  # not left rendering after a kill -9 of the server's process
+    if parent:
+        exit_with_parent(parent)  # not left rendering after a kill -9 of the server's process
     cv2.setNumThreads(1)
     _WORKER_CITY = City(CityConfig.from_json(config))
 
@@ -41,7 +42,7 @@ def city_pool(config: CityConfig, workers: int) -> Executor:
     process instead (a spawned process would run the script again).
     """
     if warn_if_unguarded("render processes"):
-        return ThreadPoolExecutor(1, initializer=_start_worker,
-                                  initargs=(config.to_json(), False))
+        return ThreadPoolExecutor(1, initializer=_start_worker, initargs=(config.to_json(),))
     return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_start_worker, initargs=(config.to_json(),))
+                               initializer=_start_worker,
+                               initargs=(config.to_json(), os.getpid()))

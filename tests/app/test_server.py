@@ -35,9 +35,10 @@ class Server:
     def __init__(self, model: Path, *extra: str) -> None:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
+        workers = [] if "--workers" in extra else ["--workers", "1"]
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "perloc.cli", "serve", str(model), "--port", str(self.port),
-             *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             *workers, *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -158,12 +159,12 @@ def test_token_and_an_open_address(model, photo):
         assert secured.stop() == 0
     port = free_port()
     proc = subprocess.Popen([sys.executable, "-m", "perloc.cli", "serve", str(model),
-                             "--host", "0.0.0.0", "--port", str(port)],
+                             "--host", "0.0.0.0", "--port", str(port), "--workers", "1"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(3)
+    warning = proc.stderr.readline()  # printed before the model loads
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=30)
-    assert "without --token" in err and "no authentication" in err
+    proc.communicate(timeout=60)
+    assert "without --token" in warning and "no authentication" in warning
 
 
 def test_sigterm_lets_the_request_in_flight_finish(model, photo):
@@ -213,3 +214,22 @@ def test_the_page_in_chromium(server, city_dataset):
         assert "not an image" in page.inner_text("#errors")
         browser.close()
     assert not [e for e in errors if "status of 415" not in e], errors
+
+
+def test_two_worker_processes_answer_side_by_side(model, photo):
+    from concurrent.futures import ThreadPoolExecutor
+
+    import psutil
+
+    served = Server(model, "--workers", "2")
+    try:
+        workers = [p for p in psutil.Process(served.proc.pid).children(recursive=True)
+                   if "resource_tracker" not in " ".join(p.cmdline())]
+        assert len(workers) >= 2
+        jpeg = photo.read_bytes()
+        with ThreadPoolExecutor(4) as pool:
+            answers = list(pool.map(lambda _: upload(served.url, jpeg, photo.name), range(8)))
+        assert all(status == 200 for status, _ in answers)
+        assert len({(a["lat"], a["lng"], a["verdict"]) for _, a in answers}) == 1
+    finally:
+        assert served.stop() == 0

@@ -22,6 +22,7 @@ from perloc.collect.client import ClientConfig
 from perloc.collect.crawler import CrawlConfig, crawl
 from perloc.collect.dataset import ViewConfig
 from perloc.collect.naming import parse_file_name
+from perloc.layout import LOCK_FILE
 from tests.collect.conftest import area_of, reachable_inside
 
 VIEWS = ViewConfig(yaws=4, pitches=(4.0,), size=(160, 120), depth=True)
@@ -32,7 +33,7 @@ def dataset_digest(folder: Path) -> dict[str, str]:
     """sha256 of every dataset file (the crawl state is not part of the dataset)."""
     out = {}
     for path in sorted(folder.rglob("*")):
-        if path.is_file() and not path.name.startswith("crawl_state.sqlite"):
+        if path.is_file() and not path.name.startswith(("crawl_state.sqlite", LOCK_FILE)):
             out[str(path.relative_to(folder))] = hashlib.sha256(path.read_bytes()).hexdigest()
     return out
 
