@@ -13,8 +13,29 @@ from pathlib import Path
 
 import pytest
 
+try:
+    from hypothesis import HealthCheck, settings
+except ImportError:  # the fuzz tests need the test extra; the others do not
+    settings = None
+
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 REQUIRE_SHARED = os.environ.get("PERLOC_REQUIRE_SHARED") == "1"
+
+
+# Hypothesis profiles of the fuzz tests (tests/*/test_fuzz.py): "ci" (the default) runs a
+# few hundred examples per parser, the same ones on every run; "fuzz" (HYPOTHESIS_PROFILE=fuzz,
+# `make fuzz`) runs HYPOTHESIS_MAX_EXAMPLES (10,000) random ones. A hang is caught by the
+# per-call timeout of tests/fuzzing.py rather than a deadline, which a loaded machine would
+# make flaky.
+if settings is not None:
+    _SLOW = [HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much,
+             HealthCheck.large_base_example]
+    settings.register_profile("ci", max_examples=200, derandomize=True, deadline=None,
+                              suppress_health_check=_SLOW, print_blob=True)
+    settings.register_profile(
+        "fuzz", max_examples=int(os.environ.get("HYPOTHESIS_MAX_EXAMPLES", "10000")),
+        deadline=None, suppress_health_check=_SLOW, print_blob=True)
+    settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 def shared_dir() -> Path:
