@@ -71,6 +71,7 @@ PHOTOMETA_HEADERS = {"Accept": "*/*", "Referer": "https://www.google.com/"}
 TILE_HEADERS = {"Origin": "https://www.google.com", "Referer": "https://www.google.com/"}
 SEARCH_HEADERS = {"Content-Type": "application/json+protobuf"}  # api.py:176-178
 PB_CURRENT_TAIL = "!11m2!3m1!4b1"  # streetlevel since 2025-04 (api.py:161-163)
+MAX_IMAGE_SIDE = 1 << 17  # pixels; a larger image or tile size in a reply is garbage
 EMPTY_RECORD = ("the service answered with an empty record (status 2): no such panorama, "
                 "or the request format is out of date")
 
@@ -209,7 +210,7 @@ def search_body_position(body: bytes | str) -> tuple[float, float, float] | None
         d = json.loads(body)
         (_, _, lat, lng), radius = d[1][0], d[1][1]
         return float(lat), float(lng), float(radius)
-    except (ValueError, TypeError, IndexError, KeyError):
+    except (ValueError, TypeError, IndexError, KeyError, RecursionError):
         return None
 
 
@@ -270,7 +271,10 @@ def pb_search_position(pb: str) -> tuple[float, float, float] | None:
     values = {}
     for f, t, v in parse_pb(pb):
         if t == "d" and f in ("3", "4", "2") and f not in values:
-            values[f] = float(v)
+            try:
+                values[f] = float(v)
+            except ValueError:
+                raise ReplyError(f"pb parameter: !{f}d{v[:40]}: not a number") from None
         if len(values) == 3:
             return values["3"], values["4"], values["2"]
     return None
@@ -298,12 +302,16 @@ def reply_json(body: str | bytes) -> Any:
         text = text[m.end(): text.rstrip(";").rstrip().rfind(")")]
     try:
         return json.loads(text)
-    except json.JSONDecodeError:
+    except (ValueError, RecursionError):
         pass
     try:
         return json.loads(repair_js_array(text))
     except json.JSONDecodeError as exc:
         raise ReplyError(f"reply is not JSON: {exc.msg} at character {exc.pos}") from None
+    except RecursionError:
+        raise ReplyError("reply is not JSON we can read: nested too deeply") from None
+    except ValueError as exc:  # a number of more than 4300 digits
+        raise ReplyError(f"reply is not JSON we can read: {str(exc).split(';')[0]}") from None
 
 
 def repair_js_array(text: str) -> str:
@@ -345,8 +353,30 @@ def _get(obj: Any, *path: int, default: Any = None) -> Any:
     return default if obj is None else obj
 
 
+def _items(obj: Any, *path: int) -> list:
+    """The list at ``path``; empty when there is none or something else is there."""
+    value = _get(obj, *path)
+    return value if isinstance(value, list) else []
+
+
 def _float(value: Any) -> float | None:
-    return float(value) if isinstance(value, (int, float)) else None
+    """A finite number as a float; None for anything else (NaN and infinities too)."""
+    if not isinstance(value, (int, float)):
+        return None
+    try:
+        value = float(value)
+    except OverflowError:  # an integer beyond the float range
+        return None
+    return value if math.isfinite(value) else None
+
+
+def _side(value: Any) -> bool:
+    """Whether ``value`` is an image or tile side in pixels."""
+    return type(value) is int and 0 < value <= MAX_IMAGE_SIDE
+
+
+def _latlng(lat: float | None, lng: float | None) -> bool:
+    return lat is not None and lng is not None and -90 <= lat <= 90 and -180 <= lng <= 180
 
 
 def _date(value: Any) -> tuple[int | None, int | None]:
@@ -360,29 +390,37 @@ def _pano_from(pano: list) -> PanoMetadata:
     pano_id = _get(pano, 1, 1)
     if not isinstance(pano_id, str):
         raise ReplyError("metadata reply: no panorama id at [1][1]")
-    loc = _get(pano, 5, 0, default=[])
+    loc = _items(pano, 5, 0)
     lat, lng = _float(_get(loc, 1, 0, 2)), _float(_get(loc, 1, 0, 3))
     if lat is None or lng is None:
         raise ReplyError(f"metadata reply for {pano_id}: no position at [5][0][1][0]")
-    orientation = _get(loc, 1, 2, default=[])
+    if not _latlng(lat, lng):
+        raise ReplyError(f"metadata reply for {pano_id}: position {lat},{lng} at [5][0][1][0] "
+                         "is not a latitude,longitude")
+    orientation = _items(loc, 1, 2)
     sizes = []
-    for entry in _get(pano, 2, 3, 0, default=[]):
+    for entry in _items(pano, 2, 3, 0):
         h, w = _get(entry, 0, 0), _get(entry, 0, 1)
-        if isinstance(h, int) and isinstance(w, int):
+        if _side(h) and _side(w):
             sizes.append((w, h))
-    tile = _get(pano, 2, 3, 1, default=[512, 512])
+    tile = _items(pano, 2, 3, 1)
+    if not (len(tile) == 2 and _side(tile[0]) and _side(tile[1])):
+        tile = [512, 512]
     year, month = _date(_get(pano, 6, 7))
-    neighbours = _get(loc, 3, 0, default=[])
+    neighbours = _items(loc, 3, 0)
 
     def neighbour(index: Any) -> tuple[str | None, float | None, float | None]:
         entry = _get(neighbours, index) if isinstance(index, int) else None
-        return (_get(entry, 0, 1), _float(_get(entry, 2, 0, 2)), _float(_get(entry, 2, 0, 3)))
+        nlat, nlng = _float(_get(entry, 2, 0, 2)), _float(_get(entry, 2, 0, 3))
+        if not _latlng(nlat, nlng):
+            nlat = nlng = None
+        return _get(entry, 0, 1), nlat, nlng
 
     # a neighbour in loc[8] is historical only, even when loc[6] lists it too
     # (streetlevel 0.12.13 parse.py:159-162)
-    historical = {_get(entry, 0) for entry in _get(loc, 8, default=[])}
+    historical = {i for i in (_get(entry, 0) for entry in _items(loc, 8)) if isinstance(i, int)}
     links = []
-    for entry in _get(loc, 6, default=[]):
+    for entry in _items(loc, 6):
         index = _get(entry, 0)
         nid, nlat, nlng = neighbour(index)
         if isinstance(nid, str) and index not in historical and nid != pano_id:
@@ -391,7 +429,7 @@ def _pano_from(pano: list) -> PanoMetadata:
                 yaw = bearing(lat, lng, nlat, nlng)  # parse.py:164-169
             links.append(Link(nid, yaw % 360.0 if yaw is not None else None, nlat, nlng))
     history = []
-    for entry in _get(loc, 8, default=[]):
+    for entry in _items(loc, 8):
         nid, nlat, nlng = neighbour(_get(entry, 0))
         if isinstance(nid, str) and nid != pano_id:
             hy, hm = _date(_get(entry, 1))
@@ -404,7 +442,7 @@ def _pano_from(pano: list) -> PanoMetadata:
     return PanoMetadata(
         pano_id=pano_id, lat=lat, lng=lng, elevation=_float(_get(loc, 1, 1, 0)),
         heading=_float(_get(orientation, 0)) or 0.0,
-        tilt=_float(_get(orientation, 1)) if _get(orientation, 1) is not None else 90.0,
+        tilt=90.0 if _float(_get(orientation, 1)) is None else _float(_get(orientation, 1)),
         roll=_float(_get(orientation, 2)) or 0.0,
         year=year, month=month, image_sizes=sizes,
         tile_size=(int(tile[1]), int(tile[0])), links=links, history=history,
@@ -483,43 +521,83 @@ def parse_search(body: str | bytes | list) -> SearchResult:
 # --- the older formats (thesis appendix A) -----------------------------------
 
 
+def _legacy_number(d: dict, key: str, default: float | None) -> float | None:
+    """A number of the cbk JSON (sent as text: ``"208.77"``); ``default`` when absent."""
+    value = d.get(key)
+    if value is None:
+        return default
+    try:
+        number = float(value)
+    except (TypeError, ValueError, OverflowError):
+        number = math.nan
+    if not math.isfinite(number):
+        raise ReplyError(f"legacy metadata: {key} {value!r:.40} is not a number")
+    return number
+
+
+def _legacy_int(d: dict, key: str, default: int, high: int) -> int:
+    number = _legacy_number(d, key, float(default))
+    if not (number.is_integer() and 0 <= number <= high):
+        raise ReplyError(f"legacy metadata: {key} {d.get(key)!r:.40} is not a whole number "
+                         f"in 0..{high}")
+    return int(number)
+
+
+def _dict(value: Any) -> dict:
+    return value if isinstance(value, dict) else {}
+
+
+LEGACY_MAX_ZOOM = 7
+_LEGACY_DATE = re.compile(r"(\d{4})(?:-(\d{1,2}))?", re.ASCII)
+
+
 def parse_legacy_metadata(body: str | bytes | dict) -> PanoMetadata:
     """Parse the older cbk ``output=json`` metadata (thesis table 3.1)."""
     data = body if isinstance(body, dict) else reply_json(body)
-    if not isinstance(data, dict) or "Location" not in data:
+    if not isinstance(data, dict) or not isinstance(data.get("Location"), dict):
         raise ReplyError("legacy metadata: no 'Location' object (no panorama here?)")
-    loc, proj, meta = data["Location"], data.get("Projection", {}), data.get("Data", {})
-    try:
-        pano_id, lat, lng = loc["panoId"], float(loc["lat"]), float(loc["lng"])
-    except (KeyError, TypeError, ValueError):
-        raise ReplyError("legacy metadata: Location lacks panoId/lat/lng") from None
-    width, height = int(meta.get("image_width", 0)), int(meta.get("image_height", 0))
-    tile = (int(meta.get("tile_width", 512)), int(meta.get("tile_height", 512)))
-    zooms = int(loc.get("zoomLevels", 0))
+    loc, proj, meta = data["Location"], _dict(data.get("Projection")), _dict(data.get("Data"))
+    pano_id = loc.get("panoId")
+    lat, lng = _legacy_number(loc, "lat", None), _legacy_number(loc, "lng", None)
+    if not isinstance(pano_id, str) or lat is None or lng is None:
+        raise ReplyError("legacy metadata: Location lacks panoId/lat/lng")
+    if not _latlng(lat, lng):
+        raise ReplyError(f"legacy metadata for {pano_id}: position {lat},{lng} is not a "
+                         "latitude,longitude")
+    width = _legacy_int(meta, "image_width", 0, MAX_IMAGE_SIDE)
+    height = _legacy_int(meta, "image_height", 0, MAX_IMAGE_SIDE)
+    tile = (_legacy_int(meta, "tile_width", 512, MAX_IMAGE_SIDE),
+            _legacy_int(meta, "tile_height", 512, MAX_IMAGE_SIDE))
+    if not (tile[0] and tile[1]):
+        raise ReplyError(f"legacy metadata for {pano_id}: tile size {tile[0]}x{tile[1]}")
+    zooms = _legacy_int(loc, "zoomLevels", 0, LEGACY_MAX_ZOOM)
     sizes = []
     if width and height:
         # the full size is at the highest zoom; each zoom below halves it
         sizes = [(math.ceil(width / 2 ** (zooms - z)), math.ceil(height / 2 ** (zooms - z)))
                  for z in range(zooms + 1)]
     year = month = None
-    if isinstance(meta.get("image_date"), str):
-        parts = meta["image_date"].split("-")
-        year = int(parts[0]) if parts[0].isdigit() else None
-        month = int(parts[1]) if len(parts) > 1 and parts[1].isdigit() else None
+    date = _LEGACY_DATE.match(meta["image_date"]) if isinstance(meta.get("image_date"),
+                                                                 str) else None
+    if date:
+        year = int(date.group(1))
+        month = int(date.group(2)) if date.group(2) else None
     links = []
-    for link in data.get("Links", []) or []:
-        if isinstance(link, dict) and "panoId" in link:
-            yaw = link.get("yawDeg")
-            links.append(Link(link["panoId"], float(yaw) if yaw is not None else None))
-    depth = (data.get("model") or {}).get("depth_map")
+    for link in data.get("Links") if isinstance(data.get("Links"), list) else []:
+        if isinstance(link, dict) and isinstance(link.get("panoId"), str):
+            yaw = _legacy_number(link, "yawDeg", None)
+            links.append(Link(link["panoId"], yaw % 360.0 if yaw is not None else None))
+    depth = _dict(data.get("model")).get("depth_map")
+    text = {k: v if isinstance(v, str) else None
+            for k, v in (("copyright", meta.get("copyright")), ("country", loc.get("country")))}
     return PanoMetadata(
         pano_id=pano_id, lat=lat, lng=lng,
         elevation=_float(loc.get("elevation_egm96_m")),
-        heading=float(proj.get("pano_yaw_deg", 0.0)),
-        tilt=90.0 + float(proj.get("tilt_pitch_deg", 0.0)),
+        heading=_legacy_number(proj, "pano_yaw_deg", 0.0),
+        tilt=90.0 + _legacy_number(proj, "tilt_pitch_deg", 0.0),
         year=year, month=month, image_sizes=sizes, tile_size=tile, links=links,
         depth_payload=depth if isinstance(depth, str) else None,
-        copyright=meta.get("copyright"), country=loc.get("country"),
+        copyright=text["copyright"], country=text["country"],
     )
 
 
@@ -533,8 +611,8 @@ def parse_legacy_temporal(body: str | bytes | list) -> list[HistoricalPano]:
     aux = _get(data, 1, 0, 5, 1)
     if not isinstance(aux, list):
         raise ReplyError("legacy temporal reply: nothing at [1][0][5][1]")
-    dates = _get(aux, 8, default=[])
-    entries = _get(aux, 3, 0, default=[])
+    dates = _items(aux, 8)
+    entries = _items(aux, 3, 0)
     out: list[HistoricalPano] = []
     for j in range(1, min(len(dates), len(entries)) + 1):
         year, month = _date(_get(dates, -j, 1))
