@@ -69,8 +69,15 @@ def zoom_sizes_16384(max_zoom: int = 5) -> dict[int, tuple[int, int]]:
 
 
 def decode_tile(data: bytes, tile_size: int = TILE_SIZE, name: str = "tile") -> np.ndarray:
-    """Decode one tile's bytes into a BGR image, checking that it is a whole tile."""
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+    """Decode one tile's bytes into a BGR image, checking that it is a whole tile.
+
+    The size in the image's header is checked before decoding: a garbled header can
+    claim a gigapixel image, which would take seconds and gigabytes to decode."""
+    _check_header(data, tile_size, name)
+    try:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+    except cv2.error:  # OpenCV refuses some images by assertion instead of returning None
+        image = None
     if image is None:
         raise PanoramaError(f"{name}: not a decodable image ({len(data)} bytes)")
     if image.shape[0] != tile_size or image.shape[1] != tile_size:
@@ -79,6 +86,26 @@ def decode_tile(data: bytes, tile_size: int = TILE_SIZE, name: str = "tile") -> 
             f"{image.shape[1]}x{image.shape[0]}"
         )
     return image
+
+
+def _check_header(data: bytes, tile_size: int, name: str) -> None:
+    """Refuse a tile whose header gives another size, without decoding it. A header that
+    Pillow cannot read is left to OpenCV to judge."""
+    import io
+
+    from PIL import Image
+
+    expected = f"{name}: expected a {tile_size}x{tile_size} tile"
+    try:
+        with Image.open(io.BytesIO(data)) as img:
+            size = img.size
+    except Image.DecompressionBombError:
+        raise PanoramaError(f"{expected}, the image header claims over "
+                            f"{Image.MAX_IMAGE_PIXELS} pixels") from None
+    except Exception:  # Pillow raises many types on garbage
+        return
+    if size != (tile_size, tile_size):
+        raise PanoramaError(f"{expected}, the image header says {size[0]}x{size[1]}")
 
 
 def black_fraction(image: np.ndarray, level: int = BLACK_LEVEL) -> float:
