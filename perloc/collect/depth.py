@@ -37,6 +37,7 @@ from perloc.collect.panorama import angles_to_rays, equirect_angles
 from perloc.errors import PerlocError
 
 HEADER = struct.Struct("<BHHHB")
+MAX_BLOB = 64 << 20  # bytes; a real model is ~135 KB (a 512 x 256 grid and its planes)
 _BASE64_TEXT = re.compile(rb"^[A-Za-z0-9+/_\-]+={0,2}$")
 
 
@@ -122,10 +123,16 @@ def unwrap_payload(payload: str | bytes) -> bytes:
     for _ in range(3):  # at most: base64 -> base64 -> zlib
         if raw[:1] == b"\x78":
             try:
-                raw = zlib.decompress(raw)
-                continue
+                inflate = zlib.decompressobj()
+                inflated = inflate.decompress(raw, MAX_BLOB + 1)
             except zlib.error:
                 pass
+            else:
+                if len(inflated) > MAX_BLOB:
+                    raise DepthPayloadError(f"depth payload: the zlib layer inflates to more "
+                                            f"than {MAX_BLOB >> 20} MB")
+                raw = inflated
+                continue
         if _looks_like_blob(raw):
             return raw
         if raw[:64].strip() and _BASE64_TEXT.match(raw[:64].strip()):
