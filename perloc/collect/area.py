@@ -101,16 +101,26 @@ class Polygon(Area):
         except OSError as exc:
             raise AreaError(f"{path}: cannot read ({exc.strerror})") from None
         except ValueError as exc:
-            raise AreaError(f"{path}: not JSON ({exc})") from None
+            raise AreaError(f"{path}: not JSON ({str(exc).split(';')[0]})") from None
+        except RecursionError:
+            raise AreaError(f"{path}: not JSON we can read (nested too deeply)") from None
         polygons = []
-        for geom in _geometries(data):
-            coords = geom.get("coordinates")
-            parts = [coords] if geom.get("type") == "Polygon" else coords
-            for rings in parts or []:
-                polygons.append(tuple(tuple((float(p[0]), float(p[1])) for p in ring)
-                                      for ring in rings))
-        if not polygons or any(len(rings[0]) < 4 for rings in polygons):
+        try:
+            for geom in _geometries(data):
+                coords = geom.get("coordinates")
+                parts = [coords] if geom.get("type") == "Polygon" else coords
+                for rings in parts or []:
+                    polygons.append(tuple(tuple((float(p[0]), float(p[1])) for p in ring)
+                                          for ring in rings))
+        except (TypeError, ValueError, IndexError, KeyError, RecursionError):
+            raise AreaError(f"{path}: a Polygon or MultiPolygon whose coordinates are not "
+                            "rings of [lng, lat]") from None
+        if not polygons or any(not rings or len(rings[0]) < 4 for rings in polygons):
             raise AreaError(f"{path}: no Polygon or MultiPolygon with at least 3 corners")
+        for rings in polygons:
+            for lng, lat in (p for ring in rings for p in ring):
+                if not (-90 <= lat <= 90 and -180 <= lng <= 180):
+                    raise AreaError(f"{path}: corner [{lng}, {lat}] is not a [lng, lat]")
         return cls(tuple(polygons))
 
 
