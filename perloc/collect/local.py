@@ -13,6 +13,7 @@ from __future__ import annotations
 import base64
 import csv
 import hashlib
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,6 +53,22 @@ def _ratio(value) -> float:
         return value[0] / value[1]
 
 
+def _date(year: int, month: int | None) -> tuple[int | None, int | None]:
+    """A capture date; EXIF's "0000:00:00" and other impossible dates are no date."""
+    if not 1 <= year <= 9999:
+        return None, None
+    return year, month if month is not None and 1 <= month <= 12 else None
+
+
+def _checked(pano: LocalPano, where: str) -> LocalPano:
+    """``pano`` when its position and heading are finite and a latitude,longitude."""
+    if not (-90 <= pano.lat <= 90 and -180 <= pano.lng <= 180):
+        raise LocalError(f"{where}: position {pano.lat},{pano.lng} is not a latitude,longitude")
+    if not math.isfinite(pano.heading):
+        raise LocalError(f"{where}: heading {pano.heading} is not a number of degrees")
+    return pano
+
+
 def read_position(path: Path) -> LocalPano:
     """Position, heading and date from a panorama's EXIF and XMP."""
     from PIL import Image
@@ -72,23 +89,33 @@ def read_position(path: Path) -> LocalPano:
         sign = -1 if ref in ("S", "W", b"S", b"W") else 1
         return sign * (d + m / 60 + s / 3600)
 
-    lat, lng = dms(gps[2], gps.get(1, "N")), dms(gps[4], gps.get(3, "E"))
+    try:
+        lat, lng = dms(gps[2], gps.get(1, "N")), dms(gps[4], gps.get(3, "E"))
+    except (TypeError, ValueError, ZeroDivisionError, IndexError):
+        raise LocalError(f"{path}: EXIF GPS position is not degrees, minutes, seconds") from None
     match = _GPANO_HEADING.search(data)
     if match:
-        heading = float(match.group(1))
+        try:
+            heading = float(match.group(1))
+        except ValueError:
+            raise LocalError(f"{path}: XMP GPano:PoseHeadingDegrees "
+                             f"{match.group(1).decode()[:20]!r} is not a number") from None
     elif 17 in gps:
-        heading = _ratio(gps[17])
+        try:
+            heading = _ratio(gps[17])
+        except (TypeError, ValueError, ZeroDivisionError, IndexError):
+            raise LocalError(f"{path}: EXIF GPSImgDirection is not a number") from None
     else:
         raise LocalError(f"{path}: no heading (XMP GPano:PoseHeadingDegrees or GPSImgDirection)")
     year = month = None
     stamp = sub.get(0x9003) or exif.get(0x0132)
-    if isinstance(stamp, str) and re.match(r"\d{4}:\d{2}", stamp):
-        year, month = int(stamp[:4]), int(stamp[5:7])
+    if isinstance(stamp, str) and re.match(r"\d{4}:\d{2}", stamp, re.ASCII):
+        year, month = _date(int(stamp[:4]), int(stamp[5:7]))
     else:
         match = _GPANO_DATE.search(data)
         if match:
-            year, month = int(match.group(1)), int(match.group(2))
-    return LocalPano(path, lat, lng, heading % 360.0, year, month)
+            year, month = _date(int(match.group(1)), int(match.group(2)))
+    return _checked(LocalPano(path, lat, lng, heading % 360.0, year, month), str(path))
 
 
 def read_positions_csv(csv_path: Path, folder: Path) -> dict[str, LocalPano]:
@@ -97,17 +124,19 @@ def read_positions_csv(csv_path: Path, folder: Path) -> dict[str, LocalPano]:
             rows = list(csv.DictReader(f))
     except OSError as exc:
         raise LocalError(f"{csv_path}: cannot read ({exc.strerror})") from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise LocalError(f"{csv_path}: not a CSV text file ({exc})") from None
     out = {}
     for i, row in enumerate(rows, start=2):
         try:
             year = month = None
             if row.get("date"):
-                year, month = int(row["date"][:4]), int(row["date"][5:7] or 0) or None
-            out[row["file"]] = LocalPano(folder / row["file"], float(row["lat"]),
-                                         float(row["lng"]), float(row["heading"]) % 360.0,
-                                         year, month)
+                year, month = _date(int(row["date"][:4]), int(row["date"][5:7] or 0) or None)
+            pano = LocalPano(folder / row["file"], float(row["lat"]), float(row["lng"]),
+                             float(row["heading"]) % 360.0, year, month)
         except (KeyError, ValueError, TypeError):
             raise LocalError(f"{csv_path}, line {i}: need file,lat,lng,heading[,date]") from None
+        out[row["file"]] = _checked(pano, f"{csv_path}, line {i}")
     return out
 
 
