@@ -48,6 +48,9 @@ def _transformer(zone: int, south: bool):
 
 
 def to_utm(lat: float, lng: float) -> UTM:
+    """UTM of a position; ValueError when it is not a latitude,longitude."""
+    if not (-90 <= lat <= 90 and -180 <= lng <= 180):
+        raise ValueError(f"{lat},{lng}: not a latitude,longitude")
     zone, letter = utm_zone(lat, lng)
     east, north = _transformer(zone, lat < 0).transform(lng, lat)
     return UTM(float(east), float(north), zone, letter)

@@ -9,6 +9,7 @@ come, in this order, from a CSV the user gives, from the dataset's
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 
 import numpy as np
@@ -30,21 +31,28 @@ def _positions_of_rows(rows: list[dict], source: Path) -> dict[str, tuple[float,
     key = next((c for c in ("file", "image", "name") if c in cols), None)
     if key is None:
         raise PositionsError(f"{source}: needs a 'file' column")
+    for pair in (("utm_east", "utm_north"), ("lat", "lng")):
+        if (pair[0] in cols) != (pair[1] in cols):
+            raise PositionsError(f"{source}: a {pair[0]} column needs a {pair[1]} column, "
+                                 "and the other way round")
     out = {}
     for r in rows:
         try:
             if "utm_east" in cols and r["utm_east"]:
-                out[r[key]] = (float(r["utm_east"]), float(r["utm_north"]))
+                xy = (float(r["utm_east"]), float(r["utm_north"]))
             elif "lat" in cols and r["lat"]:
                 utm = to_utm(float(r["lat"]), float(r["lng"]))
-                out[r[key]] = (utm.easting, utm.northing)
+                xy = (utm.easting, utm.northing)
             elif "x" in cols:
-                out[r[key]] = (float(r["x"]), float(r.get("y") or 0.0))
+                xy = (float(r["x"]), float(r.get("y") or 0.0))
             else:
                 raise PositionsError(f"{source}: needs utm_east/utm_north, lat/lng or x/y "
                                      "columns")
+            if not (math.isfinite(xy[0]) and math.isfinite(xy[1])):
+                raise ValueError(xy)
         except (TypeError, ValueError):
             raise PositionsError(f"{source}: bad position for {r[key]!r}") from None
+        out[r[key]] = xy
     return out
 
 
@@ -56,6 +64,8 @@ def positions_from_csv(path: str | Path) -> dict[str, tuple[float, float]]:
             rows = list(csv.DictReader(f))
     except OSError as exc:
         raise PositionsError(f"{path}: cannot read ({exc.strerror})") from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise PositionsError(f"{path}: not a CSV text file ({exc})") from None
     return _positions_of_rows(rows, path)
 
 
