@@ -16,8 +16,11 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 import re
 from pathlib import Path
+
+import numpy as np
 
 from perloc.collect.naming import parse_file_name
 from perloc.errors import PerlocError
@@ -45,7 +48,10 @@ def utm_names(folder: Path, prefix: str = "") -> Rows:
     for n in names:
         try:
             f = parse_file_name(Path(n).name)
-            rows.append((prefix + n, float(f["utm_east"]), float(f["utm_north"])))
+            east, north = float(f["utm_east"]), float(f["utm_north"])
+            if not (math.isfinite(east) and math.isfinite(north)):
+                raise ValueError(f)
+            rows.append((prefix + n, east, north))
         except (ValueError, KeyError):
             raise BenchmarkFormatError(
                 f"{folder / n}: not an @UTM_east@UTM_north@...@ file name") from None
@@ -66,13 +72,21 @@ def dbstruct(path: str | Path) -> tuple[Rows, Rows]:
     """(database rows, query rows) of a ``dbStruct`` .mat file."""
     from scipy.io import loadmat
 
+    from perloc.matcheck import MatFileError, check_mat
+
     path = Path(path)
     try:
+        check_mat(path)  # a corrupted file can crash scipy's reader (a segfault)
+    except MatFileError as exc:
+        raise BenchmarkFormatError(str(exc)) from None
+    try:
         mat = loadmat(path)
-    except (OSError, ValueError, NotImplementedError) as exc:
+    except (OSError, ValueError, TypeError, NotImplementedError) as exc:
         raise BenchmarkFormatError(f"{path}: not a readable .mat file ({exc})") from None
     if "dbStruct" not in mat:
         raise BenchmarkFormatError(f"{path}: no dbStruct variable")
+    if mat["dbStruct"].dtype.names is None or mat["dbStruct"].shape != (1, 1):
+        raise BenchmarkFormatError(f"{path}: dbStruct is not a 1x1 struct")
     s = mat["dbStruct"][0, 0]
     fields = s.dtype.names or ()
     need = ("dbImage", "utmDb", "qImage", "utmQ")
@@ -83,11 +97,21 @@ def dbstruct(path: str | Path) -> tuple[Rows, Rows]:
         return [str(c[0][0] if c.ndim and c.size and c[0].ndim else c[0]) for c in cell.ravel()]
 
     def rows(cell, utm) -> Rows:
-        n = names(cell)
-        if utm.shape != (2, len(n)):
+        try:
+            n = names(cell)
+        except (IndexError, TypeError, AttributeError):
+            raise BenchmarkFormatError(f"{path}: image names that are not a cell of "
+                                       "strings") from None
+        if not isinstance(utm, np.ndarray) or utm.shape != (2, len(n)):
             raise BenchmarkFormatError(
                 f"{path}: {len(n)} images but a UTM array of shape {utm.shape}")
-        return [(a, float(e), float(b)) for a, e, b in zip(n, utm[0], utm[1], strict=True)]
+        try:
+            out = [(a, float(e), float(b)) for a, e, b in zip(n, utm[0], utm[1], strict=True)]
+        except (TypeError, ValueError):
+            raise BenchmarkFormatError(f"{path}: UTM coordinates that are not numbers") from None
+        if not all(math.isfinite(e) and math.isfinite(b) for _, e, b in out):
+            raise BenchmarkFormatError(f"{path}: a UTM coordinate that is not a finite number")
+        return out
 
     return rows(s["dbImage"], s["utmDb"]), rows(s["qImage"], s["utmQ"])
 
@@ -106,4 +130,10 @@ def sequence(folder: str | Path, pattern: str = r"(\d+)", step: float | None = N
         ordered = sorted(set(numbers))
         gaps = [b - a for a, b in zip(ordered, ordered[1:], strict=False)]
         step = min(gaps) if gaps else 1.0
-    return [(n, v / step, 0.0) for n, v in zip(names, numbers, strict=True)]
+    if not (math.isfinite(step) and step > 0):
+        raise BenchmarkFormatError(f"--step {step}: the frame-number step must be a positive "
+                                   "number")
+    rows = [(n, v / step, 0.0) for n, v in zip(names, numbers, strict=True)]
+    if not all(math.isfinite(x) for _, x, _ in rows):
+        raise BenchmarkFormatError(f"{folder}: frame numbers / step {step} are too large")
+    return rows
