@@ -60,6 +60,9 @@ LOGGED_HEADERS = ("User-Agent", "Accept", "Referer", "Origin", "Content-Type")
 JSON = "application/json; charset=UTF-8"
 JSON_PROTOBUF = "application/json+protobuf; charset=UTF-8"
 JAVASCRIPT = "text/javascript; charset=UTF-8"
+MAX_FAULT_NUMBER = 3600.0  # seconds of latency, push-back or block; requests per second
+RATES = ("error_rate", "drop_rate", "truncate_rate", "rate_429")
+MAX_BODY = 1 << 20  # bytes of a POST body
 
 
 @dataclass
@@ -82,12 +85,25 @@ class FaultConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> FaultConfig:
+        """The settings of a JSON object; ValueError naming the field that is wrong."""
+        if not isinstance(d, dict):
+            raise ValueError("fault settings: expected a JSON object of FaultConfig fields")
         names = {f.name for f in fields(cls)}
         unknown = set(d) - names
         if unknown:
-            raise ValueError(f"unknown fault settings: {', '.join(sorted(unknown))}")
+            raise ValueError(f"unknown fault settings: {', '.join(map(repr, sorted(unknown)))}")
         if d.get("block", "") not in BLOCKS:
             raise ValueError(f"block {d['block']!r}: use one of {', '.join(BLOCKS)}")
+        for f in fields(cls):
+            value = d.get(f.name, f.default)
+            if isinstance(f.default, float):
+                top = 1.0 if f.name in RATES else MAX_FAULT_NUMBER
+                if (isinstance(value, bool) or not isinstance(value, (int, float))
+                        or not 0 <= value <= top):
+                    raise ValueError(f"{f.name} {value!r:.40}: expected a number in 0..{top:g}")
+            elif isinstance(f.default, int) and (type(value) is not int
+                                                 or not 0 <= value < 2 ** 63):
+                raise ValueError(f"{f.name} {value!r:.40}: expected a whole number >= 0")
         return cls(**d)
 
 
@@ -338,12 +354,17 @@ def _make_handler(server: StreetViewServer):
 
         def do_POST(self) -> None:  # noqa: N802 - http.server's name
             path = urlsplit(self.path).path
-            length = int(self.headers.get("Content-Length") or 0)
-            body = self.rfile.read(length) if length else b""
+            length = self.headers.get("Content-Length") or "0"
+            if not (length.isascii() and length.isdigit() and int(length) <= MAX_BODY):
+                self._send(400, f"bad request: Content-Length {length[:40]!r}: expected "
+                                f"0..{MAX_BODY} bytes".encode(), "text/plain",
+                           {"Connection": "close"})  # the body cannot be skipped
+                return
+            body = self.rfile.read(int(length)) if int(length) else b""
             if path == "/_perloc/faults":
                 try:
                     config = FaultConfig.from_dict(json.loads(body or b"{}"))
-                except (ValueError, TypeError) as exc:
+                except (ValueError, TypeError, RecursionError) as exc:
                     self._send(400, str(exc).encode(), "text/plain")
                     return
                 server.faults.set(config)
