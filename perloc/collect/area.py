@@ -112,7 +112,7 @@ class Polygon(Area):
                 for rings in parts or []:
                     polygons.append(tuple(tuple((float(p[0]), float(p[1])) for p in ring)
                                           for ring in rings))
-        except (TypeError, ValueError, IndexError, KeyError, RecursionError):
+        except (TypeError, ValueError, IndexError, KeyError, OverflowError, RecursionError):
             raise AreaError(f"{path}: a Polygon or MultiPolygon whose coordinates are not "
                             "rings of [lng, lat]") from None
         if not polygons or any(not rings or len(rings[0]) < 4 for rings in polygons):

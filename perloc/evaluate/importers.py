@@ -34,6 +34,11 @@ class BenchmarkFormatError(PerlocError):
     """A benchmark file or folder that does not have the expected layout."""
 
 
+def _shown(name: str | Path) -> str:
+    """A file name for a one-line message (quoted when it holds a newline or the like)."""
+    return str(name) if str(name).isprintable() else repr(str(name))
+
+
 def write_positions(rows: Rows, path: str | Path) -> Path:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -54,7 +59,7 @@ def utm_names(folder: Path, prefix: str = "") -> Rows:
             rows.append((prefix + n, east, north))
         except (ValueError, KeyError):
             raise BenchmarkFormatError(
-                f"{folder / n}: not an @UTM_east@UTM_north@...@ file name") from None
+                f"{_shown(folder / n)}: not an @UTM_east@UTM_north@...@ file name") from None
     return rows
 
 
@@ -124,7 +129,7 @@ def sequence(folder: str | Path, pattern: str = r"(\d+)", step: float | None = N
     for n in names:
         m = re.findall(pattern, Path(n).stem)
         if not m:
-            raise BenchmarkFormatError(f"{n}: no frame number in the name")
+            raise BenchmarkFormatError(f"{_shown(n)}: no frame number in the name")
         numbers.append(float(m[-1]))
     if step is None:
         ordered = sorted(set(numbers))

@@ -51,7 +51,7 @@ def read_streets(path: str | Path) -> list[np.ndarray]:
                 out.append(np.array([(u.easting, u.northing) for u in utm]))
     except OSError as exc:
         raise StreetsError(f"{path}: cannot read ({exc.strerror})") from None
-    except (ValueError, KeyError, TypeError, AttributeError, RecursionError):
+    except (ValueError, KeyError, TypeError, AttributeError, OverflowError, RecursionError):
         raise StreetsError(f"{path}: not a GeoJSON file of LineStrings") from None
     return out
 

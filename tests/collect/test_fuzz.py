@@ -368,6 +368,7 @@ def check_area(out) -> None:
                  fz.json_values().map(json.dumps), fz.nesting_bombs(), st.binary(max_size=40)))
 @example('{"type": "Polygon", "coordinates": 5}')
 @example('{"type": "Polygon", "coordinates": [[]]}')
+@example('{"type": "Polygon", "coordinates": [[[1' + "0" * 400 + ', 0], [1, 1], [0, 1], [0, 0]]]}')
 @example('{"type": "FeatureCollection", "features": 1}')
 @example('{"type":"Feature","geometry":' * 3000 + "{}" + "}" * 3000)  # RecursionError
 def test_geojson_area(scratch, text):

@@ -53,6 +53,7 @@ STREETS = {"type": "FeatureCollection", "features": [
 @example('{"type": "LineString", "coordinates": [[0, 100], [0, 40]]}')  # inf metres
 @example('{"type": "GeometryCollection", "geometries": ' * 2000 + "[]" + "}" * 2000)
 @example("[" * 100_000)  # RecursionError
+@example('{"type": "LineString", "coordinates": [[1' + "0" * 400 + ', 40], [0, 40]]}')  # 10k run
 @example('{"type": "Feature", "geometry": {"type": "LineString", "coordinates": 5}}')
 def test_streets(scratch, text):
     path = scratch / "streets.geojson"
@@ -166,6 +167,7 @@ def _names(strategy) -> st.SearchStrategy[list[str]]:
 @given(_names(st.one_of(fz.mutated_text(NAME[:-4]), SAFE).map(lambda n: n + ".jpg")))
 @example(["@nan@nan@17@T@040.44183@-080.00204@@@@@@@@@.jpg"])  # NaN metres
 @example(["@1e999@0@17@T@040.44183@-080.00204@@@@@@@@@.jpg"])  # inf metres
+@example(["\n.jpg"])  # a message of two lines (10k run)
 def test_utm_names(scratch, names):
     for sub in ("database", "queries"):
         _folder(scratch / "layout" / sub, names)
@@ -183,6 +185,7 @@ STEPS = st.one_of(st.none(), st.floats(allow_nan=True, allow_infinity=True),
 @example(["images-00010.png"], 0.0)  # ZeroDivisionError
 @example(["1.png", "2.png"], 1e-320)  # positions of 1e320: inf
 @example(["1.png", "2.png"], float("nan"))
+@example(["a\nb.png"], None)  # a message of two lines
 def test_sequence(scratch, names, step):
     folder = _folder(scratch / "sequence", names)
     out = fz.outcome((BenchmarkFormatError, ImageSourceError), sequence, folder, step=step)
