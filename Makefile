@@ -15,7 +15,7 @@ endif
 BENCHES := benchmarks/bench_$(NAME).py
 endif
 
-.PHONY: demo test browser lint bench clean
+.PHONY: demo test browser lint bench fuzz clean
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -47,6 +47,13 @@ browser:
 test: $(VENV)/.installed-test browser
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+# the fuzz tests (tests/*/test_fuzz.py) with FUZZ_EXAMPLES random examples each, instead of
+# the few hundred fixed ones `make test` runs; a failure is saved in .hypothesis/ and replayed
+FUZZ_EXAMPLES ?= 10000
+fuzz: $(VENV)/.installed-test
+	HYPOTHESIS_PROFILE=fuzz HYPOTHESIS_MAX_EXAMPLES=$(FUZZ_EXAMPLES) \
+	    $(BIN)/python -m pytest -q -m fuzz --hypothesis-show-statistics --durations=0
 
 lint: $(VENV)/.installed-test
 	$(BIN)/ruff check .
