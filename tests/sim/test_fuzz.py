@@ -10,12 +10,12 @@ import json
 from urllib.parse import quote, urlencode
 
 import pytest
-from hypothesis import example, given
+from hypothesis import assume, example, given
 from hypothesis import strategies as st
 
 from perloc.collect import streetview as sv
 from perloc.sim.city import City, CityConfig
-from perloc.sim.server import FaultConfig, StreetViewServer, _Faults
+from perloc.sim.server import MAX_BODY, FaultConfig, StreetViewServer, _Faults
 from tests import fuzzing as fz
 
 pytestmark = pytest.mark.fuzz
@@ -122,6 +122,9 @@ SEARCH_BODY = sv.search_request(47.15, 11.13)[1].decode()
 @example('[0, [[0, 0, 1e999, -1e999], NaN]]')
 def test_search_bodies(server, client, body):
     data = body if isinstance(body, bytes) else body.encode("utf-8", "surrogatepass")
+    # a longer body is refused before it is read (test_content_length), so the client's
+    # send may fail with a broken pipe
+    assume(len(data) <= MAX_BODY)
     status, reply = client.request("POST", sv.SEARCH_PATH, data, dict(sv.SEARCH_HEADERS))
     check(server, status, reply, "POST search")
 
