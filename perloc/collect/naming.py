@@ -87,5 +87,5 @@ def parse_file_name(name: str) -> dict:
               "tile_num", "heading", "pitch", "roll", "height", "timestamp", "note"]
     parts = name.split("@")
     if len(parts) < len(fields) + 2:
-        raise ValueError(f"{name}: not an @UTM@... file name")
+        raise ValueError(f"{name!r}: not an @UTM@... file name")
     return dict(zip(fields, parts[1:len(fields) + 1], strict=True))

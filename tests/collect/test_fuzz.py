@@ -191,8 +191,8 @@ LEGACY_TEMPORAL = (")]}'\n[[1],[[,,,,,[,[,,,[[[[2,\"now\"]],[[2,\"n1\"]],[[2,\"o
 @example({"Location": {"panoId": "a", "lat": 1, "lng": 2}, "Data": {"image_width": "x"}})
 @example({"Location": {"panoId": "a", "lat": 1, "lng": 2}, "Projection": []})
 def test_legacy_metadata(body):
-    meta = fz.outcome(sv.ReplyError, sv.parse_legacy_metadata,
-                      body if isinstance(body, dict) else _body(body))
+    meta = fz.outcome(sv.ReplyError, sv.parse_legacy_metadata,  # str, bytes or a dict
+                      body if isinstance(body, (dict, str, bytes)) else json.dumps(body))
     if not isinstance(meta, sv.ReplyError):
         check_pano(meta)
 
@@ -514,6 +514,7 @@ NAME = "@0584550.30@4477230.10@17@T@040.44183@-080.00204@a1@00@000@004@@@@@.jpg"
 
 
 @given(st.one_of(fz.mutated_text(NAME), fz.TEXT, st.text(alphabet="@0123456789.-", max_size=60)))
+@example("0\n")  # a message of two lines (1k run)
 def test_file_names(name):
     out = fz.outcome(ValueError, parse_file_name, name)  # documented: ValueError
     if isinstance(out, dict):
