@@ -48,6 +48,9 @@ def _transformer(zone: int, south: bool):
 
 
 def to_utm(lat: float, lng: float) -> UTM:
+    """UTM of a position; ValueError when it is not a latitude,longitude."""
+    if not (-90 <= lat <= 90 and -180 <= lng <= 180):
+        raise ValueError(f"{lat},{lng}: not a latitude,longitude")
     zone, letter = utm_zone(lat, lng)
     east, north = _transformer(zone, lat < 0).transform(lng, lat)
     return UTM(float(east), float(north), zone, letter)
@@ -84,5 +87,5 @@ def parse_file_name(name: str) -> dict:
               "tile_num", "heading", "pitch", "roll", "height", "timestamp", "note"]
     parts = name.split("@")
     if len(parts) < len(fields) + 2:
-        raise ValueError(f"{name}: not an @UTM@... file name")
+        raise ValueError(f"{name!r}: not an @UTM@... file name")
     return dict(zip(fields, parts[1:len(fields) + 1], strict=True))
