@@ -6,8 +6,8 @@ demo's queries are (2048-px panoramas), cached.
 
 1. Warm latency of one photo through HTTP (``POST /api/localize`` to ``perloc serve
    --workers 1`` in its own process, one request at a time) against the same call in
-   process (``LocalizeService.localize`` on the decoded upload), medians over the photos
-   (bar: HTTP at most 1.2x).
+   process (``LocalizeService.localize`` on the decoded upload), alternating photo by
+   photo; the median of the per-photo ratios (bar: HTTP at most 1.2x).
 2. 8 concurrent clients x ``--requests`` each (default 200) against ``--workers 1`` and
    ``--workers 2``: errors (bar: none), p50/p95 latency, throughput and its ratio from 1
    to 2 workers (bar: at least 1.6x on 2 cores).
@@ -109,30 +109,30 @@ class Served:
 
 
 def warm_latency(model: Path, photos: list[bytes], repeat: int) -> dict:
+    """The same photo in process, then through HTTP, photo after photo: a slow spell of
+    the shared machine hits both sides alike. The ratio is the median of the photos'."""
     from perloc.app.server import LocalizeService, ServeConfig, read_upload
 
     config = ServeConfig(model=str(model))
-    service = LocalizeService(config)
-    service.localize(read_upload(photos[0], config), "warm")
-    inproc = []
-    for _ in range(repeat):
-        for content in photos:
-            t = time.perf_counter()
-            service.localize(read_upload(content, config), "photo")
-            inproc.append(time.perf_counter() - t)
+    service = LocalizeService(config)  # the server's settings: one compute thread
     served = Served(model, 1)
+    inproc, http = [], []
     try:
+        service.localize(read_upload(photos[0], config), "warm")
         served.localize(photos[0])
-        http = []
         for _ in range(repeat):
             for content in photos:
+                t = time.perf_counter()
+                service.localize(read_upload(content, config), "photo")
+                inproc.append(time.perf_counter() - t)
                 status, seconds = served.localize(content)
                 assert status == 200, status
                 http.append(seconds)
     finally:
         served.stop()
     a, b = statistics.median(inproc), statistics.median(http)
-    return {"in_process_ms": 1000 * a, "http_ms": 1000 * b, "ratio": b / a}
+    ratio = statistics.median(h / i for h, i in zip(http, inproc, strict=True))
+    return {"in_process_ms": 1000 * a, "http_ms": 1000 * b, "ratio": ratio}
 
 
 def load(model: Path, photos: list[bytes], workers: int, clients: int, requests: int,
