@@ -161,9 +161,19 @@ def test_token_and_an_open_address(model, photo):
     proc = subprocess.Popen([sys.executable, "-m", "perloc.cli", "serve", str(model),
                              "--host", "0.0.0.0", "--port", str(port), "--workers", "1"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    warning = proc.stderr.readline()  # printed before the model loads
-    proc.send_signal(signal.SIGINT)
-    proc.communicate(timeout=60)
+    try:
+        warning = proc.stderr.readline()  # printed before the model loads
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:  # up: a signal now is the server's to handle, not the start-up's
+                urllib.request.urlopen(f"http://127.0.0.1:{port}/api/health", timeout=2)
+                break
+            except OSError:
+                time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(60) == 0
+    finally:
+        proc.kill()
     assert "without --token" in warning and "no authentication" in warning
 
 

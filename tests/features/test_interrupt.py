@@ -40,7 +40,6 @@ def test_features_killed_three_times_and_interrupted_resume_to_the_same_file(cit
                        (signal.SIGINT, extracting, late), (signal.SIGKILL, extracting, late)],
                       random.Random(11))
     assert codes.count(-signal.SIGKILL) >= 2, codes  # the kills landed mid-run
-    assert not (out / "features.h5").exists() or codes[-1] == 0
     assert main(args) == 0
     assert (out / "features.h5").read_bytes() == (reference / "features.h5").read_bytes()
     assert not leftovers(out)

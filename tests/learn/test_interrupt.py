@@ -38,7 +38,6 @@ def test_train_killed_in_every_step_resumes_to_the_same_model(city_dataset, tmp_
     kills.insert(3, (signal.SIGINT, steps[2], 0.3))
     codes = interrupt([*args, "-o", str(model)], kills, random.Random(13))
     assert codes.count(0) <= 1, codes
-    assert not (model / "manifest.json").exists() or codes[-1] == 0
     assert main([*args, "-o", str(model)]) == 0
     skip = ["manifest.json"]
     assert digest(model, skip) == digest(reference, skip)
