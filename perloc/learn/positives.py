@@ -46,16 +46,20 @@ def verified_matches(kp1: np.ndarray, d1: np.ndarray, kp2: np.ndarray, d2: np.nd
     matcher = cv2.BFMatcher(cv2.NORM_L2)
     pairs = matcher.knnMatch(d1.astype(np.float32), d2.astype(np.float32), k=2)
     good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < config.ratio * m[1].distance]
-    if len(good) < 8:
+    # a fundamental matrix fits any 8 matches exactly, so 8 or fewer verify nothing
+    if len(good) <= 8:
         return 0
     p1 = kp1[[m.queryIdx for m in good], :2].astype(np.float64)
     p2 = kp2[[m.trainIdx for m in good], :2].astype(np.float64)
     cv2.setRNGSeed(0)  # the same pair gives the same count on any worker
     try:
-        _, mask = cv2.findFundamentalMat(p1, p2, cv2.FM_RANSAC, config.ransac_px, 0.999, 2000)
+        fundamental, mask = cv2.findFundamentalMat(p1, p2, cv2.FM_RANSAC, config.ransac_px,
+                                                   0.999, 2000)
     except cv2.error:  # degenerate point sets (all collinear, repeated points)
         return 0
-    return 0 if mask is None else int(mask.sum())
+    if fundamental is None or mask is None:  # no model found: the mask is not written to
+        return 0
+    return int(np.count_nonzero(mask == 1))
 
 
 def candidate_pairs(matrix, positions: np.ndarray, config: PositiveConfig) -> np.ndarray:

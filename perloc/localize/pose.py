@@ -109,12 +109,12 @@ def verify_2d(query_xy: np.ndarray, database_xy: np.ndarray,
     if len(query_xy) < max(8, min_inliers):
         return None
     try:
-        _, mask = cv2.findFundamentalMat(np.asarray(query_xy, np.float64),
-                                         np.asarray(database_xy, np.float64), cv2.USAC_MAGSAC,
-                                         max_error, 0.999, 2000)
+        fundamental, mask = cv2.findFundamentalMat(
+            np.asarray(query_xy, np.float64), np.asarray(database_xy, np.float64),
+            cv2.USAC_MAGSAC, max_error, 0.999, 2000)
     except cv2.error:  # USAC asserts on degenerate samples (e.g. repeated keypoints)
         return None
-    if mask is None:
+    if fundamental is None or mask is None:  # no model: OpenCV leaves the mask unwritten
         return None
-    inliers = mask.ravel().astype(bool)
+    inliers = mask.ravel() == 1
     return inliers if inliers.sum() >= min_inliers else None

@@ -1,0 +1,34 @@
+"""Verified positives: a pair's match count depends on the pair only."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from perloc.features.encoding import Encoding
+from perloc.layout import FEATURES
+from perloc.learn.positives import PositiveConfig, candidate_pairs, verified_matches, verify_batch
+from perloc.learn.train import load_database
+
+
+def test_counts_do_not_depend_on_the_pairs_verified_before(city_dataset):
+    db = load_database(Encoding.of(city_dataset, "bow1k"))
+    config = PositiveConfig()
+    pairs = candidate_pairs(db.matrix, db.positions, config)[:600]
+    features = str(city_dataset / FEATURES)
+    forward = verify_batch(features, db.names, pairs, config)
+    backward = verify_batch(features, db.names, pairs[::-1], config)[::-1]
+    # when RANSAC finds no model OpenCV leaves the inlier mask uninitialised: the count was
+    # whatever the previous pair left in that memory (the train interrupt test caught it)
+    np.testing.assert_array_equal(forward, backward)
+    assert forward.max() > config.min_matches  # some pairs do verify
+
+
+def test_eight_matches_verify_nothing():
+    rng = np.random.default_rng(0)
+    desc = rng.random((8, 128), np.float32)
+    kp = rng.random((8, 4)) * 300
+    # any 8 correspondences fit a fundamental matrix exactly: nothing is verified
+    assert verified_matches(kp, desc, kp + 5.0, desc) == 0
+    desc = rng.random((60, 128), np.float32)
+    kp = rng.random((60, 4)) * 300
+    assert verified_matches(kp, desc, kp + 5.0, desc) == 60  # a pure shift: all inliers
