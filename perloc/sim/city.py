@@ -34,7 +34,15 @@ from perloc.collect.depth import DepthModel, encode_depth_payload
 from perloc.collect.panorama import zoom_sizes_13312, zoom_sizes_16384
 from perloc.collect.streetview import HistoricalPano, Link, PanoMetadata
 from perloc.sim import textures
-from perloc.sim.render import Lighting, Scene, Walls, render_panorama
+from perloc.sim.render import (
+    Lighting,
+    Scene,
+    Walls,
+    cut_window,
+    render_panorama,
+    render_window,
+    sampled_window,
+)
 
 CAMERA_HEIGHT = 2.5
 MAX_ZOOM = 3  # zoom levels served: 0..3
@@ -615,10 +623,19 @@ class City:
             extra = Walls.from_rows(_plate(ox, oy, fx, fy, 0.0, top, width,
                                            self._static[2]["tex"]["metal"]))
             scene = _with_walls(scene, extra)
-        image, _ = render_panorama(scene, (spec.x, spec.y, spec.height), 0.0, pano_width,
-                                   pano_width // 2, QUERY_CONDITIONS[spec.condition])
+        cam, light = (spec.x, spec.y, spec.height), QUERY_CONDITIONS[spec.condition]
         view = View(spec.yaw, spec.pitch, spec.fov, size[0], size[1], spec.roll)
-        photo = CutoutPlan(pano_width, pano_width // 2).cut_image(image, 0.0, view)
+        plan = CutoutPlan(pano_width, pano_width // 2)
+        map_x, map_y = plan.sampling_maps(view, 0.0)
+        # the photo is a cut of a panorama; only the part the cut reads is rendered (a
+        # tenth of the rays of a 60-degree photo), which gives the same bytes
+        window = sampled_window(map_x, map_y, pano_width, pano_width // 2)
+        if window is None:
+            image, _ = render_panorama(scene, cam, 0.0, pano_width, pano_width // 2, light)
+            photo = plan.cut_image(image, 0.0, view)
+        else:
+            part = render_window(scene, cam, 0.0, pano_width, pano_width // 2, window, light)
+            photo = cut_window(part, window, map_x, map_y, pano_width)
         return QueryPhoto(spec.name, photo, spec.x, spec.y, spec.height, spec.lat, spec.lng,
                           spec.yaw, spec.pitch, spec.roll, spec.fov, spec.condition,
                           spec.date, spec.occluder is not None)

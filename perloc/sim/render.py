@@ -128,6 +128,24 @@ class Scene:
                                 cv2.resize(self.emission, size, interpolation=cv2.INTER_AREA)))
 
 
+@dataclass(frozen=True)
+class Window:
+    """A part of a ``width`` x ``height`` panorama: the columns ``cols`` (in order, wrapping
+    around the seam) of the rows ``row0 <= r < row1``."""
+
+    cols: np.ndarray
+    row0: int
+    row1: int
+
+    @classmethod
+    def full(cls, width: int, height: int) -> Window:
+        return cls(np.arange(width), 0, height)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.row1 - self.row0, len(self.cols)
+
+
 @dataclass
 class _Buffers:
     rng: np.ndarray  # distance along the ray, inf = nothing
@@ -143,12 +161,19 @@ def _pano_axes(heading: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _cast_walls(walls: Walls, cam: np.ndarray, heading: float, width: int, height: int,
-                with_texture: bool) -> _Buffers:
+                with_texture: bool, window: Window | None = None) -> _Buffers:
+    """The nearest wall along every ray of ``window`` (default: the whole panorama). Each
+    pixel's values are computed from its own ray only, so a window's are the same numbers
+    as the whole panorama's at those pixels."""
+    window = window or Window.full(width, height)
     lam, phi = equirect_angles(width, height)
     tan_phi = np.tan(phi)
     inv_cos_phi = 1.0 / np.cos(phi)
-    buf = _Buffers(np.full((height, width), np.inf), np.full((height, width), -1, np.int32),
-                   np.zeros((height, width), np.float32), np.zeros((height, width), np.float32))
+    shape = window.shape
+    buf = _Buffers(np.full(shape, np.inf), np.full(shape, -1, np.int32),
+                   np.zeros(shape, np.float32), np.zeros(shape, np.float32))
+    where = np.full(width, -1, np.int64)  # a panorama column's place in the window
+    where[window.cols] = np.arange(len(window.cols))
     right, fwd = _pano_axes(heading)
     # endpoints in the panorama frame (horizontal part)
     p0 = np.stack([walls.x0 - cam[0], walls.y0 - cam[1]], -1)
@@ -166,6 +191,8 @@ def _cast_walls(walls: Walls, cam: np.ndarray, heading: float, width: int, heigh
         c_start = math.floor((lo + np.pi) / col_step - 0.5)
         c_end = math.ceil((lo + span + np.pi) / col_step - 0.5)
         cols = np.arange(c_start, c_end + 1) % width
+        if not (where[cols] >= 0).any():
+            continue  # the wall is outside the window
         lam_c = lam[cols]
         # horizontal ray direction in world coordinates for each column
         dx = np.sin(lam_c)[:, None] * right[None, :] + np.cos(lam_c)[:, None] * fwd[None, :]
@@ -184,14 +211,16 @@ def _cast_walls(walls: Walls, cam: np.ndarray, heading: float, width: int, heigh
         near, far = t_h.min(), t_h.max()
         top = max(np.arctan((walls.z1[k] - cam[2]) / near), np.arctan((walls.z1[k] - cam[2]) / far))
         bot = min(np.arctan((walls.z0[k] - cam[2]) / near), np.arctan((walls.z0[k] - cam[2]) / far))
-        r_start = max(0, math.floor((np.pi / 2 - top) / np.pi * height - 0.5))
-        r_end = min(height - 1, math.ceil((np.pi / 2 - bot) / np.pi * height - 0.5))
-        if r_end < r_start:
+        r_start = max(window.row0, math.floor((np.pi / 2 - top) / np.pi * height - 0.5))
+        r_end = min(window.row1 - 1, math.ceil((np.pi / 2 - bot) / np.pi * height - 0.5))
+        inside = where[cols] >= 0
+        if r_end < r_start or not inside.any():
             continue
+        cols, t_h, s = where[cols[inside]], t_h[inside], s[inside]  # window columns now
         rows = np.arange(r_start, r_end + 1)
         z = cam[2] + t_h[None, :] * tan_phi[rows, None]
         rng = t_h[None, :] * inv_cos_phi[rows, None]
-        block = np.ix_(rows, cols)
+        block = np.ix_(rows - window.row0, cols)
         hit = (z >= walls.z0[k]) & (z <= walls.z1[k]) & (rng < buf.rng[block])
         if not hit.any():
             continue
@@ -221,12 +250,54 @@ def render_panorama(scene: Scene, cam: tuple[float, float, float], heading: floa
     ``cam`` is (east, north, height above ground) in metres; ``heading`` the
     compass direction of the image's centre column.
     """
-    lighting = lighting or Lighting()
     cam_arr = np.asarray(cam, dtype=np.float64)
-    buf = _cast_walls(scene.walls, cam_arr, heading, width, height, with_texture=True)
-    image = _shade(scene, buf, cam_arr, heading, width, height, lighting)
+    image = render_window(scene, cam, heading, width, height, Window.full(width, height),
+                          lighting)
     model = depth_model(scene, cam_arr, heading, label_grid)
     return image, model
+
+
+def render_window(scene: Scene, cam: tuple[float, float, float], heading: float, width: int,
+                  height: int, window: Window, lighting: Lighting | None = None) -> np.ndarray:
+    """The pixels of ``window`` (BGR uint8, its shape) of the panorama
+    :func:`render_panorama` draws, byte for byte, at the cost of the window's rays only: a
+    photo of 60 degrees needs a tenth of the sphere."""
+    lighting = lighting or Lighting()
+    cam_arr = np.asarray(cam, dtype=np.float64)
+    buf = _cast_walls(scene.walls, cam_arr, heading, width, height, True, window)
+    return _shade(scene, buf, cam_arr, heading, width, height, lighting, window)
+
+
+def sampled_window(map_x: np.ndarray, map_y: np.ndarray, width: int, height: int,
+                   margin: int = 1) -> Window | None:
+    """The smallest window holding every pixel that bilinear sampling at (``map_x``,
+    ``map_y``) reads, with a margin; None when that is the whole panorama or reaches its
+    first or last row (where ``cv2.BORDER_WRAP`` reads across the pole)."""
+    first = np.floor(map_x).astype(np.int64)  # -1 for the seam's -0.5
+    needed = np.zeros(width, bool)
+    for d in range(-margin, 2 + margin):
+        needed[(first + d) % width] = True
+    row0 = int(np.floor(map_y.min())) - margin
+    row1 = int(np.floor(map_y.max())) + 2 + margin
+    if row0 < 0 or row1 > height or needed.all():
+        return None
+    # the columns form an arc: it starts after the longest run of columns not read
+    cols = np.flatnonzero(needed)
+    gaps = np.diff(np.append(cols, cols[0] + width))
+    k = int(np.argmax(gaps))
+    start = int(cols[(k + 1) % len(cols)])
+    return Window((start + np.arange(width - int(gaps[k]) + 1)) % width, row0, row1)
+
+
+def cut_window(part: np.ndarray, window: Window, map_x: np.ndarray, map_y: np.ndarray,
+               width: int) -> np.ndarray:
+    """``cv2.remap`` of a panorama at (``map_x``, ``map_y``) done on the ``window`` of it
+    that :func:`sampled_window` chose: the same bytes (the maps are shifted by whole
+    pixels, exactly, so OpenCV's fixed-point weights do not change)."""
+    start = float(window.cols[0])
+    local_x = np.mod(map_x.astype(np.float64) - start, width).astype(np.float32)
+    local_y = (map_y.astype(np.float64) - window.row0).astype(np.float32)
+    return cv2.remap(part, local_x, local_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 def range_map(scene: Scene, cam: np.ndarray, heading: float, width: int,
@@ -273,10 +344,12 @@ def depth_model(scene: Scene, cam: np.ndarray, heading: float,
 
 
 def _shade(scene: Scene, buf: _Buffers, cam: np.ndarray, heading: float, width: int,
-           height: int, light: Lighting) -> np.ndarray:
+           height: int, light: Lighting, window: Window) -> np.ndarray:
     lam, phi = equirect_angles(width, height)
+    # the window's angles and ground: from here on every index is the window's
+    lam, phi = lam[window.cols], phi[window.row0:window.row1]
     t = scene.texture_size
-    ground_rng = _ground_range(cam[2], height)
+    ground_rng = _ground_range(cam[2], height)[window.row0:window.row1]
     is_wall = buf.wall >= 0
     is_ground = (ground_rng[:, None] < buf.rng) & np.isfinite(ground_rng)[:, None]
     is_wall &= ~is_ground
@@ -349,7 +422,7 @@ def _shade(scene: Scene, buf: _Buffers, cam: np.ndarray, heading: float, width: 
         colour += lit * np.asarray(light.glow_colour, np.float32) * 0.5
     else:
         colour *= np.concatenate(shade).astype(np.float32)[:, None]
-    image = np.empty((height, width, 3), np.float32)
+    image = np.empty((*window.shape, 3), np.float32)
     image[rows, cols] = colour
     sky = ~is_wall & ~is_ground
     if sky.any():

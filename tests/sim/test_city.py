@@ -2,17 +2,18 @@ from __future__ import annotations
 
 import math
 import re
+from dataclasses import replace
 
 import cv2
 import numpy as np
 import pytest
 from pyproj import Geod
 
-from perloc.collect.cutouts import CutoutPlan, default_views
+from perloc.collect.cutouts import CutoutPlan, View, default_views
 from perloc.collect.depth import decode_depth_payload, encode_depth_payload
 from perloc.collect.streetview import write_photometa
 from perloc.sim.city import CAMERA_HEIGHT, QUERY_CONDITIONS, City, CityConfig
-from perloc.sim.render import range_map
+from perloc.sim.render import range_map, render_panorama, sampled_window
 
 
 def test_same_seed_same_city_byte_for_byte(small_city):
@@ -131,3 +132,31 @@ def test_query_photos_come_from_the_sidewalk_at_unseen_times(small_city):
         assert (lat, lng) == pytest.approx((q.lat, q.lng))
     night = next(q for q in queries if q.condition == "night")
     assert night.image.mean() < queries[1].image.mean()
+
+
+def test_a_query_photo_renders_only_what_its_cut_reads_and_the_same_bytes(small_city):
+    specs = small_city.query_specs(4)
+    specs += [replace(specs[0], yaw=179.9),                # across the panorama's seam
+              replace(specs[1], yaw=-179.5, roll=5.0),
+              replace(specs[2], fov=120.0, pitch=30.0)]
+    width = 1024
+    plan = CutoutPlan(width, width // 2)
+    checked = 0
+    for spec in specs:
+        photo = small_city.render_query(spec, size=(320, 240), pano_width=width).image
+        # the photo as a cut of the whole panorama (what it was before windows)
+        scene = small_city.visible_scene(spec.condition, spec.x, spec.y)
+        if spec.occluder is not None:
+            continue  # its extra wall is render_query's own
+        pano, _ = render_panorama(scene, (spec.x, spec.y, spec.height), 0.0, width,
+                                  width // 2, QUERY_CONDITIONS[spec.condition])
+        view = View(spec.yaw, spec.pitch, spec.fov, 320, 240, spec.roll)
+        assert np.array_equal(photo, plan.cut_image(pano, 0.0, view)), spec.name
+        map_x, map_y = plan.sampling_maps(view, 0.0)
+        window = sampled_window(map_x, map_y, width, width // 2)
+        assert window is not None and window.shape[0] * window.shape[1] < width * width / 4
+        checked += 1
+    assert checked >= 5
+    # a cut that reads the panorama's first row falls back to the whole panorama
+    view = View(0.0, 80.0, 90.0, 320, 240)
+    assert sampled_window(*plan.sampling_maps(view, 0.0), width, width // 2) is None
