@@ -9,6 +9,11 @@ from the cheapest per-pixel work.
 The server's rendering in a pool of processes is measured against one process
 on the same panoramas (bar: 1.8x on 2 cores).
 
+A query photo (640x480, 50-70 degrees) renders only the part of a 2048x1024
+panorama its cut reads; measured against rendering the whole panorama and
+cutting it (what it cost before, the same bytes: checked here), with the JPEG
+encode of the photo as the per-pixel peer.
+
     python benchmarks/bench_render.py [--blocks 10] [--panoramas 8] [--workers 2]
 """
 
@@ -39,6 +44,7 @@ def main() -> None:
     parser.add_argument("--pool-panoramas", type=int, default=8,
                         help="panoramas timed for the server's process pool")
     parser.add_argument("--workers", type=int, default=2, help="render processes")
+    parser.add_argument("--photos", type=int, default=8, help="query photos timed")
     args = parser.parse_args()
     cv2.setNumThreads(1)
     t0 = time.perf_counter()
@@ -70,7 +76,38 @@ def main() -> None:
           f"{'met' if med <= 1.0 else 'NOT met'}")
     print(f"peer: cv2.imencode JPEG of the same image {statistics.median(encode) * 1000:.0f} ms; "
           f"render+depth / encode = {med / statistics.median(encode):.1f}x")
+    query_photos(city, args.photos)
     pool_scaling(city, list(nodes), args.pool_panoramas, args.workers)
+
+
+def query_photos(city: City, n: int) -> None:
+    import numpy as np
+
+    import perloc.sim.city as sim_city
+
+    specs = city.query_specs(n)
+    window, whole, encode, same = [], [], [], 0
+    keep = sim_city.sampled_window
+    for spec in specs:
+        city.scene(spec.condition)  # the lighting's scene is built once, outside the timing
+    for spec in specs:
+        t0 = time.perf_counter()
+        photo = city.render_query(spec, pano_width=2048).image
+        window.append(time.perf_counter() - t0)
+        sim_city.sampled_window = lambda *a, **k: None  # the whole panorama, then the cut
+        try:
+            t0 = time.perf_counter()
+            before = city.render_query(spec, pano_width=2048).image
+            whole.append(time.perf_counter() - t0)
+        finally:
+            sim_city.sampled_window = keep
+        same += bool(np.array_equal(photo, before))
+        encode.append(median_time(lambda p=photo: cv2.imencode(".jpg", p), 3))
+    w, f, e = (statistics.median(t) for t in (window, whole, encode))
+    print(f"query photo 640x480, one core, median of {n}: {w * 1000:.0f} ms from the part of "
+          f"the panorama its cut reads, {f * 1000:.0f} ms from the whole 2048x1024 panorama: "
+          f"{f / w:.1f}x faster, {same} of {n} photos byte-identical; peer cv2.imencode JPEG "
+          f"of the photo {e * 1000:.1f} ms ({w / e:.0f}x)")
 
 
 def pool_scaling(city: City, ids: list[str], n: int, workers: int) -> None:

@@ -124,7 +124,7 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
     for name in encodings:
         method = parse_method(name)
         enc = Encoding.of(dataset, method.name)
-        if not (enc.exists and enc.has_encoder):  # none yet, or pickled by perloc 0.1
+        if not (enc.exists and enc.has_encoder):  # none yet, or pickled by an early perloc
             encode_dataset(dataset, method, sample_images=600, per_image=150)
             enc = Encoding.of(dataset, method.name)
         if not enc.has_queries:

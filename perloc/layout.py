@@ -8,7 +8,8 @@
         queries/                  the same matrix, names and manifest for query photos
       models/<name>/              ``perloc train`` (:mod:`perloc.learn.model`)
         manifest.json  biases.npy  norms.npy  classifiers.npy | coefficients.npz
-        pvalue.npz  negatives.npy  positives.npz
+        pvalue.npz  negatives.npy  positives.npz  positions.npy  latlng.npy
+        confidence.json           ``perloc fit-confidence`` (:mod:`perloc.localize.confidence`)
         encoding/                 the encoding's essentials, so that a moved model loads
     OUT/                          ``perloc evaluate``: results.md  results.csv  ranks/  cache/
 """
@@ -34,7 +35,7 @@ DENSE_MATRIX = "database.npy"
 SPARSE_MATRIX = "database.npz"
 ENCODER_PARAMETERS = "encoder.json"
 ENCODER_ARRAYS = "encoder.npz"
-LEGACY_ENCODER = "model.pkl"  # perloc 0.1 pickled its encoders: refused, never unpickled
+LEGACY_ENCODER = "model.pkl"  # early perloc pickled its encoders: refused, never unpickled
 QUERIES = "queries"
 
 # a model

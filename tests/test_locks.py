@@ -84,18 +84,19 @@ def test_reentrant_in_one_process_and_clears_a_killed_writers_temporary_files(tm
     ["encode", "{dataset}", "--method", "fv128"],
     ["train", "{dataset}", "--encoding", "fv128", "-o", "{model}"],
     ["evaluate", "{model}", "--queries", "{queries}", "-o", "{evaluation}"],
+    ["fit-confidence", "{model}", "{queries}"],
 ])
 def test_cli_step_refuses_a_folder_being_written(command, city_dataset, tmp_path, capsys):
     model = tmp_path / "model"
     evaluation = tmp_path / "evaluation"
     train_args = ["train", str(city_dataset), "--encoding", "fv128", "-o", str(model),
                   "--negatives", "40", "--negative-radius", "40", "--no-pvalue"]
-    if command[0] == "evaluate":
+    if command[0] in ("evaluate", "fit-confidence"):
         assert main(train_args) == 0
     args = [a.format(dataset=city_dataset, model=model, evaluation=evaluation,
                      queries=city_dataset.parent / "city" / "queries.csv") for a in command]
     target = {"features": city_dataset, "encode": city_dataset / "encodings" / "fv128",
-              "train": model, "evaluate": evaluation}[command[0]]
+              "train": model, "evaluate": evaluation, "fit-confidence": model}[command[0]]
     before = _digest(city_dataset)
     holder = _hold(target)
     try:

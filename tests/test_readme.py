@@ -21,11 +21,13 @@ def library_examples() -> list[str]:
 def test_readme_library_section_runs_as_written(city_dataset, tmp_path, monkeypatch, capsys):
     examples = library_examples()
     assert len(examples) >= 2
-    # a copy laid out as make demo's output: the examples encode, which must not touch the
-    # session's shared dataset
+    # a copy laid out as make demo's output (its encodings, not its models): the examples
+    # encode and train, which must not touch the session's shared dataset
     demo = tmp_path / "demo_output"
     shutil.copytree(city_dataset, demo / "dataset",
-                    ignore=shutil.ignore_patterns("encodings", "models", "evaluation"))
+                    ignore=shutil.ignore_patterns("models", "evaluation", ".perloc.lock"))
+    fv128 = demo / "dataset" / "encodings" / "fv128"
+    before = sorted((f.name, f.stat().st_mtime_ns) for f in fv128.rglob("*"))
     shutil.copytree(city_dataset.parent / "city", demo / "city",
                     ignore=shutil.ignore_patterns("cache"))
     # make demo's tuning photos (for the localization example), fewer
@@ -43,3 +45,5 @@ def test_readme_library_section_runs_as_written(city_dataset, tmp_path, monkeypa
     assert all(float(r[3]) > 30 for r in recalls), printed
     # the localization example answers one photo
     assert re.search(r"^(known|unknown) ", printed, flags=re.M), printed
+    # the examples leave the demo's own encodings as they were
+    assert sorted((f.name, f.stat().st_mtime_ns) for f in fv128.rglob("*")) == before

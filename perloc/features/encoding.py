@@ -12,8 +12,8 @@
 
 Encoders are stored as arrays and JSON and loaded with ``allow_pickle=False``:
 opening an encoding someone shared cannot run code. Encodings written by
-perloc 0.1 (a pickled ``model.pkl``) are refused with a message that says how
-to re-encode; the pickle is never opened.
+early perloc versions (a pickled ``model.pkl``) are refused with a message that says
+how to re-encode; the pickle is never opened.
 """
 
 from __future__ import annotations
@@ -114,8 +114,8 @@ def load_encoder(folder: str | Path) -> ImageEncoder:
     if not params_file.is_file():
         if (folder / LEGACY_ENCODER).is_file():
             raise EncodeError(
-                f"{folder}: the encoder is a pickle ({LEGACY_ENCODER}, perloc 0.1), which perloc "
-                "no longer opens because loading a pickle can run code; re-encode with "
+                f"{folder}: the encoder is a pickle ({LEGACY_ENCODER}, an early perloc's), which "
+                "perloc no longer opens because loading a pickle can run code; re-encode with "
                 f"'perloc encode {folder.parent.parent} --method {folder.name}'")
         raise EncodeError(f"{folder}: no {ENCODER_PARAMETERS}; run 'perloc encode' first")
     try:

@@ -21,6 +21,7 @@ from perloc.localize.localizer import (
     LocalizeError,
     Localizer,
 )
+from perloc.locks import writing
 from perloc.parallel import Runner, local_runner
 
 _WORKER_LOCALIZERS: dict[tuple, Localizer] = {}
@@ -145,6 +146,11 @@ def fit_confidence(localizer: Localizer, queries_csv: str | Path, runner: Runner
                    save: bool = True) -> ConfidenceMap:
     """Localize the tuning queries, fit the map of evidence to P(right), store it in the
     model folder (``confidence.json``) with what it was fitted on."""
+    if save:  # it writes into the model folder: one writer at a time, refused at once
+        with writing(localizer.model.folder, "perloc fit-confidence"):
+            fitted = fit_confidence(localizer, queries_csv, runner, n_workers, progress, False)
+            fitted.save(localizer.model.folder / CONFIDENCE_FILE)
+            return fitted
     rows = read_query_table(queries_csv)
     plain = localizer.with_config()
     plain.confidence, plain._threshold = None, None
@@ -163,7 +169,4 @@ def fit_confidence(localizer: Localizer, queries_csv: str | Path, runner: Runner
                  "model_checksum": localizer.model_checksum,
                  "correct_radius": localizer.config.correct_radius,
                  "config": json.loads(_config_to_json(localizer.config))}
-    m = ConfidenceMap(fitted_on=fitted_on, radius=radius).fit(X, right)
-    if save:
-        m.save(localizer.model.folder / CONFIDENCE_FILE)
-    return m
+    return ConfidenceMap(fitted_on=fitted_on, radius=radius).fit(X, right)

@@ -168,7 +168,7 @@ def _utm_of(lat: float, lng: float) -> tuple[int, bool]:
 class Localizer:
     """A trained model with its dataset's features and depth, loaded once.
 
-    >>> loc = Localizer("demo_output/models/fv128")
+    >>> loc = Localizer("demo_output/dataset/models/fv128")
     >>> answer = loc.localize(cv2.imread("photo.jpg"))
     >>> answer.lat, answer.lng, answer.heading, answer.probability, answer.verdict
     """

@@ -61,7 +61,7 @@ def test_a_pickle_in_place_of_the_encoder_is_never_executed(tmp_path):
     folder = tmp_path / "dataset" / "encodings" / "fv128"
     folder.mkdir(parents=True)
     payload = pickle.dumps(_Exploit(marker))
-    # an encoding of perloc 0.1: the pickled model.pkl is refused with the way out
+    # an encoding of an early perloc: the pickled model.pkl is refused with the way out
     (folder / "model.pkl").write_bytes(payload)
     with pytest.raises(EncodeError, match="re-encode with 'perloc encode"):
         load_encoder(folder)
