@@ -174,6 +174,8 @@ def _cast_walls(walls: Walls, cam: np.ndarray, heading: float, width: int, heigh
                    np.zeros(shape, np.float32), np.zeros(shape, np.float32))
     where = np.full(width, -1, np.int64)  # a panorama column's place in the window
     where[window.cols] = np.arange(len(window.cols))
+    whole = window.row0 == 0 and window.row1 == height and \
+        bool(np.array_equal(window.cols, np.arange(width)))  # no column to map
     right, fwd = _pano_axes(heading)
     # endpoints in the panorama frame (horizontal part)
     p0 = np.stack([walls.x0 - cam[0], walls.y0 - cam[1]], -1)
@@ -191,7 +193,7 @@ def _cast_walls(walls: Walls, cam: np.ndarray, heading: float, width: int, heigh
         c_start = math.floor((lo + np.pi) / col_step - 0.5)
         c_end = math.ceil((lo + span + np.pi) / col_step - 0.5)
         cols = np.arange(c_start, c_end + 1) % width
-        if not (where[cols] >= 0).any():
+        if not whole and not (where[cols] >= 0).any():
             continue  # the wall is outside the window
         lam_c = lam[cols]
         # horizontal ray direction in world coordinates for each column
@@ -213,10 +215,13 @@ def _cast_walls(walls: Walls, cam: np.ndarray, heading: float, width: int, heigh
         bot = min(np.arctan((walls.z0[k] - cam[2]) / near), np.arctan((walls.z0[k] - cam[2]) / far))
         r_start = max(window.row0, math.floor((np.pi / 2 - top) / np.pi * height - 0.5))
         r_end = min(window.row1 - 1, math.ceil((np.pi / 2 - bot) / np.pi * height - 0.5))
-        inside = where[cols] >= 0
-        if r_end < r_start or not inside.any():
+        if r_end < r_start:
             continue
-        cols, t_h, s = where[cols[inside]], t_h[inside], s[inside]  # window columns now
+        if not whole:
+            inside = where[cols] >= 0
+            if not inside.any():
+                continue
+            cols, t_h, s = where[cols[inside]], t_h[inside], s[inside]  # window columns now
         rows = np.arange(r_start, r_end + 1)
         z = cam[2] + t_h[None, :] * tan_phi[rows, None]
         rng = t_h[None, :] * inv_cos_phi[rows, None]
