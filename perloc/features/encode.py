@@ -74,7 +74,8 @@ def encode_dataset(dataset: str | Path, method: ImageEncoder, features: str | Pa
             sample = _sample_descriptors(store, names, sample_images, per_image, seed)
             with tqdm(total=len(names), desc=f"encode {method.name}", unit="img",
                       disable=not progress) as bar:
-                matrix = method.fit_encode(sample, _DescriptorLists(store, names, bar))
+                matrix = method.fit_encode(sample, _DescriptorLists(store, names, bar),
+                                           progress=progress)
             method.sift_ = store.config
         encoding = Encoding.of(dataset, method.name).write(
             method, matrix, names, missing_features=len(missing),

@@ -63,9 +63,11 @@ class ImageEncoder(ABC):
         return None
 
     @abstractmethod
-    def fit_encode(self, sample: np.ndarray, descriptor_lists: Iterable[np.ndarray]) -> Matrix:
+    def fit_encode(self, sample: np.ndarray, descriptor_lists: Iterable[np.ndarray],
+                   progress: bool = False) -> Matrix:
         """Learn from ``sample`` (stacked descriptors) and the database images' descriptor
-        lists, and return the database matrix (one row per list)."""
+        lists, and return the database matrix (one row per list); ``progress`` shows a bar
+        for a long fit (a large vocabulary's k-means)."""
 
     def fit(self, sample: np.ndarray, descriptor_lists: Iterable[np.ndarray]) -> ImageEncoder:
         self.fit_encode(sample, descriptor_lists)
@@ -113,9 +115,9 @@ class BowImageEncoder(ImageEncoder):
             return cls(int(m.group(1)) * (1000 if m.group(2) else 1))
         return cls(words or 1000) if text == "bow" else None
 
-    def fit_encode(self, sample: np.ndarray, descriptor_lists: Iterable[np.ndarray]
-                   ) -> sp.csr_matrix:
-        vocabulary = Vocabulary(self.words, seed=self.seed).fit(sample)
+    def fit_encode(self, sample: np.ndarray, descriptor_lists: Iterable[np.ndarray],
+                   progress: bool = False) -> sp.csr_matrix:
+        vocabulary = Vocabulary(self.words, seed=self.seed, progress=progress).fit(sample)
         words = [vocabulary.assign(d) for d in descriptor_lists]
         self.bow_ = BowEncoder(vocabulary).fit(words)
         return self.bow_.transform(words)
@@ -161,8 +163,8 @@ class FisherImageEncoder(ImageEncoder):
             return cls(int(m.group(1)))
         return cls(dim or 128) if text == "fv" else None
 
-    def fit_encode(self, sample: np.ndarray, descriptor_lists: Iterable[np.ndarray]
-                   ) -> np.ndarray:
+    def fit_encode(self, sample: np.ndarray, descriptor_lists: Iterable[np.ndarray],
+                   progress: bool = False) -> np.ndarray:
         self.fisher_ = FisherEncoder(seed=self.seed).fit(sample)
         raw = _stack_rows(self.fisher_.transform_one, descriptor_lists)
         self.projection_ = FisherProjection(self.dim, seed=self.seed).fit(raw)
@@ -220,7 +222,7 @@ class ImportedDescriptors(ImageEncoder):
     def name(self) -> str:
         return self.label
 
-    def fit_encode(self, sample, descriptor_lists) -> np.ndarray:
+    def fit_encode(self, sample, descriptor_lists, progress: bool = False) -> np.ndarray:
         raise EncodeError(f"{self.label}: imported descriptors are not fitted; import them with "
                           "'perloc encode DATASET --import FILE'")
 

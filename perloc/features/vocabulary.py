@@ -11,10 +11,12 @@ descriptors at ``nprobe=4``, 12x faster than exhaustive search.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import faiss
 import numpy as np
+from tqdm import tqdm
 
 from perloc.errors import PerlocError
 
@@ -34,6 +36,7 @@ class Vocabulary:
     seed: int = 0
     nprobe: int = 4
     n_threads: int | None = None
+    progress: bool = False  # a bar of the k-means iterations (100k words: 45 s each)
 
     def fit(self, descriptors: np.ndarray) -> Vocabulary:
         x = np.ascontiguousarray(descriptors, dtype=np.float32)
@@ -57,10 +60,15 @@ class Vocabulary:
             index.hnsw.efSearch = 16
         else:
             index = faiss.IndexFlatL2(d)
-        clus.train(x, index)
+        _train(clus, x, index, self.n_iter, f"vocabulary of {self.n_words} words"
+               if self.progress else None)
         self.centroids_ = faiss.vector_to_array(clus.centroids).reshape(self.n_words, d).copy()
-        self.inertia_ = float(self.inertia(x))
         self._index = None
+        # The inertia of the assignment the encodings use: exact below APPROXIMATE_FROM,
+        # through the IVF index above (7% above exact at 4096 real words, see the tests). The
+        # exhaustive search of inertia() took minutes at 100k words and 1.6M descriptors.
+        dist, _ = self._build_index().search(x, 1)
+        self.inertia_ = float(dist.sum())
         return self
 
     def _build_index(self):
@@ -102,3 +110,32 @@ class Vocabulary:
         state = dict(self.__dict__)
         state.pop("_index", None)
         return state
+
+
+def _train(clus: faiss.Clustering, x: np.ndarray, index: faiss.Index, n_iter: int,
+           bar_label: str | None) -> None:
+    """``clus.train(x, index)``; with a label, under a bar of its iterations. faiss has no
+    callback, but it releases the GIL while it trains: a thread trains and this one reads the
+    number of iterations done (a read racing faiss' append may be off; it is only shown when
+    it lies between the bar's count and ``n_iter``)."""
+    if bar_label is None:
+        clus.train(x, index)
+        return
+    failure: list[BaseException] = []
+
+    def train() -> None:
+        try:
+            clus.train(x, index)
+        except BaseException as e:  # re-raised in the calling thread
+            failure.append(e)
+
+    worker = threading.Thread(target=train, name="faiss k-means", daemon=True)
+    with tqdm(total=n_iter, desc=bar_label, unit="iteration") as bar:
+        worker.start()
+        while worker.is_alive():
+            worker.join(1.0)
+            done = int(clus.iteration_stats.size())
+            if bar.n < done <= n_iter:
+                bar.update(done - bar.n)
+    if failure:
+        raise failure[0]

@@ -27,7 +27,11 @@ def test_approximate_kmeans_inertia_within_2_percent_of_exact(real_descriptors):
     exact = KMeans(64, n_init=1, random_state=0, max_iter=300).fit(x)
     assert ours.inertia_ <= exact.inertia_ * 1.02
     # from 4096 words on, assignment is approximate (IVF)
-    big = Vocabulary(4096, n_iter=5).fit(np.concatenate(real_descriptors))
+    everything = np.concatenate(real_descriptors)
+    big = Vocabulary(4096, n_iter=5).fit(everything)
+    # its inertia is that of the approximate assignment: not below the exact, and close to it
+    exact_inertia = big.inertia(everything)
+    assert exact_inertia <= big.inertia_ <= 1.1 * exact_inertia  # measured: 7% above
     words = big.assign(x[:2000])
     import faiss
 
@@ -35,6 +39,17 @@ def test_approximate_kmeans_inertia_within_2_percent_of_exact(real_descriptors):
     flat.add(big.centroids_)
     exact_words = flat.search(x[:2000], 1)[1][:, 0]
     assert (words == exact_words).mean() > 0.9
+
+
+def test_kmeans_under_a_progress_bar_counts_its_iterations_and_learns_the_same(capsys):
+    x = np.random.default_rng(1).normal(size=(60_000, 32)).astype(np.float32)
+    quiet = Vocabulary(4096, n_iter=4, seed=3).fit(x)
+    capsys.readouterr()
+    shown = Vocabulary(4096, n_iter=4, seed=3, progress=True).fit(x)
+    bar = capsys.readouterr().err.replace("\r", "\n")
+    assert "vocabulary of 4096 words" in bar and "4/4" in bar
+    assert np.array_equal(quiet.centroids_, shown.centroids_)
+    assert quiet.inertia_ == shown.inertia_
 
 
 def test_tfidf_inverted_file_matches_a_dense_reference():
