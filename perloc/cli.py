@@ -292,8 +292,8 @@ def _cmd_query(args: argparse.Namespace) -> int:
 
 
 def _localizer(args: argparse.Namespace):
+    from perloc.features.matching import MatchConfig
     from perloc.localize.localizer import LocalizeConfig, Localizer
-    from perloc.localize.matching import MatchConfig
     from perloc.localize.pose import PoseConfig
 
     config = LocalizeConfig(shortlist=args.shortlist, calibration=args.calibration,

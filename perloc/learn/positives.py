@@ -2,7 +2,8 @@
 
 An edge joins two database images within ``radius`` metres of each other; its
 score is the number of rootSIFT matches (nearest neighbour with Lowe's ratio
-test) that are inliers of a fundamental matrix fitted by RANSAC (OpenCV).
+test, faiss) that are inliers of a fundamental matrix fitted by RANSAC (OpenCV):
+:mod:`perloc.features.matching`.
 Edges with fewer than ``min_matches`` are dropped; each image
 takes up to ``max_extra`` of its best remaining neighbours as extra positives.
 Only the ``candidates`` most similar images within the radius are verified:
@@ -15,9 +16,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
+from perloc.features.matching import MatchConfig, fundamental_inliers, match_descriptors
 from perloc.features.store import FeatureStore
 from perloc.io import write_npz
 from perloc.learn.negatives import far_mask, similarities
@@ -43,23 +44,10 @@ def verified_matches(kp1: np.ndarray, d1: np.ndarray, kp2: np.ndarray, d2: np.nd
     """Number of ratio-test matches that are RANSAC inliers of a fundamental matrix."""
     if len(d1) < 8 or len(d2) < 8:
         return 0
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    pairs = matcher.knnMatch(d1.astype(np.float32), d2.astype(np.float32), k=2)
-    good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < config.ratio * m[1].distance]
-    # a fundamental matrix fits any 8 matches exactly, so 8 or fewer verify nothing
-    if len(good) <= 8:
-        return 0
-    p1 = kp1[[m.queryIdx for m in good], :2].astype(np.float64)
-    p2 = kp2[[m.trainIdx for m in good], :2].astype(np.float64)
-    cv2.setRNGSeed(0)  # the same pair gives the same count on any worker
-    try:
-        fundamental, mask = cv2.findFundamentalMat(p1, p2, cv2.FM_RANSAC, config.ransac_px,
-                                                   0.999, 2000)
-    except cv2.error:  # degenerate point sets (all collinear, repeated points)
-        return 0
-    if fundamental is None or mask is None:  # no model found: the mask is not written to
-        return 0
-    return int(np.count_nonzero(mask == 1))
+    matches = match_descriptors(d1, d2, MatchConfig(ratio=config.ratio, mutual=False))
+    inliers = fundamental_inliers(kp1[matches[:, 0], :2], kp2[matches[:, 1], :2],
+                                  config.ransac_px, seed=0)
+    return 0 if inliers is None else int(np.count_nonzero(inliers))
 
 
 def candidate_pairs(matrix, positions: np.ndarray, config: PositiveConfig) -> np.ndarray:

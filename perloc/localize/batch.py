@@ -62,7 +62,7 @@ def _config_to_json(config: LocalizeConfig) -> str:
 
 
 def _config_from_json(text: str) -> LocalizeConfig:
-    from perloc.localize.matching import MatchConfig
+    from perloc.features.matching import MatchConfig
     from perloc.localize.pose import PoseConfig
 
     d = json.loads(text)

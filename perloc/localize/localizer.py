@@ -30,6 +30,7 @@ from threadpoolctl import threadpool_limits
 
 from perloc.collect.naming import from_utm, utm_zone
 from perloc.errors import PerlocError
+from perloc.features.matching import MatchConfig, match_descriptors
 from perloc.features.sift import SiftConfig, extract
 from perloc.features.store import FeatureStore, FeatureStoreError
 from perloc.io import file_digest
@@ -41,7 +42,6 @@ from perloc.localize.confidence import (
     evidence_vector,
 )
 from perloc.localize.geometry import DatasetGeometry, GeometryError
-from perloc.localize.matching import MatchConfig, match_descriptors
 from perloc.localize.pose import Pose, PoseConfig, estimate_pose, verify_2d
 
 UNKNOWN, KNOWN = "unknown", "known"

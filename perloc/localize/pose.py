@@ -15,6 +15,8 @@ import cv2
 import numpy as np
 import pycolmap
 
+from perloc.features.matching import fundamental_inliers
+
 
 @dataclass(frozen=True)
 class PoseConfig:
@@ -106,15 +108,7 @@ def verify_2d(query_xy: np.ndarray, database_xy: np.ndarray,
               max_error: float = 4.0, min_inliers: int = 12) -> np.ndarray | None:
     """Inlier mask of 2D-2D matches under one fundamental matrix (OpenCV USAC MAGSAC++),
     for views without depth; None when too few agree."""
-    if len(query_xy) < max(8, min_inliers):
+    if len(query_xy) < min_inliers:
         return None
-    try:
-        fundamental, mask = cv2.findFundamentalMat(
-            np.asarray(query_xy, np.float64), np.asarray(database_xy, np.float64),
-            cv2.USAC_MAGSAC, max_error, 0.999, 2000)
-    except cv2.error:  # USAC asserts on degenerate samples (e.g. repeated keypoints)
-        return None
-    if fundamental is None or mask is None:  # no model: OpenCV leaves the mask unwritten
-        return None
-    inliers = mask.ravel() == 1
-    return inliers if inliers.sum() >= min_inliers else None
+    inliers = fundamental_inliers(query_xy, database_xy, max_error, cv2.USAC_MAGSAC)
+    return inliers if inliers is not None and inliers.sum() >= min_inliers else None
