@@ -66,7 +66,7 @@ from perloc.learn.positives import (
     save_graph,
     verify_batch,
 )
-from perloc.learn.svm import ExemplarSVM, Problems, dual_coefficients, gram_factors
+from perloc.learn.svm import ExemplarSVM, Problems, dual_coefficients, factor_norms, gram_factors
 from perloc.locks import writing
 from perloc.parallel import Runner, local_runner
 
@@ -139,8 +139,8 @@ def svm_chunk(matrix, examples: np.ndarray, labels: np.ndarray, C1: float, C2: f
         svm = ExemplarSVM(C1, C2, loss=loss).fit(matrix, Problems(examples, labels))
         coef = svm.alpha_ * labels  # alpha_i y_i
         if sp.issparse(matrix):
-            z = gram_factors(matrix, examples)  # ||w||^2 = ||Z^T (alpha y)||^2
-            norms = np.linalg.norm(np.einsum("bnr,bn->br", z, coef), axis=1)
+            norms = svm.norms_ if svm.norms_ is not None else \
+                factor_norms(gram_factors(matrix, examples), coef)
             w = None
         else:  # dense: keep w itself, N x d is the compact form
             safe = np.where(examples >= 0, examples, 0)
@@ -166,11 +166,16 @@ def mine_positives(database: Database, config: PositiveConfig | None = None,
                          f"'perloc features {database.dataset}' or pass --no-positives")
     features = database.dataset / FEATURES
     pairs = candidate_pairs(database.matrix, database.positions, config)
-    batches = [pairs[i:i + 64] for i in range(0, len(pairs), 64)]
+    args = []
+    for i in range(0, len(pairs), 64):
+        # each task carries the names of its own images only: with the whole list (26k
+        # names, 2.8 MB pickled) in each of 2,513 tasks, the client held 7 GB at 8x8 blocks
+        used, local = np.unique(pairs[i:i + 64], return_inverse=True)
+        args.append((str(features), [database.names[j] for j in used],
+                     local.reshape(-1, 2), config))
     runner, own = local_runner(runner)
     try:
-        counts = runner.map(verify_batch, [(str(features), database.names, b, config)
-                                           for b in batches], "verify positives", progress)
+        counts = runner.map(verify_batch, args, "verify positives", progress)
     finally:
         if own:
             runner.close()

@@ -149,3 +149,13 @@ def test_bad_parameters_are_refused():
     assert err.value.field == "C1"  # the error names the field (the CLI names its flag)
     with pytest.raises(ConfigError, match="loss"):
         ExemplarSVM(1.0, 1.0, loss="log").fit(x, _problems(50, 1, 11))
+
+
+def test_norms_kept_from_the_fit_are_those_of_the_explicit_weights():
+    x = _database("sparse")
+    problems = _problems(x.shape[0], 20, 60, positives=2)
+    svm = ExemplarSVM(1.0, 0.1).fit(x, problems)
+    w = (x.T @ svm.coefficients(x.shape[0])).toarray()  # d x problems, W = X^T A
+    assert svm.norms_.shape == (20,)
+    np.testing.assert_allclose(svm.norms_, np.linalg.norm(w, axis=0), rtol=1e-6)
+    assert ExemplarSVM(1.0, 0.1, loss="hinge").fit(x, problems).norms_ is None
