@@ -7,3 +7,7 @@ recognition".
 """
 
 __version__ = "0.1.0"
+
+from perloc.watchdog import leave_interrupts_to_parent as _leave_interrupts_to_parent
+
+_leave_interrupts_to_parent()  # in a worker process perloc spawned: the parent handles Ctrl-C

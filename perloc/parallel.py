@@ -12,6 +12,7 @@ import ast
 import logging
 import os
 import sys
+import time
 from collections.abc import Callable
 from functools import lru_cache
 from typing import Any
@@ -98,10 +99,24 @@ def make_client(scheduler: str | None = None, n_workers: int | None = None):
     # worker processes exit with this one (their nannies live in it), even after kill -9
     preload = {} if where else {"preload": [PRELOAD]}
     os.environ[PARENT_ENV] = str(os.getpid())  # spawned workers inherit the environment
-    cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1, threads_per_worker=1,
-                           processes=not where, dashboard_address=None,
+    # The scheduler first, then the workers: a Ctrl-C while they start finds a cluster
+    # this function holds, and can close. No dashboard, and the scheduler's HTTP server
+    # (health, metrics) on a free loopback port, not 8787: two perloc jobs at once would
+    # warn that the port is taken.
+    cluster = LocalCluster(n_workers=0, threads_per_worker=1, processes=not where,
+                           dashboard_address=None,
+                           scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
                            silence_logs=logging.CRITICAL, **preload)
-    return Client(cluster), cluster
+    client = None
+    try:
+        client = Client(cluster)
+        workers = n_workers or os.cpu_count() or 1
+        cluster.scale(workers)
+        client.wait_for_workers(workers)
+    except BaseException:
+        close_client(client, cluster)
+        raise
+    return client, cluster
 
 
 def close_client(client, cluster) -> None:
@@ -110,11 +125,26 @@ def close_client(client, cluster) -> None:
     level = quiet.level
     quiet.setLevel(logging.CRITICAL)
     try:
-        client.close()
+        if client is not None:
+            client.close()
         if cluster is not None:
-            cluster.close()
+            _close_cluster(cluster)
     finally:
         quiet.setLevel(level)
+
+
+def _close_cluster(cluster, patience: float = 60.0) -> None:
+    # distributed refuses (AssertionError) to close a cluster whose workers are still
+    # starting, as after a Ctrl-C in make_client: wait for them to come up, then close
+    deadline = time.monotonic() + patience
+    while True:
+        try:
+            cluster.close()
+            return
+        except AssertionError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
 
 
 class Runner:

@@ -1,13 +1,21 @@
-"""Worker processes end with the process that started them.
+"""Worker processes end with the process that started them, and leave Ctrl-C to it.
 
 A ``kill -9`` of a perloc step must not leave its Dask workers or render processes
 running on without it (they would go on burning CPU on tasks nobody collects). Each
 such process watches its parent and exits as soon as it has been re-parented.
+
+A Ctrl-C reaches every process of the terminal's process group: workers included.
+Each would end with a traceback of its own (half-way through its imports, or from its
+event loop) and a cluster being closed would assert on a worker that died starting.
+So a worker process ignores SIGINT from its first import of perloc, and the process
+that started it, which alone handles the interrupt, shuts it down.
 """
 
 from __future__ import annotations
 
 import os
+import signal
+import sys
 import threading
 import time
 
@@ -36,3 +44,18 @@ def exit_with_parent(parent: int | None = None, interval: float = 0.5) -> None:
 def dask_setup(*_args) -> None:
     """Dask's preload hook: runs in every worker process at start."""
     exit_with_parent(int(os.environ.get(PARENT_ENV, 0)) or None)
+
+
+def leave_interrupts_to_parent() -> bool:
+    """Ignore SIGINT if this process is a worker a perloc process spawned (a
+    multiprocessing child whose parent set ``PERLOC_PARENT_PID`` to its own pid).
+
+    Called when perloc is first imported, which in a spawned worker is early: while
+    multiprocessing re-imports the parent's main module. True if it ignores SIGINT."""
+    spawned = "--multiprocessing-fork" in getattr(sys, "orig_argv", ())
+    if not spawned or os.environ.get(PARENT_ENV) != str(os.getppid()):
+        return False
+    if threading.current_thread() is not threading.main_thread():
+        return False
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return True

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -152,6 +153,70 @@ def test_worker_processes_end_with_a_killed_parent(tmp_path):
     finally:
         proc.kill()
         proc.wait()
+    deadline = time.time() + 10
+    while time.time() < deadline and any(Path(f"/proc/{p}").exists() for p in tree):
+        time.sleep(0.1)
+    assert not [p for p in tree if Path(f"/proc/{p}").exists()]
+
+
+INTERRUPTED_WHILE_STARTING = """
+import sys, time
+from perloc.parallel import make_client
+if __name__ == "__main__":
+    try:
+        client, cluster = make_client(n_workers=2)
+        print("started", flush=True)
+        time.sleep(600)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        sys.exit(130)
+"""
+
+
+def _ignores_sigint(pid: int) -> bool:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    ignored = int(next(line.split()[1] for line in status.splitlines()
+                       if line.startswith("SigIgn:")), 16)
+    return bool(ignored & (1 << (signal.SIGINT - 1)))
+
+
+def _spawned(pid: int) -> list[int]:
+    return [k for k in _process_tree(pid)
+            if b"--multiprocessing-fork" in Path(f"/proc/{k}/cmdline").read_bytes()]
+
+
+@pytest.mark.parametrize("moment", ["workers starting", "workers running"])
+def test_ctrl_c_to_the_whole_group_while_workers_start_ends_in_one_line(moment, tmp_path):
+    """A terminal's Ctrl-C goes to every process of its group. Workers half-way through
+    their start must neither print tracebacks nor make the cluster's close assert."""
+    script = tmp_path / "start.py"
+    script.write_text(INTERRUPTED_WHILE_STARTING)
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        deadline = time.time() + 60
+        if moment == "workers running":
+            assert proc.stdout.readline() == "started\n"
+        else:  # both workers exist and have imported perloc, but are not up yet
+            while time.time() < deadline:
+                workers = _spawned(proc.pid)
+                if len(workers) == 2 and all(_ignores_sigint(w) for w in workers):
+                    break
+                time.sleep(0.01)
+            assert len(workers) == 2, "the workers never started ignoring SIGINT"
+        tree = _process_tree(proc.pid)
+        os.killpg(proc.pid, signal.SIGINT)
+        out, err = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert err.splitlines() == ["interrupted"], err
     deadline = time.time() + 10
     while time.time() < deadline and any(Path(f"/proc/{p}").exists() for p in tree):
         time.sleep(0.1)

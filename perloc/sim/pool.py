@@ -16,7 +16,7 @@ import cv2
 
 from perloc.parallel import warn_if_unguarded
 from perloc.sim.city import City, CityConfig
-from perloc.watchdog import exit_with_parent
+from perloc.watchdog import PARENT_ENV, exit_with_parent
 
 _WORKER_CITY: City | None = None
 
@@ -43,6 +43,7 @@ def city_pool(config: CityConfig, workers: int) -> Executor:
     """
     if warn_if_unguarded("render processes"):
         return ThreadPoolExecutor(1, initializer=_start_worker, initargs=(config.to_json(),))
+    os.environ[PARENT_ENV] = str(os.getpid())  # they leave Ctrl-C to this process
     return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                initializer=_start_worker,
                                initargs=(config.to_json(), os.getpid()))
