@@ -249,7 +249,7 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
                               scheduler=config.scheduler, n_workers=config.workers,
                               progress=progress)
                 manifest = json.loads((model / "manifest.json").read_text())
-                return {"timings": manifest.get("timings", {})}
+                return {"timings": manifest.get("timings_s", {})}
             return work
 
         def evaluate() -> dict:
@@ -335,7 +335,8 @@ def scale_table(runs: dict[str, dict]) -> str:
     """The stages' time and peak memory per size, and how they grow from the first size to
     the last (Markdown)."""
     labels = list(runs)
-    stages = list(next(iter(runs.values()))["stages"])
+    # stages.json keeps its keys sorted; the table lists them in the order they run
+    stages = sorted({s for run in runs.values() for s in run["stages"]}, key=_pipeline_order)
     views = [runs[s]["stages"].get("crawl with history and cut-outs", {}).get("notes", {})
              .get("views", "?") for s in labels]
     head = ["stage"] + [f"{lab} ({v} views): time, peak RSS" for lab, v in zip(labels, views,
@@ -367,6 +368,14 @@ def scale_table(runs: dict[str, dict]) -> str:
     lines.append("| **total** | " + " | ".join(_duration(t) for t in total)
                  + (" | |" if len(labels) > 1 else " |"))
     return "\n".join(lines) + "\n"
+
+
+PIPELINE = ("city", "crawl", "features", "encode", "train", "evaluate", "1 worker")
+
+
+def _pipeline_order(stage: str) -> tuple[int, str]:
+    first = next((i for i, p in enumerate(PIPELINE) if stage.startswith(p)), len(PIPELINE))
+    return first, stage
 
 
 def _duration(seconds: float) -> str:

@@ -42,6 +42,21 @@ def test_an_interrupted_stage_adds_its_earlier_time(tmp_path):
     assert "| features | 40 s" in table
 
 
+def test_the_table_lists_stages_in_the_order_they_run_and_their_growth(tmp_path):
+    def run(seconds: float) -> dict:
+        names = ["city and query photos", "crawl with history and cut-outs",
+                 "features (rootSIFT, Dask)", "encode bow100k", "encode fv128",
+                 "train bow100k", "evaluate", "1 worker = 2 workers"]
+        stages = {n: {"status": "done", "seconds": seconds, "peak_rss": 2**30} for n in names}
+        return {"stages": dict(sorted(stages.items()))}  # as stages.json stores them
+    table = scale_table({"3x4": run(60.0), "8x8": run(300.0)})
+    rows = [line.split(" | ")[0].lstrip("| ") for line in table.splitlines()[2:]]
+    assert rows == ["city and query photos", "crawl with history and cut-outs",
+                    "features (rootSIFT, Dask)", "encode bow100k", "encode fv128",
+                    "train bow100k", "evaluate", "1 worker = 2 workers", "**total**"]
+    assert "| 1 min 00 s, 1.00 GiB | 5 min 00 s, 1.00 GiB | x5.0, x1.0 |" in table
+
+
 def test_tiny_scale_run_every_stage(tmp_path, capsys):
     out = tmp_path / "scale"
     assert main(["scale", "--tiny", "-o", str(out)]) == 0
