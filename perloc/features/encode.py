@@ -40,13 +40,17 @@ def _sample_descriptors(store: FeatureStore, names: list[str], n_images: int,
 
 
 class _DescriptorLists:
-    """The descriptors of ``names``, read lazily in order, with a progress bar."""
+    """The descriptors of ``names``, read lazily: in order with a progress bar, or one by
+    index."""
 
     def __init__(self, store: FeatureStore, names: list[str], bar) -> None:
         self.store, self.names, self.bar = store, names, bar
 
     def __len__(self) -> int:
         return len(self.names)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return self.store.descriptors(self.names[i])
 
     def __iter__(self):
         for name in self.names:

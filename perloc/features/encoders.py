@@ -28,6 +28,7 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 import scipy.sparse as sp
+from tqdm import tqdm
 
 from perloc.errors import PerlocError
 from perloc.features.bow import BowEncoder
@@ -148,9 +149,13 @@ class FisherImageEncoder(ImageEncoder):
 
     kind = "fv"
 
-    def __init__(self, dim: int = 128, seed: int = 0) -> None:
+    def __init__(self, dim: int = 128, seed: int = 0, projection_sample: int = 5000) -> None:
         super().__init__(seed)
         self.dim = dim
+        # the PCA to ``dim`` is learned on at most this many images' raw Fisher vectors
+        # (32,768 floats each): at 25k images all of them take 3.4 GB, twice that in the
+        # PCA's centred copy, for a projection that a random fifth learns as well
+        self.projection_sample = projection_sample
 
     @property
     def name(self) -> str:
@@ -166,9 +171,36 @@ class FisherImageEncoder(ImageEncoder):
     def fit_encode(self, sample: np.ndarray, descriptor_lists: Iterable[np.ndarray],
                    progress: bool = False) -> np.ndarray:
         self.fisher_ = FisherEncoder(seed=self.seed).fit(sample)
-        raw = _stack_rows(self.fisher_.transform_one, descriptor_lists)
+        fv = self.fisher_.transform_one
+        n = len(descriptor_lists) if hasattr(descriptor_lists, "__len__") else None
+        if n is None or n <= self.projection_sample or not hasattr(descriptor_lists,
+                                                                   "__getitem__"):
+            raw = _stack_rows(fv, descriptor_lists)
+            self.projection_ = FisherProjection(self.dim, seed=self.seed).fit(raw)
+            return self.projection_.transform(raw)
+        # first the sample, read at random, then every image in order, projected as it
+        # comes: the sample's raw vectors are all that is held, and they are not computed
+        # twice
+        picked = np.sort(np.random.default_rng(self.seed).choice(
+            n, self.projection_sample, replace=False))
+        bar = tqdm(total=len(picked), desc=f"{self.name} projection sample", unit="img",
+                   disable=not progress, leave=False)
+        raw = np.zeros((len(picked), 0), np.float32)
+        for row, i in enumerate(picked):
+            v = fv(descriptor_lists[int(i)])
+            if raw.shape[1] == 0:
+                raw = np.zeros((len(picked), v.size), np.float32)
+            raw[row] = v
+            bar.update(1)
+        bar.close()
         self.projection_ = FisherProjection(self.dim, seed=self.seed).fit(raw)
-        return self.projection_.transform(raw)
+        rows = dict(zip(picked.tolist(), range(len(picked)), strict=True))
+        out = np.zeros((n, self.projection_.dim_), np.float32)
+        for i, d in enumerate(descriptor_lists):
+            # the sample's rows: projected from the kept vectors (the list is still read,
+            # for its progress bar)
+            out[i] = self.projection_.transform(raw[rows[i]] if i in rows else fv(d))[0]
+        return out
 
     def encode(self, descriptor_lists: list[np.ndarray]) -> np.ndarray:
         return self.projection_.transform(
@@ -176,7 +208,8 @@ class FisherImageEncoder(ImageEncoder):
 
     def state(self) -> tuple[dict, dict[str, np.ndarray]]:
         f = self.fisher_
-        params = {"dim": self.dim, "seed": self.seed, "pca_dim": f.pca_dim,
+        params = {"dim": self.dim, "seed": self.seed, "projection_sample": self.projection_sample,
+                  "pca_dim": f.pca_dim,
                   "n_components": f.n_components, "gmm_iter": f.gmm_iter}
         arrays = {**{f"fisher_{k}": v for k, v in f.arrays().items()},
                   **{f"projection_{k}": v for k, v in self.projection_.arrays().items()}}
@@ -184,7 +217,8 @@ class FisherImageEncoder(ImageEncoder):
 
     @classmethod
     def from_state(cls, parameters: dict, arrays: dict[str, np.ndarray]) -> FisherImageEncoder:
-        enc = cls(int(parameters["dim"]), int(parameters["seed"]))
+        enc = cls(int(parameters["dim"]), int(parameters["seed"]),
+                  int(parameters.get("projection_sample", 5000)))
         enc.fisher_ = FisherEncoder(int(parameters["pca_dim"]), int(parameters["n_components"]),
                                     enc.seed, int(parameters["gmm_iter"])).set_arrays(
             arrays["fisher_pca_mean"], arrays["fisher_pca_components"],

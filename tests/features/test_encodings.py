@@ -153,3 +153,45 @@ def test_representations_on_synthetic_city_views():
     fdb, fq = proj.transform(fisher.transform(db)), proj.transform(fisher.transform(queries))
     assert fdb.shape == (6, 6)
     assert (np.argmax(fq @ fdb.T, axis=1) == np.arange(len(places))).mean() >= 0.5
+
+
+class _Lists:
+    """Descriptor lists as the dataset encoder gives them: sized, indexable, iterable."""
+
+    def __init__(self, lists: list[np.ndarray]) -> None:
+        self.lists = lists
+
+    def __len__(self) -> int:
+        return len(self.lists)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return self.lists[i]
+
+    def __iter__(self):
+        return iter(self.lists)
+
+
+def test_fv_projection_is_learned_on_a_sample_of_images_and_applied_to_all():
+    from perloc.features.encoders import FisherImageEncoder
+    from perloc.features.fisher import FisherProjection
+
+    rng = np.random.default_rng(5)
+    lists = [(rng.random((150, 128), np.float32) ** 3) for _ in range(24)]
+    sample = np.concatenate(lists)[:1024]  # the fewest a GMM of 256 components takes
+    enc = FisherImageEncoder(8, projection_sample=10)
+    matrix = enc.fit_encode(sample, _Lists(lists))
+    raw = np.stack([enc.fisher_.transform_one(d) for d in lists])
+    picked = np.sort(np.random.default_rng(0).choice(24, 10, replace=False))
+    expected = FisherProjection(8).fit(raw[picked]).transform(raw)
+    assert matrix.shape == (24, 8) and np.allclose(matrix, expected, atol=1e-5)
+    assert np.allclose(enc.encode(lists[:3]), matrix[:3], atol=1e-5)  # queries: the same map
+    # not learned on all images: a projection fitted on all 24 gives other vectors
+    assert not np.allclose(FisherProjection(8).fit(raw).transform(raw), matrix, atol=1e-3)
+    # the parameter is kept with the encoder
+    params, arrays = enc.state()
+    again = FisherImageEncoder.from_state(params, arrays)
+    assert again.projection_sample == 10
+    assert np.array_equal(again.encode(lists[:3]), enc.encode(lists[:3]))
+    # from a plain iterator (as with no more images than the sample): every image, as before
+    every = FisherImageEncoder(8, projection_sample=10).fit_encode(sample, iter(lists))
+    assert np.allclose(every, FisherProjection(8).fit(raw).transform(raw), atol=1e-5)
