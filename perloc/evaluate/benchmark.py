@@ -26,7 +26,7 @@ import numpy as np
 from perloc.collect.dataset import ViewConfig
 from perloc.errors import PerlocError
 from perloc.evaluate.recall import MethodResult, load_results, recall_from_ranks
-from perloc.evaluate.stats import compare, intervals_markdown, recall_intervals
+from perloc.evaluate.stats import compare, conditions_markdown, intervals_markdown, recall_intervals
 from perloc.io import atomic_write_json, atomic_write_text
 from perloc.layout import FEATURES, MODELS, RANKS
 from perloc.locks import writing
@@ -263,7 +263,8 @@ def _query_order(eval_dir: Path, results: list[MethodResult]) -> list[str]:
         return [r["query"] for r in csv.DictReader(f)]
 
 
-def _city_results(eval_dir: Path, queries_csv: Path) -> tuple[list[MethodResult], list[str]]:
+def results_with_conditions(eval_dir: Path, queries_csv: Path
+                            ) -> tuple[list[MethodResult], list[str]]:
     """The methods' results of one city (from its evaluation folder) and the conditions of
     its queries in the ranks' order."""
     results = load_results(eval_dir)
@@ -313,7 +314,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
             if not (eval_dir / "results.csv").is_file():
                 evaluate_models(list(models.values()), queries, eval_dir,
                                 EvaluateOptions(ks=KS, threshold=config.threshold))
-            results, conditions = _city_results(eval_dir, queries)
+            results, conditions = results_with_conditions(eval_dir, queries)
             if confidence is not None:
                 summary = localize_city(city_dir, seed, models[config.localize_encoding],
                                         confidence, config, progress)
@@ -451,21 +452,6 @@ def _pooled(per_city: dict) -> tuple[list[MethodResult], list[str]]:
     return pooled, conditions
 
 
-def _by_condition(results: list[MethodResult], conditions: list[str]) -> str:
-    names = sorted(set(conditions) - {""})
-    cond = np.array(conditions)
-    head = ["method"] + [f"{c} r@1 [95% CI]" for c in names]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in results:
-        cells = [r.method]
-        for c in names:
-            first = r.first_rank[cond == c]
-            lo, hi = recall_intervals(first, (1,))[1]
-            cells.append(f"{100 * np.mean(first == 1):.1f} [{100 * lo:.1f}, {100 * hi:.1f}]")
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
 def _answers(summary: dict) -> dict[str, np.ndarray]:
     with open(Path(summary["folder"]) / "answers.csv", newline="") as f:
         rows = list(csv.DictReader(f))
@@ -540,7 +526,7 @@ def write_tables(out: Path, per_city: dict, frozen: FrozenSettings, config: Benc
     parts.append(f"## Pooled over {len(per_city)} cities ({len(conditions)} queries)\n\n"
                  f"{intervals_markdown(pooled, KS, None)}")
     parts.append(f"## Recall@1 by query condition (pooled)\n\n"
-                 f"{_by_condition(pooled, conditions)}")
+                 f"{conditions_markdown(pooled, conditions)}")
     if localization:
         parts.append(f"## Localization with the confidence map of city {frozen.tuning_seed}"
                      f"\n\nThe '+ verification' rows above; the map was fitted on the tuning "

@@ -390,8 +390,8 @@ def _duration(seconds: float) -> str:
 def run_sizes(config: ScaleConfig, sizes: list[tuple[int, int]], out: str | Path,
               progress: bool = True) -> str:
     """:func:`run_scale` for every size (smallest first), then ``OUT/scale.md``."""
-    from perloc.evaluate.recall import load_results
-    from perloc.evaluate.stats import intervals_markdown
+    from perloc.evaluate.benchmark import results_with_conditions
+    from perloc.evaluate.stats import conditions_markdown, intervals_markdown
 
     out = Path(out)
     with writing(out, "perloc scale"):
@@ -399,9 +399,12 @@ def run_sizes(config: ScaleConfig, sizes: list[tuple[int, int]], out: str | Path
         for blocks in sorted(sizes, key=lambda b: b[0] * b[1]):
             cfg = replace(config, blocks=blocks)
             runs[cfg.label] = run_scale(cfg, out / cfg.label, progress)
-            results = load_results(out / cfg.label / "evaluation")
+            results, conditions = results_with_conditions(
+                out / cfg.label / "evaluation", out / cfg.label / "city" / "queries.csv")
             parts.append(f"## {cfg.label} blocks: recall@K with 95% intervals\n\n"
-                         f"{intervals_markdown(results, KS)}")
+                         f"{intervals_markdown(results, KS)}\n"
+                         f"### {cfg.label} blocks: recall@1 by query condition\n\n"
+                         f"{conditions_markdown(results, conditions)}")
         text = (f"# perloc scale\n\nCity seed {config.seed}, {config.queries} query photos per "
                 f"size, {config.workers} Dask workers; training with {config.negative_count} "
                 f"negatives farther than {config.negative_radius:g} m.\n\n"

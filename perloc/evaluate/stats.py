@@ -93,17 +93,59 @@ def intervals_markdown(results: list, ks=(1, 5, 10, 20),
     head = ["method"] + [f"r@{k} [95% CI]" for k in ks] + ["r@1 vs raw [95% CI]", "McNemar p",
                                                             "verdict"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    raw = {r.method[: -len(" raw")]: r for r in results if r.method.endswith(" raw")}
+    raw_of = _raw_of(results, suffix_apart)
     for r in results:
         ci = recall_intervals(r.first_rank, ks)
         cells = [r.method] + [f"{100 * r.recall[k]:.1f} [{100 * ci[k][0]:.1f}, "
                               f"{100 * ci[k][1]:.1f}]" for k in ks]
-        base = next((b for enc, b in raw.items() if r.method.startswith(enc + " ")), None)
-        if base is None or base is r or (suffix_apart and r.method.endswith(suffix_apart)):
+        base = raw_of(r)
+        if base is None:
             cells += ["-", "-", "-"]
         else:
             c = compare(r.first_rank == 1, base.first_rank == 1)
             cells += [f"{100 * c.difference:+.1f} [{100 * c.low:+.1f}, {100 * c.high:+.1f}]",
                       f"{c.test.p_value:.3f}", c.verdict]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _raw_of(results: list, suffix_apart: str | None):
+    """method result -> the raw descriptor's result of the same encoding (None for the raw
+    rows themselves, rows of another query order, encodings without a raw row)."""
+    raw = {r.method[: -len(" raw")]: r for r in results if r.method.endswith(" raw")}
+
+    def base(r):
+        if suffix_apart and r.method.endswith(suffix_apart):
+            return None
+        b = next((b for enc, b in raw.items() if r.method.startswith(enc + " ")), None)
+        return None if b is r else b
+    return base
+
+
+def conditions_markdown(results: list, conditions: list[str],
+                        suffix_apart: str | None = " + verification") -> str:
+    """recall@1 with its 95% interval per query condition (``conditions``: one per query,
+    in the results' query order), and for each classifier its paired difference to the
+    raw descriptor of the same encoding on that condition's queries, with the McNemar p."""
+    names = sorted(set(conditions) - {""})
+    cond = np.asarray(conditions, dtype=object)
+    counts = {c: int((cond == c).sum()) for c in names}
+    head = ["method"] + [f"{c} ({counts[c]}): r@1 [95% CI], vs raw (p)" for c in names]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    raw_of = _raw_of(results, suffix_apart)
+    for r in results:
+        if suffix_apart and r.method.endswith(suffix_apart):
+            continue  # its own query order: the conditions do not line up
+        cells = [r.method]
+        for c in names:
+            first = r.first_rank[cond == c]
+            lo, hi = recall_intervals(first, (1,))[1]
+            cell = f"{100 * np.mean(first == 1):.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
+            base = raw_of(r)
+            if base is not None:
+                d = compare(first == 1, base.first_rank[cond == c] == 1)
+                p = "<0.001" if d.test.p_value < 0.001 else f"{d.test.p_value:.3f}"
+                cell += f", {100 * d.difference:+.1f} ({p})"
+            cells.append(cell)
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -49,3 +49,25 @@ def test_compare_says_better_only_when_interval_and_test_agree():
     assert compare(base, better).verdict == "worse"
     noise = base ^ (rng.random(600) < 0.02)  # a few flips both ways
     assert compare(noise, base).verdict == "no difference shown"
+
+
+def test_recall_by_condition_pairs_each_classifier_with_its_raw_descriptor():
+    from perloc.evaluate.recall import MethodResult
+    from perloc.evaluate.stats import conditions_markdown
+
+    # 12 queries: 8 by day, 4 at night; ranks of the first right image (0: none in the list)
+    raw = np.array([1, 2, 1, 0, 3, 1, 2, 2, 1, 0, 0, 0])
+    wnorm = np.array([1, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0])
+    day_night = ["day"] * 8 + ["night"] * 4
+    results = [MethodResult("FV raw", {1: 0.0}, raw, 0),
+               MethodResult("FV w-norm", {1: 0.0}, wnorm, 0),
+               MethodResult("FV w-norm + verification", {1: 0.0}, wnorm[::-1], 0)]
+    table = conditions_markdown(results, day_night).splitlines()
+    assert table[0] == ("| method | day (8): r@1 [95% CI], vs raw (p) | "
+                        "night (4): r@1 [95% CI], vs raw (p) |")
+    cells = {line.split(" | ")[0].lstrip("| "): line.split(" | ")[1:] for line in table[2:]}
+    assert list(cells) == ["FV raw", "FV w-norm"]  # the verification row: other query order
+    assert cells["FV raw"][0].startswith("37.5 [") and cells["FV raw"][1].startswith("25.0 [")
+    # by day w-norm is right on 5 queries raw is not, never the other way: p = 2 / 2^5
+    assert cells["FV w-norm"][0].startswith("100.0 [100.0, 100.0], +62.5 (0.062)")
+    assert cells["FV w-norm"][1].startswith("0.0 [0.0, 0.0], -25.0 (1.000)")
