@@ -240,16 +240,21 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
                 return {"dimension": int(enc.matrix().shape[1])}
             return work
 
-        train_config = TrainConfig(negatives=NegativeConfig(radius=config.negative_radius,
-                                                            count=config.negative_count))
+        def train_config() -> TrainConfig:  # once the encodings (and positions) exist
+            radius = negative_radius(dataset / "encodings" / config.encodings[0], config)
+            return TrainConfig(negatives=NegativeConfig(radius=radius,
+                                                        count=config.negative_count))
 
         def train_one(name: str) -> Callable[[], dict]:
             def work() -> dict:
-                model = train(dataset / "encodings" / name, dataset / MODELS / name, train_config,
+                cfg = train_config()
+                model = train(dataset / "encodings" / name, dataset / MODELS / name, cfg,
                               scheduler=config.scheduler, n_workers=config.workers,
                               progress=progress)
                 manifest = json.loads((model / "manifest.json").read_text())
-                return {"timings": manifest.get("timings_s", {})}
+                return {"timings": manifest.get("timings_s", {}),
+                        "negative_radius": cfg.negatives.radius,
+                        "negatives": manifest.get("negatives")}
             return work
 
         def evaluate() -> dict:
@@ -263,7 +268,7 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
             return {"methods": [r.method for r in load_results(eval_dir)]}
 
         def check_workers() -> dict:
-            return workers_check(dataset, config, train_config, progress)
+            return workers_check(dataset, config, train_config(), progress)
 
         log.run("city and query photos", city, progress)
         log.run("crawl with history and cut-outs", crawl, progress)
@@ -275,6 +280,19 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
         log.run("evaluate", evaluate, progress)
         log.run("1 worker = 2 workers", check_workers, progress)
         return log.data
+
+
+def negative_radius(encoding: Path, config: ScaleConfig) -> float:
+    """``config.negative_radius`` (the thesis' 200 m), or in a city too small for it the
+    widest multiple of 10 m that still leaves every image ``negative_count`` images
+    farther away to mine from (3x4 blocks: 160 m). Needs the encoding's positions."""
+    from perloc.learn.database import load_database
+    from perloc.learn.negatives import radius_limit
+
+    limit = radius_limit(load_database(encoding).positions, config.negative_count)
+    if limit > config.negative_radius:
+        return config.negative_radius
+    return max(10.0 * np.floor((limit - 1e-6) / 10.0), 1.0)
 
 
 def workers_check(dataset: Path, config: ScaleConfig, train_config, progress: bool) -> dict:
@@ -401,13 +419,17 @@ def run_sizes(config: ScaleConfig, sizes: list[tuple[int, int]], out: str | Path
             runs[cfg.label] = run_scale(cfg, out / cfg.label, progress)
             results, conditions = results_with_conditions(
                 out / cfg.label / "evaluation", out / cfg.label / "city" / "queries.csv")
+            trained = runs[cfg.label]["stages"].get(f"train {cfg.encodings[0]}", {})
+            radius = trained.get("notes", {}).get("negative_radius", cfg.negative_radius)
             parts.append(f"## {cfg.label} blocks: recall@K with 95% intervals\n\n"
+                         f"Negatives farther than {radius:g} m.\n\n"
                          f"{intervals_markdown(results, KS)}\n"
                          f"### {cfg.label} blocks: recall@1 by query condition\n\n"
                          f"{conditions_markdown(results, conditions)}")
         text = (f"# perloc scale\n\nCity seed {config.seed}, {config.queries} query photos per "
                 f"size, {config.workers} Dask workers; training with {config.negative_count} "
-                f"negatives farther than {config.negative_radius:g} m.\n\n"
+                f"negatives farther than {config.negative_radius:g} m (or, in a city too small "
+                f"for it, the widest 10 m step that leaves every image as many).\n\n"
                 f"{scale_table(runs)}\n" + "\n".join(parts))
         atomic_write_text(out / "scale.md", text)
         return text

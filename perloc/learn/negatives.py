@@ -30,8 +30,8 @@ def similarities(matrix, rows: slice) -> np.ndarray:
     return (sim.toarray() if sp.issparse(sim) else np.asarray(sim)).astype(np.float32, copy=False)
 
 
-def far_mask(positions: np.ndarray, rows: slice, radius: float) -> np.ndarray:
-    """True where database image k is farther than ``radius`` from image i (block of rows)."""
+def squared_distances(positions: np.ndarray, rows: slice) -> np.ndarray:
+    """(rows, N) float32 squared distances in metres from images ``rows`` to every image."""
     pos = np.asarray(positions, np.float64)
     pos = (pos - pos.mean(axis=0)).astype(np.float32)  # UTM eastings do not fit float32
     d2 = np.subtract.outer(pos[rows, 0], pos[:, 0])
@@ -39,7 +39,34 @@ def far_mask(positions: np.ndarray, rows: slice, radius: float) -> np.ndarray:
     dy = np.subtract.outer(pos[rows, 1], pos[:, 1])
     dy *= dy
     d2 += dy
-    return d2 > radius * radius
+    return d2
+
+
+def far_mask(positions: np.ndarray, rows: slice, radius: float) -> np.ndarray:
+    """True where database image k is farther than ``radius`` from image i (block of rows)."""
+    return squared_distances(positions, rows) > radius * radius
+
+
+def images_without_far_images(positions: np.ndarray, radius: float, block: int = 1024) -> int:
+    """How many images have no image farther than ``radius`` (nothing to mine from)."""
+    n = len(positions)
+    return sum(int((~(squared_distances(positions, slice(s, min(s + block, n)))
+                      > radius * radius).any(axis=1)).sum()) for s in range(0, n, block))
+
+
+def radius_limit(positions: np.ndarray, count: int = 1, block: int = 1024) -> float:
+    """The distance below which every radius leaves each image at least ``count`` images
+    farther away: over the images, the smallest distance to its ``count``-th farthest."""
+    n = len(positions)
+    count = max(1, min(count, n - 1))
+    if n < 2:
+        return 0.0
+    least = np.inf
+    for start in range(0, n, block):
+        d2 = squared_distances(positions, slice(start, min(start + block, n)))
+        kth = np.partition(d2, n - count, axis=1)[:, n - count]  # the count-th largest
+        least = min(least, float(kth.min()))
+    return float(np.sqrt(least))
 
 
 def mine_negatives(matrix, positions: np.ndarray, config: NegativeConfig = NegativeConfig(),

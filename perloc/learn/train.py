@@ -57,7 +57,12 @@ from perloc.learn.model import (
     relative_path,
     versions,
 )
-from perloc.learn.negatives import NegativeConfig, mine_negatives
+from perloc.learn.negatives import (
+    NegativeConfig,
+    images_without_far_images,
+    mine_negatives,
+    radius_limit,
+)
 from perloc.learn.positives import (
     PositiveConfig,
     candidate_pairs,
@@ -291,6 +296,18 @@ def _stored_negatives(db: Database, out: Path, config: NegativeConfig, progress:
     return neg
 
 
+def _check_negative_radius(db: Database, config: NegativeConfig) -> None:
+    # a classifier without a negative is w = 0, b = 1: it scores every query above all the
+    # others and tops every list (at 3x4 blocks and 200 m, 144 such images took recall@1
+    # from 19.6 to 1.9)
+    alone = images_without_far_images(db.positions, config.radius, config.block)
+    if alone:
+        limit = radius_limit(db.positions, 1)
+        raise TrainError(f"{db.encoding.folder}: {alone} of {len(db)} database images have no "
+                         f"image farther than {config.radius:g} m to learn from; use a "
+                         f"--negative-radius below {limit:.0f} m")
+
+
 def _stored_positives(db: Database, out: Path, config: PositiveConfig, runner: Runner,
                       progress: bool) -> tuple[list[list[int]], dict]:
     path, stamp_path = out / POSITIVES, out / "positives.json"
@@ -329,6 +346,7 @@ def train(encoding: str | Path | Encoding, out: str | Path | None = None,
         if not CALIBRATIONS[calibration].wanted(config):
             raise TrainError(f"--calibration {calibration} needs its tables (drop --no-"
                              f"{calibration})")
+        _check_negative_radius(db, config.negatives)
         use_pos = config.wants_positives(db.sparse)
         timings: dict[str, float] = {}
         if not db.sparse:
@@ -386,6 +404,8 @@ def train(encoding: str | Path | Encoding, out: str | Path | None = None,
                          "dimension": int(db.matrix.shape[1])},
             "files": checksums(out, files), "timings_s": timings,
             "bytes_per_image": storage / max(len(db), 1),
+            "negatives": {"fewest": int((negatives >= 0).sum(axis=1).min()),
+                          "images_with_fewer": int((negatives[:, -1] < 0).sum())},
             "positives": graph, "tuning": tuning,
         }
         atomic_write_json(out / MANIFEST, manifest)

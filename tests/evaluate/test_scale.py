@@ -69,6 +69,11 @@ def test_tiny_scale_run_every_stage(tmp_path, capsys):
     assert check["all_identical"] and check["fv128"]["weights_identical"]
     assert check["features"]["identical"] == check["features"]["images"] > 0
     assert "| **total** |" in printed and "FV128 w-norm" in printed
+    assert "recall@1 by query condition" in printed
+    # the radius: 25 m, or narrower where the city leaves an image fewer than 20 far images
+    trained = stages["train fv128"]["notes"]
+    assert 0 < trained["negative_radius"] <= 25.0
+    assert trained["negatives"]["images_with_fewer"] == 0
     seconds = {k: s["seconds"] for k, s in stages.items()}
     assert main(["scale", "--tiny", "-o", str(out)]) == 0  # a rerun does nothing again
     again = json.loads((out / "1x1" / "stages.json").read_text())["stages"]

@@ -5,7 +5,12 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from perloc.learn.negatives import NegativeConfig, mine_negatives
+from perloc.learn.negatives import (
+    NegativeConfig,
+    images_without_far_images,
+    mine_negatives,
+    radius_limit,
+)
 
 
 def _brute(x: np.ndarray, pos: np.ndarray, radius: float, count: int) -> list[list[int]]:
@@ -36,3 +41,21 @@ def test_too_few_far_images_are_padded():
     x = np.eye(3, dtype=np.float32)
     got = mine_negatives(x, pos, NegativeConfig(200.0, 2, 2))
     assert got[0].tolist() == [2, -1] and got[2].tolist() == [0, 1]
+
+
+def test_radius_limit_is_where_the_first_image_runs_out_of_far_images():
+    rng = np.random.default_rng(1)
+    pos = rng.uniform(0, 300, (200, 2)) + [458000.0, 5548000.0]
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+    for count in (1, 5, 50):
+        expect = np.sort(d, axis=1)[:, -count].min()  # each image's count-th farthest
+        limit = radius_limit(pos, count, block=33)
+        assert abs(limit - expect) < 1e-3
+        # just below it every image keeps count negatives; just above, one image has fewer
+        x = np.eye(200, dtype=np.float32)
+        below = mine_negatives(x, pos, NegativeConfig(limit - 0.01, count, 64))
+        above = mine_negatives(x, pos, NegativeConfig(limit + 0.01, count, 64))
+        assert (below >= 0).all() and (above < 0).any()
+        if count == 1:
+            assert images_without_far_images(pos, limit - 0.01, 64) == 0
+            assert images_without_far_images(pos, limit + 0.01, 64) == (above < 0).sum() >= 1

@@ -132,6 +132,9 @@ def test_bad_inputs_give_one_line_errors(city_dataset, tmp_path, capsys):
     fails(["train", str(city_dataset)], "several encodings")
     fails(["train", str(city_dataset), "--encoding", "fv9"], "no encoding 'fv9'")
     fails(["train", str(city_dataset), "--encoding", "fv128", "--C1", "0"], "positive")
+    # a radius wider than the city: some images have nothing to learn from
+    fails(["train", str(city_dataset), "--encoding", "fv128", "--negative-radius", "5000",
+           "-o", str(tmp_path / "too_wide")], "have no image farther than 5000 m")
     fails(["query", str(empty), "x.jpg"], "not a model folder")
     # a model whose encoding changed after training
     enc = tmp_path / "dataset" / "encodings" / "fv128"
