@@ -406,6 +406,8 @@ def run_world(world, frozen: FrozenSettings, progress: bool = True) -> list[Meth
     from perloc.features.extract import extract_features
     from perloc.features.images import list_images
     from perloc.features.sift import SiftConfig
+    from perloc.learn.database import load_database
+    from perloc.learn.negatives import fitting_radius
     from perloc.learn.train import train
 
     db = world.database
@@ -426,7 +428,11 @@ def run_world(world, frozen: FrozenSettings, progress: bool = True) -> list[Meth
         if not enc.has_queries:
             encode_queries(enc, world.folder / "queries", progress=progress)
         cfg = _train_config(frozen.per_encoding[name])
-        cfg = replace(cfg, negatives=replace(cfg.negatives, radius=world.negative_radius),
+        # the world's radius, narrowed where a small world (a short Nordland excerpt)
+        # would leave an image fewer far images than the negatives asked for
+        positions = load_database(enc, world.folder / "database.csv").positions
+        radius = fitting_radius(positions, world.negative_radius, cfg.negatives.count)
+        cfg = replace(cfg, negatives=replace(cfg.negatives, radius=radius),
                       use_positives=False)
         model = db / MODELS / name
         if not (model / "manifest.json").is_file():

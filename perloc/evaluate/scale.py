@@ -287,12 +287,10 @@ def negative_radius(encoding: Path, config: ScaleConfig) -> float:
     widest multiple of 10 m that still leaves every image ``negative_count`` images
     farther away to mine from (3x4 blocks: 160 m). Needs the encoding's positions."""
     from perloc.learn.database import load_database
-    from perloc.learn.negatives import radius_limit
+    from perloc.learn.negatives import fitting_radius
 
-    limit = radius_limit(load_database(encoding).positions, config.negative_count)
-    if limit > config.negative_radius:
-        return config.negative_radius
-    return max(10.0 * np.floor((limit - 1e-6) / 10.0), 1.0)
+    return fitting_radius(load_database(encoding).positions, config.negative_radius,
+                          config.negative_count)
 
 
 def workers_check(dataset: Path, config: ScaleConfig, train_config, progress: bool) -> dict:

@@ -95,3 +95,15 @@ def mine_negatives(matrix, positions: np.ndarray, config: NegativeConfig = Negat
         values = np.take_along_axis(values, order, axis=1)
         out[rows] = np.where(np.isfinite(values), top, -1)
     return out
+
+
+def fitting_radius(positions: np.ndarray, radius: float, count: int,
+                   step: float = 10.0) -> float:
+    """``radius``, or if it would leave some image fewer than ``count`` images farther
+    away (a world smaller than the radius was meant for), the widest multiple of
+    ``step`` that does not (half the limit when even ``step`` is too wide)."""
+    limit = radius_limit(positions, count)
+    if limit > radius:
+        return float(radius)
+    narrower = step * np.floor((limit - 1e-6) / step)
+    return float(narrower if narrower > 0 else limit / 2)

@@ -7,6 +7,7 @@ import scipy.sparse as sp
 
 from perloc.learn.negatives import (
     NegativeConfig,
+    fitting_radius,
     images_without_far_images,
     mine_negatives,
     radius_limit,
@@ -59,3 +60,13 @@ def test_radius_limit_is_where_the_first_image_runs_out_of_far_images():
         if count == 1:
             assert images_without_far_images(pos, limit - 0.01, 64) == 0
             assert images_without_far_images(pos, limit + 0.01, 64) == (above < 0).sum() >= 1
+
+
+def test_a_radius_too_wide_for_the_world_is_narrowed_in_steps():
+    pos = np.stack([np.arange(60.0), np.zeros(60)], axis=1)  # 60 frames in a row
+    assert fitting_radius(pos, 5.0, 20) == 5.0  # fits: kept
+    narrowed = fitting_radius(pos, 50.0, 20)
+    assert narrowed == 10.0 * (narrowed // 10) < radius_limit(pos, 20) <= 50.0
+    got = mine_negatives(np.eye(60, dtype=np.float32), pos, NegativeConfig(narrowed, 20, 16))
+    assert (got >= 0).all()
+    assert 0 < fitting_radius(pos, 50.0, 59, step=10.0) < radius_limit(pos, 59)
