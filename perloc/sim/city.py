@@ -34,10 +34,12 @@ from perloc.collect.depth import DepthModel, encode_depth_payload
 from perloc.collect.panorama import zoom_sizes_13312, zoom_sizes_16384
 from perloc.collect.streetview import HistoricalPano, Link, PanoMetadata
 from perloc.sim import textures
+from perloc.sim.camera import expose
 from perloc.sim.render import (
     Lighting,
     Scene,
     Walls,
+    Window,
     cut_window,
     render_panorama,
     render_window,
@@ -45,6 +47,7 @@ from perloc.sim.render import (
 )
 
 CAMERA_HEIGHT = 2.5
+LAMP_HEAD = (5.6, 6.1)  # metres: bottom and top of a street lamp's head
 MAX_ZOOM = 3  # zoom levels served: 0..3
 
 
@@ -81,11 +84,15 @@ DEFAULT_CAPTURES = (
             season=0.3, skip_fraction=0.1, offset=(-0.55, 0.85)),
 )
 
+NIGHT_LAMPS = 20.0  # shade under a lamp 5.4 m up: 20 / 5.4^2 = 0.69 of full daylight's
+
 # Conditions the database never saw: the query photos are taken then.
 QUERY_CONDITIONS = {
-    "night": Lighting(sun_elevation=-10, ambient=0.12, diffuse=0.0, exposure=1.0,
-                      sky_top=(40, 15, 8), sky_horizon=(70, 45, 35), cloud_cover=0.0,
-                      glow=0.9),
+    # lit by the street lamps (pools of light, lamp heads and windows bright enough to clip)
+    # and a little sky glow; the phone camera (perloc.sim.camera) exposes it
+    "night": Lighting(sun_elevation=-10, ambient=0.03, diffuse=0.0, exposure=1.0,
+                      sky_top=(14, 6, 3), sky_horizon=(40, 34, 30), cloud_cover=0.0,
+                      glow=0.9, lamps=NIGHT_LAMPS),
     "morning": Lighting(sun_azimuth=95, sun_elevation=18, ambient=0.5, diffuse=0.5,
                         tint=(1.1, 1.0, 0.92), cloud_cover=0.5, cloud_seed=7),
     "dusk": Lighting(sun_azimuth=260, sun_elevation=3, ambient=0.35, diffuse=0.35,
@@ -434,7 +441,8 @@ class City:
                     cx = x0 + ux * s + px * side * kerb
                     cy = y0 + uy * s + py * side * kerb
                     rows += _post(cx, cy, 0.18, 6.0, tex["metal"])
-                    rows += _plate(cx, cy, ux, uy, 5.6, 6.1, 0.9, tex["metal"])
+                    rows += _plate(cx, cy, ux, uy, LAMP_HEAD[0], LAMP_HEAD[1], 0.9,
+                                   tex["metal"])
             # a sign where the street meets the intersection, facing arriving traffic
             kind = int(rng.integers(3))
             sx = x0 + ux * (c.road / 2 + c.sidewalk + 1.0) + px * kerb
@@ -508,9 +516,30 @@ class City:
             book = book.copy()
             extra = self._capture_walls(key, rng, season, book)
             tex = self._static[2]["tex"]
-            self._scenes[key] = Scene(Walls.from_rows(rows + extra), book.atlas(),
-                                      self._ground(tex), emission=book.emission())
+            walls, lamps = Walls.from_rows(rows + extra), None
+            if not isinstance(key, int):
+                # after dark the lamps shine: their heads glow and light what is near them
+                # (the database's captures are by day and do not change)
+                walls, lamps = self._lit_lamps(walls, book)
+            self._scenes[key] = Scene(walls, book.atlas(), self._ground(tex),
+                                      emission=book.emission(), lamps=lamps)
         return self._scenes[key]
+
+    def _lit_lamps(self, walls: Walls, book: textures.TextureBook) -> tuple[Walls, np.ndarray]:
+        """The walls with the lamp heads' texture glowing, and the lamps' light centres."""
+        heads = np.nonzero((walls.z0 == LAMP_HEAD[0]) & (walls.z1 == LAMP_HEAD[1])
+                           & (walls.texture == self._static[2]["tex"]["metal"]))[0]
+        size = self._static[1].atlas().shape[1] // textures.ATLAS_COLUMNS
+        glass = np.full((size, size, 3), 235, np.uint8)
+        lit = book.add((glass, np.full((size, size), 255, np.uint8)))
+        texture = walls.texture.copy()
+        texture[heads] = lit
+        walls = Walls(*[texture if f == "texture" else getattr(walls, f)
+                        for f in walls.__dataclass_fields__])
+        centres = np.stack([(walls.x0[heads] + walls.x1[heads]) / 2,
+                            (walls.y0[heads] + walls.y1[heads]) / 2,
+                            np.full(len(heads), LAMP_HEAD[0] - 0.2)], -1)
+        return walls, centres
 
     def _ground(self, tex: dict):
         c = self.config
@@ -547,6 +576,9 @@ class City:
         sub = Scene.__new__(Scene)
         sub.__dict__.update(full.__dict__)
         sub.walls = w.subset(keep)
+        if full.lamps is not None:  # lamps farther than 60 m add under 1% of a near one
+            near = np.hypot(full.lamps[:, 0] - x, full.lamps[:, 1] - y) < 60.0
+            sub.lamps = full.lamps[near]
         return sub
 
     # --- rendering ---------------------------------------------------------------
@@ -616,7 +648,18 @@ class City:
 
     def render_query(self, spec: QuerySpec, size: tuple[int, int] = (640, 480),
                      pano_width: int = 4096) -> QueryPhoto:
-        """The photo of one :class:`QuerySpec`."""
+        """The photo of one :class:`QuerySpec`: the light in front of the camera
+        (:meth:`query_light`) taken by a phone camera (:func:`perloc.sim.camera.expose`:
+        exposure, noise, shake, glare and JPEG, seeded by the photo)."""
+        light = self.query_light(spec, size, pano_width)
+        photo, _ = expose(light, spec.condition, [self.config.seed, 4000, *spec.name.encode()])
+        return QueryPhoto(spec.name, photo, spec.x, spec.y, spec.height, spec.lat, spec.lng,
+                          spec.yaw, spec.pitch, spec.roll, spec.fov, spec.condition,
+                          spec.date, spec.occluder is not None)
+
+    def query_light(self, spec: QuerySpec, size: tuple[int, int] = (640, 480),
+                    pano_width: int = 4096) -> np.ndarray:
+        """The rendered light (float32 display values, unclipped) a query photo is taken of."""
         scene = self.visible_scene(spec.condition, spec.x, spec.y)
         if spec.occluder is not None:
             ox, oy, fx, fy, top, width = spec.occluder
@@ -630,15 +673,12 @@ class City:
         # the photo is a cut of a panorama; only the part the cut reads is rendered (a
         # tenth of the rays of a 60-degree photo), which gives the same bytes
         window = sampled_window(map_x, map_y, pano_width, pano_width // 2)
-        if window is None:
-            image, _ = render_panorama(scene, cam, 0.0, pano_width, pano_width // 2, light)
-            photo = plan.cut_image(image, 0.0, view)
-        else:
-            part = render_window(scene, cam, 0.0, pano_width, pano_width // 2, window, light)
-            photo = cut_window(part, window, map_x, map_y, pano_width)
-        return QueryPhoto(spec.name, photo, spec.x, spec.y, spec.height, spec.lat, spec.lng,
-                          spec.yaw, spec.pitch, spec.roll, spec.fov, spec.condition,
-                          spec.date, spec.occluder is not None)
+        window = window or Window.full(pano_width, pano_width // 2)
+        part = render_window(scene, cam, 0.0, pano_width, pano_width // 2, window, light,
+                             light_values=True)
+        if window.shape == (pano_width // 2, pano_width):
+            return plan.cut_image(part, 0.0, view)
+        return cut_window(part, window, map_x, map_y, pano_width)
 
 
 def _with_walls(scene: Scene, extra: Walls) -> Scene:

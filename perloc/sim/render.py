@@ -92,6 +92,8 @@ class Lighting:
     cloud_seed: int = 0
     glow: float = 0.0  # strength of lit windows and signs (night)
     glow_colour: tuple[int, int, int] = (120, 200, 255)  # BGR, warm light
+    glow_gain: float = 1.0  # how much brighter than the scene's white lit glass shines
+    lamps: float = 0.0  # street lamps' intensity: shade lamps * cos / d^2 at d metres
 
 
 MIP_LEVELS = 3  # texture detail levels, each a quarter of the previous side
@@ -111,6 +113,7 @@ class Scene:
     ground: GroundFn
     emission: np.ndarray | None = None
     ground_repeat: float = 2.0  # metres per repeat of ground textures
+    lamps: np.ndarray | None = None  # (N, 3) street lamps' light centres (east, north, up)
     texture_size: int = field(init=False)
     levels: list[tuple[np.ndarray, np.ndarray]] = field(init=False, repr=False)
 
@@ -263,14 +266,16 @@ def render_panorama(scene: Scene, cam: tuple[float, float, float], heading: floa
 
 
 def render_window(scene: Scene, cam: tuple[float, float, float], heading: float, width: int,
-                  height: int, window: Window, lighting: Lighting | None = None) -> np.ndarray:
+                  height: int, window: Window, lighting: Lighting | None = None,
+                  light_values: bool = False) -> np.ndarray:
     """The pixels of ``window`` (BGR uint8, its shape) of the panorama
     :func:`render_panorama` draws, byte for byte, at the cost of the window's rays only: a
-    photo of 60 degrees needs a tenth of the sphere."""
+    photo of 60 degrees needs a tenth of the sphere. ``light_values`` returns float32
+    values instead, unclipped (lamps and lit glass above 255), for a camera model to expose."""
     lighting = lighting or Lighting()
     cam_arr = np.asarray(cam, dtype=np.float64)
     buf = _cast_walls(scene.walls, cam_arr, heading, width, height, True, window)
-    return _shade(scene, buf, cam_arr, heading, width, height, lighting, window)
+    return _shade(scene, buf, cam_arr, heading, width, height, lighting, window, light_values)
 
 
 def sampled_window(map_x: np.ndarray, map_y: np.ndarray, width: int, height: int,
@@ -348,8 +353,22 @@ def depth_model(scene: Scene, cam: np.ndarray, heading: float,
     return DepthModel(labels=labels.astype(np.uint8), planes=np.stack(planes))
 
 
+def _lamp_light(lamps: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                intensity: float) -> np.ndarray:
+    """Shade from point lamps at surface ``points`` (N, 3) with unit ``normals`` (N, 3):
+    ``intensity * cos / d^2`` summed over the lamps (no shadows; a lamp lights what faces it)."""
+    out = np.zeros(len(points), np.float64)
+    for lamp in lamps:
+        d = lamp[None, :] - points
+        r2 = np.maximum(np.einsum("ij,ij->i", d, d), 0.25)
+        cos = np.clip(np.einsum("ij,ij->i", d, normals), 0, None)
+        out += cos / (r2 * np.sqrt(r2))
+    return intensity * out
+
+
 def _shade(scene: Scene, buf: _Buffers, cam: np.ndarray, heading: float, width: int,
-           height: int, light: Lighting, window: Window) -> np.ndarray:
+           height: int, light: Lighting, window: Window,
+           light_values: bool = False) -> np.ndarray:
     lam, phi = equirect_angles(width, height)
     # the window's angles and ground: from here on every index is the window's
     lam, phi = lam[window.cols], phi[window.row0:window.row1]
@@ -385,6 +404,15 @@ def _shade(scene: Scene, buf: _Buffers, cam: np.ndarray, heading: float, width: 
     cos_inc = np.abs(dir_x * nx[w_idx] + dir_y * ny[w_idx]) * np.cos(phi[wr])
     texel = walls.tex_u[w_idx] / t
     foot = [buf.rng[wr, wc] * pixel_angle / np.maximum(cos_inc, 0.05) / texel]
+    lamps = scene.lamps if light.lamps > 0 and scene.lamps is not None else None
+    if lamps is not None and len(lamps):
+        r_w = buf.rng[wr, wc]
+        points = np.stack([cam[0] + r_w * np.cos(phi[wr]) * dir_x,
+                           cam[1] + r_w * np.cos(phi[wr]) * dir_y,
+                           cam[2] + r_w * np.sin(phi[wr])], -1)
+        normals = np.stack([nx[w_idx] * side[w_idx], ny[w_idx] * side[w_idx],
+                            np.zeros(len(w_idx))], -1)
+        shade[0] = shade[0] + _lamp_light(lamps, points, normals, light.lamps)
 
     gr, gc = np.nonzero(is_ground)
     r_h = ground_rng[gr] * np.cos(phi[gr])
@@ -396,6 +424,11 @@ def _shade(scene: Scene, buf: _Buffers, cam: np.ndarray, heading: float, width: 
     fv.append((gy / rep) % 1.0)
     shade.append(np.full(gr.shape, light.ambient + light.diffuse
                          * math.sin(math.radians(max(light.sun_elevation, 0.0)))))
+    if lamps is not None and len(lamps):
+        up = np.zeros((len(gx), 3))
+        up[:, 2] = 1.0
+        shade[1] = shade[1] + _lamp_light(lamps, np.stack([gx, gy, np.zeros(len(gx))], -1),
+                                          up, light.lamps)
     foot.append(ground_rng[gr] * pixel_angle / np.maximum(-np.sin(phi[gr]), 0.05) / (rep / t))
 
     rows = np.concatenate([wr, gr])
@@ -423,8 +456,10 @@ def _shade(scene: Scene, buf: _Buffers, cam: np.ndarray, heading: float, width: 
     if light.glow > 0:
         # lit glass shows what is behind it, warmed by the light
         lit = (glow * (light.glow / 255.0))[:, None]
-        colour = colour * (np.concatenate(shade).astype(np.float32)[:, None] + lit * 1.2)
-        colour += lit * np.asarray(light.glow_colour, np.float32) * 0.5
+        colour = colour * (np.concatenate(shade).astype(np.float32)[:, None]
+                           + lit * np.float32(1.2 * light.glow_gain))
+        colour += lit * np.asarray(light.glow_colour, np.float32) * np.float32(
+            0.5 * light.glow_gain)
     else:
         colour *= np.concatenate(shade).astype(np.float32)[:, None]
     image = np.empty((*window.shape, 3), np.float32)
@@ -433,6 +468,8 @@ def _shade(scene: Scene, buf: _Buffers, cam: np.ndarray, heading: float, width: 
     if sky.any():
         image[sky] = _sky(lam, phi, light, sky)
     image *= np.asarray(light.tint, np.float32) * light.exposure
+    if light_values:
+        return np.maximum(image, 0)
     return np.clip(image, 0, 255).astype(np.uint8)
 
 

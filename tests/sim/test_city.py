@@ -13,7 +13,7 @@ from perloc.collect.cutouts import CutoutPlan, View, default_views
 from perloc.collect.depth import decode_depth_payload, encode_depth_payload
 from perloc.collect.streetview import write_photometa
 from perloc.sim.city import CAMERA_HEIGHT, QUERY_CONDITIONS, City, CityConfig
-from perloc.sim.render import range_map, render_panorama, sampled_window
+from perloc.sim.render import Window, range_map, render_window, sampled_window
 
 
 def test_same_seed_same_city_byte_for_byte(small_city):
@@ -143,15 +143,16 @@ def test_a_query_photo_renders_only_what_its_cut_reads_and_the_same_bytes(small_
     plan = CutoutPlan(width, width // 2)
     checked = 0
     for spec in specs:
-        photo = small_city.render_query(spec, size=(320, 240), pano_width=width).image
-        # the photo as a cut of the whole panorama (what it was before windows)
+        light = small_city.query_light(spec, size=(320, 240), pano_width=width)
+        # the photo's light as a cut of the whole panorama (what it was before windows)
         scene = small_city.visible_scene(spec.condition, spec.x, spec.y)
         if spec.occluder is not None:
             continue  # its extra wall is render_query's own
-        pano, _ = render_panorama(scene, (spec.x, spec.y, spec.height), 0.0, width,
-                                  width // 2, QUERY_CONDITIONS[spec.condition])
+        pano = render_window(scene, (spec.x, spec.y, spec.height), 0.0, width, width // 2,
+                             Window.full(width, width // 2), QUERY_CONDITIONS[spec.condition],
+                             light_values=True)
         view = View(spec.yaw, spec.pitch, spec.fov, 320, 240, spec.roll)
-        assert np.array_equal(photo, plan.cut_image(pano, 0.0, view)), spec.name
+        assert np.array_equal(light, plan.cut_image(pano, 0.0, view)), spec.name
         map_x, map_y = plan.sampling_maps(view, 0.0)
         window = sampled_window(map_x, map_y, width, width // 2)
         assert window is not None and window.shape[0] * window.shape[1] < width * width / 4
