@@ -4,10 +4,34 @@ Methods and presets come from the encoder registry (:mod:`perloc.features.encode
 ``bow`` (``--words N``; presets ``bow1k``, ``bow10k``, ``bow100k``) and ``fv``
 (``--dim D``; presets ``fv128``, ``fv512``, ``fv2048``, ``fv4096``), plus imported
 descriptors. What is written, and where, is :class:`perloc.features.encoding.Encoding`'s.
+
+The pixel encoders (``densevlad``, ``densefv``: :class:`PixelImageEncoder`) read the
+images, not ``features.h5``, and run on Dask (:class:`perloc.parallel.Runner`) in two
+passes, each image computed alone so that the result does not depend on the workers:
+
+a. a sample of the images (``sample_images``) -> a random subset of each one's dense
+   descriptors (at most ``per_image``, and ``local_sample`` in all) -> the local model
+   (the words; the GMM);
+b. every image -> its raw vector (VLAD, Fisher vector), computed on a worker (its dense
+   descriptors never leave the worker and are never stored) -> a random sample of the
+   raw vectors (``projection_sample``) -> the projection (whitening, PCA) -> every row.
+
+Until the encoding is written, the work done is kept in the encoding folder's
+``pixels.parts/``: the settings, the sampled descriptors and the raw vectors in part
+files of a few images, each written whole under a temporary name then renamed (by the
+worker that computed it), and the fitted local model; a killed run loses at most the
+parts in flight, and the same call carries on from the rest.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
+import json
+import math
+import os
+import shutil
+import zipfile
 from pathlib import Path
 
 import cv2
@@ -15,12 +39,23 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from perloc.features.encoders import EncodeError, ImageEncoder, ImportedDescriptors, Matrix
+from perloc.features.dense import DIMENSION, DenseConfig, dense_sift
+from perloc.features.encoders import (
+    EncodeError,
+    ImageEncoder,
+    ImportedDescriptors,
+    Matrix,
+    PixelImageEncoder,
+    one_thread,
+    projection_rows,
+)
 from perloc.features.encoding import Encoding
 from perloc.features.images import list_images
 from perloc.features.store import FeatureStore
+from perloc.io import atomic_write_bytes, atomic_write_json
 from perloc.layout import FEATURES
 from perloc.locks import writing
+from perloc.parallel import Runner
 
 __all__ = ["EncodeError", "encode_dataset", "encode_images", "encode_queries",
            "import_descriptors", "import_query_descriptors"]
@@ -60,9 +95,17 @@ class _DescriptorLists:
 
 def encode_dataset(dataset: str | Path, method: ImageEncoder, features: str | Path | None = None,
                    sample_images: int = 5000, per_image: int = 1000, seed: int = 0,
-                   progress: bool = True) -> Path:
+                   progress: bool = True, scheduler: str | None = None,
+                   n_workers: int | None = None) -> Path:
     """Fit ``method`` (an unfitted encoder, e.g. ``parse_method("fv128")``) on the dataset's
-    features and write the database encoding; returns its folder."""
+    features and write the database encoding; returns its folder.
+
+    A pixel encoder (``densevlad``, ``densefv``) reads the dataset's images instead of
+    ``features``, on Dask: ``scheduler`` or a local cluster of ``n_workers`` (0: in this
+    process); see the module's description."""
+    if method.pixels:
+        return _encode_pixels(Path(dataset), method, sample_images, per_image, seed, progress,
+                              scheduler, n_workers)
     dataset = Path(dataset)
     features = Path(features) if features else dataset / FEATURES
     if not features.is_file():
@@ -85,6 +128,211 @@ def encode_dataset(dataset: str | Path, method: ImageEncoder, features: str | Pa
             method, matrix, names, missing_features=len(missing),
             sample_descriptors=int(len(sample)))
         return encoding.folder
+
+
+PIXEL_PARTS = "pixels.parts"  # in the encoding folder until a pixel encoder's pass is done
+PIXEL_BATCH = 8  # images per task and per part file
+
+
+def _read_color(root: str, name: str) -> tuple[np.ndarray | None, str]:
+    """(the image as ``encode_queries`` reads it, BGR; "") or (None, the reason)."""
+    try:
+        data = np.fromfile(os.path.join(root, name), np.uint8)
+    except OSError as exc:
+        return None, f"cannot read ({exc.strerror})"
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if image is None:
+        return None, "not a decodable image (corrupt, truncated or empty)"
+    return image, ""
+
+
+def _save_part(path: str, **arrays: np.ndarray) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _load_part(path: Path) -> dict[str, np.ndarray] | None:
+    """A part's arrays, or None for a part that cannot be read (computed again)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile):
+        return None
+
+
+def _sample_batch(root: str, names: list[str], indices: list[int], dense: DenseConfig,
+                  per_image: int, seed: int, out: str) -> None:
+    """Runs on a worker: a random subset (at most ``per_image``) of each image's dense
+    descriptors, drawn by the image's index, into the part file ``out``."""
+    picked, errors = [], []
+    with one_thread():
+        for name, index in zip(names, indices, strict=True):
+            image, error = _read_color(root, name)
+            errors.append(error)
+            if image is None:
+                continue
+            d = dense_sift(image, dense)[1]
+            if len(d) > per_image:
+                rng = np.random.default_rng([seed, index])
+                d = d[np.sort(rng.choice(len(d), per_image, replace=False))]
+            picked.append(d)
+    descriptors = np.concatenate(picked) if picked else np.zeros((0, DIMENSION), np.float32)
+    _save_part(out, descriptors=descriptors, errors=np.array(errors, dtype=str))
+
+
+def _raw_batch(root: str, names: list[str], encoder: PixelImageEncoder, out: str) -> None:
+    """Runs on a worker: the raw vectors of a few images into the part file ``out`` (rows
+    of the readable ones; an error text for each unreadable one)."""
+    rows, errors = [], []
+    for name in names:
+        image, error = _read_color(root, name)
+        errors.append(error)
+        if image is not None:
+            rows.append(encoder.raw_image(image))
+    raw = np.stack(rows) if rows else np.zeros((0, 0), np.float32)
+    _save_part(out, raw=raw, errors=np.array(errors, dtype=str))
+
+
+class _Parts:
+    """The ``pixels.parts/`` folder of an unfinished pass: ``settings.json`` (what the parts
+    were computed for; parts of other settings are cleared), ``sample-N.npz``,
+    ``local.npz`` (the fitted local model), ``raw-N.npz``."""
+
+    def __init__(self, folder: Path, settings: dict) -> None:
+        self.folder = folder
+        stored = None
+        try:
+            stored = json.loads((folder / "settings.json").read_text())
+        except (OSError, ValueError):
+            pass
+        if stored != settings:
+            shutil.rmtree(folder, ignore_errors=True)
+            atomic_write_json(folder / "settings.json", settings)
+
+    def path(self, stage: str, batch: int) -> Path:
+        return self.folder / f"{stage}-{batch:06d}.npz"
+
+    def run(self, runner: Runner, stage: str, fn, batches: list[list[str]], args, bar,
+            keep: bool = True) -> list[dict[str, np.ndarray]]:
+        """``fn(*args(b), out)`` for the batches without a readable part; then every part's
+        arrays (with ``keep=False`` only their ``errors``: the rest is read again when
+        needed, so that a large dataset's raw vectors are not all held)."""
+        done: dict[int, dict[str, np.ndarray]] = {}
+        for b in range(len(batches)):
+            part = _load_part(self.path(stage, b)) if self.path(stage, b).is_file() else None
+            if part is not None:
+                done[b] = part if keep else {"errors": part["errors"]}
+                bar.update(len(batches[b]))
+        todo = [b for b in range(len(batches)) if b not in done]
+        runner.map(fn, [(*args(b), str(self.path(stage, b))) for b in todo],
+                   on_result=lambda i, _: bar.update(len(batches[todo[i]])))
+        for b in todo:
+            part = _load_part(self.path(stage, b))
+            if part is None:
+                raise EncodeError(f"{self.path(stage, b)}: a part written just now cannot be "
+                                  "read back")
+            done[b] = part if keep else {"errors": part["errors"]}
+        return [done[b] for b in range(len(batches))]
+
+    def rows(self, stage: str, n_batches: int):
+        """The rows of every part of ``stage``, part by part."""
+        for b in range(n_batches):
+            part = _load_part(self.path(stage, b))
+            if part is None:
+                raise EncodeError(f"{self.path(stage, b)}: unreadable; run the same command "
+                                  "again")
+            if len(part["raw"]):
+                yield part["raw"]
+
+
+def _pick_rows(parts, wanted: np.ndarray) -> np.ndarray:
+    """Rows ``wanted`` (sorted indices) of the parts' rows stacked, copied out part by part
+    (only they are held)."""
+    out: np.ndarray | None = None
+    at, start = 0, 0
+    for rows in parts:
+        if out is None:
+            out = np.zeros((len(wanted), rows.shape[1]), np.float32)
+        while at < len(wanted) and wanted[at] < start + len(rows):
+            out[at] = rows[wanted[at] - start]
+            at += 1
+        start += len(rows)
+    return out if out is not None else np.zeros((0, 0), np.float32)
+
+
+def _batches(items: list, size: int = PIXEL_BATCH) -> list[list]:
+    return [items[i:i + size] for i in range(0, len(items), size)]
+
+
+def _encode_pixels(dataset: Path, method: PixelImageEncoder, sample_images: int,
+                   per_image: int, seed: int, progress: bool, scheduler: str | None,
+                   n_workers: int | None) -> Path:
+    root, names = list_images(dataset)
+    method.seed = seed
+    encoding = Encoding.of(dataset, method.name)
+    with writing(encoding.folder, "perloc encode"):
+        rng = np.random.default_rng(seed)
+        chosen = sorted(int(i) for i in rng.choice(len(names), min(sample_images, len(names)),
+                                                   replace=False))
+        per = max(1, min(per_image, math.ceil(method.local_sample / max(1, len(chosen)))))
+        settings = {"kind": method.kind, "parameters": method.parameters(),
+                    "sample_images": sample_images, "per_image": per,
+                    "names": hashlib.sha256("\n".join(names).encode()).hexdigest()}
+        parts = _Parts(encoding.folder / PIXEL_PARTS, settings)
+        with Runner(scheduler, n_workers) as runner:
+            local = parts.folder / "local.npz"
+            stored = _load_part(local) if local.is_file() else None
+            if stored is not None:
+                sample_size = int(stored.pop("sample_descriptors"))
+                method.set_local_arrays(stored)
+            else:
+                sample_names = [names[i] for i in chosen]
+                name_batches, index_batches = _batches(sample_names), _batches(chosen)
+                with tqdm(total=len(chosen), desc=f"{method.name} sample", unit="img",
+                          disable=not progress) as bar:
+                    got = parts.run(runner, "sample", _sample_batch, name_batches,
+                                    lambda b: (str(root), name_batches[b], index_batches[b],
+                                               method.dense, per, seed), bar)
+                sample = np.concatenate([p["descriptors"] for p in got])
+                sample_size = len(sample)
+                method.fit_local(sample)
+                del sample, got
+                _save_part(str(local), sample_descriptors=np.array(sample_size),
+                           **method.local_arrays())
+                for p in parts.folder.glob("sample-*.npz"):
+                    p.unlink()
+            batches = _batches(names)
+            shared = runner.scatter(method)
+            with tqdm(total=len(names), desc=f"{method.name} images", unit="img",
+                      disable=not progress) as bar:
+                got = parts.run(runner, "raw", _raw_batch, batches,
+                                lambda b: (str(root), batches[b], shared), bar, keep=False)
+        kept, unreadable = [], []
+        for batch, part in zip(batches, got, strict=True):
+            for name, error in zip(batch, part["errors"].tolist(), strict=True):
+                (unreadable.append((name, error)) if error else kept.append(name))
+        if not kept:
+            raise EncodeError(f"{dataset}: none of the dataset's images is readable")
+        picked = projection_rows(len(kept), method.projection_sample, seed)
+        method.fit_projection(_pick_rows(parts.rows("raw", len(batches)), picked))
+        matrix = np.zeros((len(kept), method.dim_), np.float32)
+        start = 0
+        for r in parts.rows("raw", len(batches)):
+            matrix[start:start + len(r)] = method.project(r)
+            start += len(r)
+        extra = {"source": "pixels", "sample_images": len(chosen),
+                 "sample_descriptors": sample_size, "projection_sample": len(picked),
+                 "unreadable": len(unreadable),
+                 "unreadable_images": [f"{n}: {e}" for n, e in unreadable[:20]]}
+        if method.dim_ < method.dim:
+            extra["dimension_capped"] = (
+                f"{method.dim_} of the {method.dim} asked: the projection learns from "
+                f"{len(picked)} database images, which span at most {len(picked) - 1} "
+                "dimensions")
+        out = encoding.write(method, matrix, kept, **extra)
+        shutil.rmtree(parts.folder, ignore_errors=True)
+        return out.folder
 
 
 def encode_images(encoder: ImageEncoder, images: list[np.ndarray]) -> Matrix:

@@ -9,10 +9,20 @@ Its fitted state is plain arrays and JSON parameters (``state`` /
 ``from_state``), never a pickle, so that loading a shared encoding cannot run
 code (:mod:`perloc.features.encoding` stores them).
 
-    kind     class                 presets                      matrix
-    bow      BowImageEncoder       bow1k, bow10k, bow100k       sparse CSR tf-idf, L2
-    fv       FisherImageEncoder    fv128, fv512, fv2048, ...    dense float32, L2
-    import   ImportedDescriptors   (perloc encode --import)     dense float32, L2
+    kind       class                     presets                        matrix
+    bow        BowImageEncoder           bow1k, bow10k, bow100k         sparse CSR tf-idf, L2
+    fv         FisherImageEncoder        fv128, fv512, fv2048, ...      dense float32, L2
+    densevlad  DenseVladImageEncoder     densevlad (= densevlad4096),   dense float32, L2
+                                         densevlad1024, densevlad256...
+    densefv    DenseFisherImageEncoder   densefv (= densefv128),        dense float32, L2
+                                         densefv512, ...
+    import     ImportedDescriptors       (perloc encode --import)       dense float32, L2
+
+``densevlad`` and ``densefv`` are :class:`PixelImageEncoder` s: they start from the
+pixels (dense rootSIFT on a grid, :mod:`perloc.features.dense`, computed as each image
+is encoded and never stored) and never read ``features.h5``;
+:func:`perloc.features.encode.encode_dataset` runs them on Dask in the steps they
+expose (``fit_local``, ``raw_image``, ``fit_projection``, ``project``).
 
 Adding an encoder: a subclass here with its ``kind`` and ``parse``, and an entry
 in :data:`ENCODERS`.
@@ -22,7 +32,8 @@ from __future__ import annotations
 
 import re
 from abc import ABC, abstractmethod
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from typing import Any, ClassVar
 
 import cv2
@@ -32,8 +43,10 @@ from tqdm import tqdm
 
 from perloc.errors import PerlocError
 from perloc.features.bow import BowEncoder
-from perloc.features.fisher import FisherEncoder, FisherProjection
+from perloc.features.dense import DenseConfig, dense_sift_scales
+from perloc.features.fisher import FisherEncoder, FisherProjection, power_l2
 from perloc.features.sift import SiftConfig, extract
+from perloc.features.vlad import VladEncoder, Whitening
 from perloc.features.vocabulary import Vocabulary
 
 Matrix = np.ndarray | sp.csr_matrix
@@ -48,6 +61,7 @@ class ImageEncoder(ABC):
 
     kind: ClassVar[str]
     sparse: ClassVar[bool] = False
+    pixels: ClassVar[bool] = False  # True: encodes from the pixels, not from features.h5
 
     def __init__(self, seed: int = 0) -> None:
         self.seed = seed
@@ -143,6 +157,14 @@ class BowImageEncoder(ImageEncoder):
         return enc
 
 
+def _dim_preset(cls, text: str, prefix: str, dim: int | None, default: int):
+    """``cls(D)`` for ``PREFIX<D>``, ``cls(dim or default)`` for ``PREFIX``, else None."""
+    m = re.fullmatch(rf"{prefix}(\d+)", text)
+    if m:
+        return cls(int(m.group(1)))
+    return cls(dim or default) if text == prefix else None
+
+
 class FisherImageEncoder(ImageEncoder):
     """rootSIFT -> PCA 64 -> GMM 256 -> Fisher vector -> PCA to ``dim`` -> L2
     (:mod:`perloc.features.fisher`)."""
@@ -163,10 +185,7 @@ class FisherImageEncoder(ImageEncoder):
 
     @classmethod
     def parse(cls, text: str, dim: int | None = None, **options: Any) -> ImageEncoder | None:
-        m = re.fullmatch(r"fv(\d+)", text)
-        if m:
-            return cls(int(m.group(1)))
-        return cls(dim or 128) if text == "fv" else None
+        return _dim_preset(cls, text, "fv", dim, 128)
 
     def fit_encode(self, sample: np.ndarray, descriptor_lists: Iterable[np.ndarray],
                    progress: bool = False) -> np.ndarray:
@@ -242,6 +261,245 @@ def _stack_rows(fn, descriptor_lists: Iterable[np.ndarray]) -> np.ndarray:
     return out if out is not None else np.zeros((0, 0), np.float32)
 
 
+@contextmanager
+def one_thread() -> Iterator[None]:
+    """OpenCV, faiss and BLAS on one thread for a while (then as they were): an image's
+    encoding then has the same bits wherever it runs (a Dask worker, this process)."""
+    import faiss
+    from threadpoolctl import threadpool_limits
+
+    cv_threads, faiss_threads = cv2.getNumThreads(), faiss.omp_get_max_threads()
+    cv2.setNumThreads(1)
+    faiss.omp_set_num_threads(1)
+    try:
+        with threadpool_limits(1):
+            yield
+    finally:
+        cv2.setNumThreads(cv_threads)
+        faiss.omp_set_num_threads(faiss_threads)
+
+
+class PixelImageEncoder(ImageEncoder):
+    """An encoder of pixels: dense rootSIFT (:mod:`perloc.features.dense`) -> a local model
+    (words, a GMM) -> one raw vector per image -> a projection learned on a sample of
+    database vectors -> L2.
+
+    The dataset pass (:func:`perloc.features.encode.encode_dataset`) calls the steps:
+    :meth:`fit_local` on a sample of descriptors, :meth:`raw_image` of every image (on
+    the workers), :meth:`fit_projection` on a sample of the raw vectors, :meth:`project`.
+    ``local_sample`` caps the descriptors the local model learns from (images x per
+    image), ``projection_sample`` the raw vectors the projection learns from.
+    """
+
+    pixels = True
+    prefix: ClassVar[str]  # of the names: densevlad4096
+    default_dim: ClassVar[int]
+    options: ClassVar[tuple[tuple[str, type], ...]]  # the kind's own constructor arguments
+    local_name: ClassVar[str]  # encoder.npz: the local model's arrays are "<local_name>_*"
+    projection_name: ClassVar[str]  # and the projection's "<projection_name>_*"
+
+    def __init__(self, dim: int, seed: int = 0, dense: DenseConfig | None = None,
+                 local_sample: int = 500_000, projection_sample: int = 5000) -> None:
+        super().__init__(seed)
+        self.dim = dim
+        self.dense = dense or DenseConfig()
+        self.local_sample = local_sample
+        self.projection_sample = projection_sample
+
+    @property
+    def name(self) -> str:
+        return f"{self.prefix}{self.dim}"
+
+    @classmethod
+    def parse(cls, text: str, dim: int | None = None, **options: Any) -> ImageEncoder | None:
+        return _dim_preset(cls, text, cls.prefix, dim, cls.default_dim)
+
+    # ---- the steps ----
+
+    @abstractmethod
+    def new_local(self):
+        """The unfitted local model (``fit``, ``arrays``, ``set_arrays``)."""
+
+    @abstractmethod
+    def new_projection(self):
+        """The unfitted projection (``fit``, ``transform``, ``dim_``, ``arrays``,
+        ``set_arrays``)."""
+
+    @abstractmethod
+    def raw(self, chunks: Iterable[np.ndarray]) -> np.ndarray:
+        """One image's raw vector (float32) from its descriptors, given in chunks."""
+
+    def fit_local(self, sample: np.ndarray) -> None:
+        """Learn the local model (``local_``: words, GMM) from stacked dense descriptors."""
+        self.local_ = self.new_local().fit(sample)
+
+    def fit_projection(self, raw: np.ndarray) -> None:
+        """Learn the projection (``projection_``) from raw vectors of database images."""
+        self.projection_ = self.new_projection().fit(raw)
+
+    def project(self, raw: np.ndarray) -> np.ndarray:
+        """Rows (float32, L2) of raw vectors."""
+        return self.projection_.transform(raw)
+
+    @property
+    def dim_(self) -> int:
+        """The dimension of the rows (``dim`` capped by what the projection's sample
+        supports)."""
+        return self.projection_.dim_
+
+    def local_arrays(self) -> dict[str, np.ndarray]:
+        """The fitted local model's arrays (also kept by an unfinished dataset pass)."""
+        return self.local_.arrays()
+
+    def set_local_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        self.local_ = self.new_local().set_arrays(**arrays)
+
+    def projection_arrays(self) -> dict[str, np.ndarray]:
+        return self.projection_.arrays()
+
+    def set_projection_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        self.projection_ = self.new_projection().set_arrays(**arrays)
+
+    def describe(self, image: np.ndarray) -> Iterator[np.ndarray]:
+        """The image's dense descriptors, one bin size at a time."""
+        return (d for _, d in dense_sift_scales(image, self.dense))
+
+    def raw_image(self, image: np.ndarray) -> np.ndarray:
+        """The raw vector of an image (BGR or gray), computed on one thread."""
+        with one_thread():
+            return self.raw(self.describe(image))
+
+    def parameters(self) -> dict:
+        """Every constructor argument, as JSON (the parameters of :meth:`state`)."""
+        return {"dim": self.dim, "seed": self.seed, "dense": self.dense.to_json(),
+                "local_sample": self.local_sample, "projection_sample": self.projection_sample,
+                **{name: getattr(self, name) for name, _ in self.options}}
+
+    def state(self) -> tuple[dict, dict[str, np.ndarray]]:
+        arrays = {f"{self.local_name}_{k}": v for k, v in self.local_arrays().items()}
+        arrays.update({f"{self.projection_name}_{k}": v
+                       for k, v in self.projection_arrays().items()})
+        return self.parameters(), arrays
+
+    @classmethod
+    def from_state(cls, parameters: dict, arrays: dict[str, np.ndarray]) -> PixelImageEncoder:
+        enc = cls(int(parameters["dim"]), int(parameters["seed"]),
+                  DenseConfig.from_json(parameters["dense"]), int(parameters["local_sample"]),
+                  int(parameters["projection_sample"]),
+                  **{name: kind(parameters[name]) for name, kind in cls.options})
+        for prefix, setter in ((cls.local_name, enc.set_local_arrays),
+                               (cls.projection_name, enc.set_projection_arrays)):
+            setter({k[len(prefix) + 1:]: v for k, v in arrays.items()
+                    if k.startswith(prefix + "_")})
+        return enc
+
+    # ---- the ImageEncoder interface, on descriptors or images in memory ----
+
+    def fit_encode(self, sample: np.ndarray, descriptor_lists: Iterable[np.ndarray],
+                   progress: bool = False) -> np.ndarray:
+        """Learn from dense descriptors (``sample`` and every image's list) in memory; the
+        projection learns from at most ``projection_sample`` of the images (a random
+        sample)."""
+        self.fit_local(sample)
+        raw = _stack_rows(lambda d: self.raw([d]), descriptor_lists)
+        picked = projection_rows(len(raw), self.projection_sample, self.seed)
+        self.fit_projection(raw[picked])
+        return self.project(raw)
+
+    def encode(self, descriptor_lists: list[np.ndarray]) -> np.ndarray:
+        return self.project(np.stack([self.raw([d]) for d in descriptor_lists]))
+
+    def encode_images(self, images: list[np.ndarray]) -> np.ndarray:
+        """Rows for images (BGR or gray arrays): dense descriptors, then the encoding."""
+        return self.project(np.stack([self.raw_image(im) for im in images]))
+
+
+def projection_rows(n: int, sample: int, seed: int) -> np.ndarray:
+    """The rows (sorted) a projection learns from: all of ``n``, or a random ``sample``."""
+    if n <= sample:
+        return np.arange(n)
+    return np.sort(np.random.default_rng(seed).choice(n, sample, replace=False))
+
+
+class DenseVladImageEncoder(PixelImageEncoder):
+    """DenseVLAD (Torii et al., TPAMI 2018, section 6.1): dense rootSIFT (4 bin sizes) ->
+    VLAD over ``words`` words, intra-normalised, L2 -> PCA-whitening to ``dim`` -> L2
+    (:mod:`perloc.features.vlad`).
+
+    ``regularisation`` is the whitening's ``eps`` as a fraction of the mean eigenvalue
+    (:class:`perloc.features.vlad.Whitening`). The grid step is the paper's 2 pixels: the
+    whole encoding of a 640 x 480 image (about 180,000 descriptors) takes about 0.3 s on
+    one core (``benchmarks/bench_dense.py``).
+    """
+
+    kind = "densevlad"
+    prefix = "densevlad"
+    default_dim = 4096
+    options = (("words", int), ("regularisation", float), ("n_iter", int))
+    local_name, projection_name = "vlad", "whitening"
+
+    def __init__(self, dim: int = 4096, seed: int = 0, dense: DenseConfig | None = None,
+                 local_sample: int = 500_000, projection_sample: int = 5000,
+                 words: int = 128, regularisation: float = 0.1, n_iter: int = 20) -> None:
+        super().__init__(dim, seed, dense, local_sample, projection_sample)
+        self.words = words
+        self.regularisation = regularisation
+        self.n_iter = n_iter
+
+    def new_local(self) -> VladEncoder:
+        return VladEncoder(self.words, self.seed, self.n_iter)
+
+    def new_projection(self) -> Whitening:
+        return Whitening(self.dim, self.regularisation, self.seed)
+
+    def raw(self, chunks: Iterable[np.ndarray]) -> np.ndarray:
+        sums = None
+        for d in chunks:
+            part = self.local_.residuals(d)
+            sums = part if sums is None else sums + part
+        if sums is None:
+            sums = np.zeros(self.local_.centroids_.shape)
+        return self.local_.normalise(sums)
+
+
+class DenseFisherImageEncoder(PixelImageEncoder):
+    """Fisher vectors of dense rootSIFT, for comparison with DenseVLAD: the dense
+    descriptors of :class:`DenseVladImageEncoder` -> PCA 64 -> GMM 256 -> Fisher vector
+    (32,768-D), signed square root, L2 -> PCA to ``dim`` -> L2, as perloc's ``fv``
+    (:mod:`perloc.features.fisher`) does with detected rootSIFT. The GMM learns from at
+    most ``local_sample`` descriptors (256,000: 1,000 per component)."""
+
+    kind = "densefv"
+    prefix = "densefv"
+    default_dim = 128
+    options = (("pca_dim", int), ("n_components", int), ("gmm_iter", int))
+    local_name, projection_name = "fisher", "projection"
+
+    def __init__(self, dim: int = 128, seed: int = 0, dense: DenseConfig | None = None,
+                 local_sample: int = 256_000, projection_sample: int = 5000,
+                 pca_dim: int = 64, n_components: int = 256, gmm_iter: int = 100) -> None:
+        super().__init__(dim, seed, dense, local_sample, projection_sample)
+        self.pca_dim, self.n_components, self.gmm_iter = pca_dim, n_components, gmm_iter
+
+    def new_local(self) -> FisherEncoder:
+        return FisherEncoder(self.pca_dim, self.n_components, self.seed, self.gmm_iter)
+
+    def new_projection(self) -> FisherProjection:
+        return FisherProjection(self.dim, self.seed)
+
+    def raw(self, chunks: Iterable[np.ndarray]) -> np.ndarray:
+        # the gradients are means over the descriptors: chunks combine by their sizes
+        total, count = None, 0
+        for d in chunks:
+            if len(d):
+                part = self.local_.raw(d) * len(d)
+                total = part if total is None else total + part
+                count += len(d)
+        if total is None:
+            return np.zeros(2 * self.pca_dim * self.n_components, np.float32)
+        return power_l2(total / count).astype(np.float32)
+
+
 class ImportedDescriptors(ImageEncoder):
     """Global descriptors computed outside perloc (``perloc encode --import``): nothing to
     fit, and no way to encode new photos (import their descriptors too)."""
@@ -274,13 +532,16 @@ class ImportedDescriptors(ImageEncoder):
 
 
 ENCODERS: dict[str, type[ImageEncoder]] = {
-    cls.kind: cls for cls in (BowImageEncoder, FisherImageEncoder, ImportedDescriptors)}
+    cls.kind: cls for cls in (BowImageEncoder, FisherImageEncoder, DenseVladImageEncoder,
+                              DenseFisherImageEncoder, ImportedDescriptors)}
 
 
 def parse_method(text: str, words: int | None = None, dim: int | None = None) -> ImageEncoder:
-    """An unfitted encoder for ``--method`` (``bow``, ``fv`` or a preset like ``bow100k``)."""
+    """An unfitted encoder for ``--method`` (``bow``, ``fv``, ``densevlad``, ``densefv``, or a
+    preset like ``bow100k``, ``densevlad4096``)."""
     for cls in ENCODERS.values():
         encoder = cls.parse(text, words=words, dim=dim)
         if encoder is not None:
             return encoder
-    raise EncodeError(f"--method {text!r}: use bow, fv or a preset like bow100k, fv128, fv512")
+    raise EncodeError(f"--method {text!r}: use bow, fv, densevlad, densefv or a preset like "
+                      "bow100k, fv128, densevlad4096, densevlad1024, densefv128")
