@@ -24,12 +24,14 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import cv2
 import faiss
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 from perloc.collect.naming import from_utm, utm_zone
 from perloc.errors import PerlocError
+from perloc.features.dense import DenseConfig, dense_sift
 from perloc.features.matching import MatchConfig, match_descriptors
 from perloc.features.sift import SiftConfig, extract
 from perloc.features.store import FeatureStore, FeatureStoreError
@@ -67,6 +69,11 @@ class LocalizeConfig:
     place_radius: float = 25.0  # verified views this close to the best one are one place
     pooled_views: int = 8  # at most this many views pool their matches into the pose
     places: int = 3  # the best places (by 2D-2D inliers) that get a pose to compare
+    # dense grid matches (perloc.features.dense, matched like the sparse ones) added to the
+    # sparse ones for the first ``dense_candidates`` views of the shortlist (0: none): a grid
+    # does not move in the dark, where DoG keypoints do (Torii et al. 2015, Fig. 2)
+    dense_candidates: int = 0
+    dense: DenseConfig = DenseConfig(sizes=(8,), step=8)
     correct_radius: float = 20.0  # what the probability is about
     precision: float = 0.95  # the target precision of "known" answers
     min_features: int = 20  # fewer query keypoints: "unknown" without trying
@@ -84,6 +91,8 @@ class LocalizeConfig:
             raise ConfigError("verification", self.verification, "must be fundamental or pose")
         if not 0 < self.match.ratio <= 1:
             raise ConfigError("ratio", self.match.ratio, "must be in (0, 1]")
+        if self.dense_candidates < 0:
+            raise ConfigError("dense_candidates", self.dense_candidates, "must be 0 or more")
         return self
 
 
@@ -254,9 +263,21 @@ class Localizer:
         e, n = self.positions[index]
         return float(e), float(n), 0.0
 
+    def _dense_matches(self, name: str, dense_query: tuple[np.ndarray, np.ndarray]
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """Query and database pixels of the dense grid matches with view ``name`` (its
+        descriptors computed from its image now: they are not stored)."""
+        image = cv2.imread(str(self.dataset / name), cv2.IMREAD_GRAYSCALE)
+        if image is None:
+            return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
+        kps, desc = dense_sift(image, self.config.dense)
+        pairs = match_descriptors(dense_query[1], desc, self.config.match)
+        return dense_query[0][pairs[:, 0], :2], kps[pairs[:, 1], :2]
+
     def _candidate(self, index: int, rank: int, score: float, qxy: np.ndarray,
                    qdesc: np.ndarray, origin: tuple[float, float, float],
-                   size: tuple[int, int]) -> _Candidate:
+                   size: tuple[int, int],
+                   dense_query: tuple[np.ndarray, np.ndarray] | None = None) -> _Candidate:
         name = self.model.database.names[index]
         try:
             kps, desc = self.features.get(name)
@@ -265,8 +286,13 @@ class Localizer:
         m = self.config.database_features
         kps, desc = kps[:m], desc[:m]
         pairs = match_descriptors(qdesc, desc, self.config.match)
-        cand = _Candidate(index, rank, score, name, qxy[pairs[:, 0]], kps[pairs[:, 1], :2],
-                          None, np.zeros(len(pairs), bool), len(pairs))
+        query_xy, database_xy = qxy[pairs[:, 0]], kps[pairs[:, 1], :2]
+        if dense_query is not None and rank <= self.config.dense_candidates:
+            dq, dd = self._dense_matches(name, dense_query)
+            query_xy = np.concatenate([query_xy, dq]).astype(np.float32)
+            database_xy = np.concatenate([database_xy, dd]).astype(np.float32)
+        cand = _Candidate(index, rank, score, name, query_xy, database_xy,
+                          None, np.zeros(len(query_xy), bool), len(query_xy))
         if len(pairs) < self.config.pose.min_inliers:
             return cand
         world = (self.geometry.world_points(name, cand.database_xy, origin)
@@ -306,8 +332,12 @@ class Localizer:
         timings: dict[str, float] = {}
         t = time.perf_counter()
         kps, desc = extract(image, self.sift)
+        dense_query = dense_sift(image, cfg.dense) if cfg.dense_candidates > 0 else None
         timings["features"] = time.perf_counter() - t
-        if len(kps) < cfg.min_features:
+        # a dense shortlist and dense matches need no keypoints; the others do
+        dense_only = self.encoder.pixels and dense_query is not None
+        if len(kps) < cfg.min_features and not (dense_only and
+                                                len(dense_query[0]) >= cfg.min_features):
             return Localization(photo, UNKNOWN, f"too few features ({len(kps)} keypoints, "
                                 f"needs {cfg.min_features})", timings=timings)
         t = time.perf_counter()
@@ -321,7 +351,7 @@ class Localizer:
         qxy, qdesc = kps[: cfg.query_features, :2], desc[: cfg.query_features]
         size = (image.shape[1], image.shape[0])
         origin = self._origin(int(idx[0]))
-        cands = [self._candidate(int(j), r + 1, float(s), qxy, qdesc, origin, size)
+        cands = [self._candidate(int(j), r + 1, float(s), qxy, qdesc, origin, size, dense_query)
                  for r, (j, s) in enumerate(zip(idx, scores, strict=True))]
         timings["verification"] = time.perf_counter() - t
         t = time.perf_counter()
