@@ -38,6 +38,18 @@ if settings is not None:
     settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
+def textured_photos(paths: list, min_keypoints: int = 100) -> list:
+    """The photos (paths, in order) with at least ``min_keypoints`` SIFT keypoints: a test
+    about what is done with an answer needs a photo that gets one (some query photos face a
+    blank wall close up, and are answered "unknown, too few features")."""
+    import cv2
+
+    from perloc.features.sift import SiftConfig, extract
+
+    return [p for p in paths
+            if len(extract(cv2.imread(str(p)), SiftConfig())[0]) >= min_keypoints]
+
+
 def shared_dir() -> Path:
     if not SHARED.is_dir():
         message = f"needs the shared test data at {SHARED}"

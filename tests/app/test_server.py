@@ -20,6 +20,7 @@ import pytest
 from PIL import Image
 
 from perloc.learn.train import train
+from tests.conftest import textured_photos
 from tests.learn.conftest import SMALL_TRAIN
 
 
@@ -87,7 +88,7 @@ def model(city_dataset, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def photo(city_dataset) -> Path:
-    return sorted((city_dataset.parent / "city" / "queries").glob("*.jpg"))[0]
+    return textured_photos(sorted((city_dataset.parent / "city" / "queries").glob("*.jpg")))[0]
 
 
 @pytest.fixture(scope="module")

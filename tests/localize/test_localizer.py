@@ -20,6 +20,7 @@ from perloc.localize.batch import fit_confidence, localize_photos, position_erro
 from perloc.localize.confidence import CONFIDENCE_FILE
 from perloc.sim.build import write_queries
 from perloc.sim.city import City, CityConfig
+from tests.conftest import textured_photos
 from tests.learn.conftest import SMALL_TRAIN
 
 
@@ -100,7 +101,8 @@ def test_confidence_map_is_fitted_stored_and_used(model, queries, tmp_path):
     assert np.allclose(again.coef_, m.coef_)
     loc = Localizer(model)
     assert loc.confidence is not None
-    answer = loc.localize(cv2.imread(rows[0]["path"]), rows[0]["file"])
+    first = textured_photos([r["path"] for r in rows])[0]
+    answer = loc.localize(cv2.imread(first), first)
     assert answer.probability is not None and 0 <= answer.probability <= 1
     # a photo of a place that is not in the database: another city
     other = City(CityConfig(seed=99, blocks=(1, 1)))
