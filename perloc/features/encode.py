@@ -9,9 +9,10 @@ The pixel encoders (``densevlad``, ``densefv``: :class:`PixelImageEncoder`) read
 images, not ``features.h5``, and run on Dask (:class:`perloc.parallel.Runner`) in two
 passes, each image computed alone so that the result does not depend on the workers:
 
-a. a sample of the images (``sample_images``) -> a random subset of each one's dense
-   descriptors (at most ``per_image``, and ``local_sample`` in all) -> the local model
-   (the words; the GMM);
+a. a random sample of the images (at most ``sample_images``, and no more than
+   ``local_sample / per_image`` of them: 500 images for DenseVLAD's 500,000 descriptors
+   at 1,000 per image) -> a random subset of each one's dense descriptors -> the local
+   model (the words; the GMM);
 b. every image -> its raw vector (VLAD, Fisher vector), computed on a worker (its dense
    descriptors never leave the worker and are never stored) -> a random sample of the
    raw vectors (``projection_sample``) -> the projection (whitening, PCA) -> every row.
@@ -273,9 +274,11 @@ def _encode_pixels(dataset: Path, method: PixelImageEncoder, sample_images: int,
     encoding = Encoding.of(dataset, method.name)
     with writing(encoding.folder, "perloc encode"):
         rng = np.random.default_rng(seed)
-        chosen = sorted(int(i) for i in rng.choice(len(names), min(sample_images, len(names)),
-                                                   replace=False))
-        per = max(1, min(per_image, math.ceil(method.local_sample / max(1, len(chosen)))))
+        # as few images as give local_sample descriptors at per_image each (500 at the
+        # defaults): each one sampled costs its whole dense grid
+        wanted = min(sample_images, len(names), math.ceil(method.local_sample / per_image))
+        chosen = sorted(int(i) for i in rng.choice(len(names), max(1, wanted), replace=False))
+        per = max(1, min(per_image, math.ceil(method.local_sample / len(chosen))))
         settings = {"kind": method.kind, "parameters": method.parameters(),
                     "sample_images": sample_images, "per_image": per,
                     "names": hashlib.sha256("\n".join(names).encode()).hexdigest()}
@@ -311,7 +314,10 @@ def _encode_pixels(dataset: Path, method: PixelImageEncoder, sample_images: int,
         kept, unreadable = [], []
         for batch, part in zip(batches, got, strict=True):
             for name, error in zip(batch, part["errors"].tolist(), strict=True):
-                (unreadable.append((name, error)) if error else kept.append(name))
+                if error:
+                    unreadable.append((name, error))
+                else:
+                    kept.append(name)
         if not kept:
             raise EncodeError(f"{dataset}: none of the dataset's images is readable")
         picked = projection_rows(len(kept), method.projection_sample, seed)
@@ -326,10 +332,11 @@ def _encode_pixels(dataset: Path, method: PixelImageEncoder, sample_images: int,
                  "unreadable": len(unreadable),
                  "unreadable_images": [f"{n}: {e}" for n, e in unreadable[:20]]}
         if method.dim_ < method.dim:
+            # the folder's name keeps the dimension asked for; the matrix has what the
+            # sample supports (n images span n - 1 dimensions around their mean)
             extra["dimension_capped"] = (
-                f"{method.dim_} of the {method.dim} asked: the projection learns from "
-                f"{len(picked)} database images, which span at most {len(picked) - 1} "
-                "dimensions")
+                f"{method.dim_} of the {method.dim} dimensions asked: the projection is "
+                f"learned on {len(picked)} database images, which support no more")
         out = encoding.write(method, matrix, kept, **extra)
         shutil.rmtree(parts.folder, ignore_errors=True)
         return out.folder

@@ -34,6 +34,7 @@ import re
 from abc import ABC, abstractmethod
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
+from functools import lru_cache
 from typing import Any, ClassVar
 
 import cv2
@@ -261,18 +262,25 @@ def _stack_rows(fn, descriptor_lists: Iterable[np.ndarray]) -> np.ndarray:
     return out if out is not None else np.zeros((0, 0), np.float32)
 
 
+@lru_cache(maxsize=1)
+def _thread_pools():
+    """The BLAS and OpenMP pools loaded (found once: a scan costs 5 ms)."""
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
 @contextmanager
 def one_thread() -> Iterator[None]:
     """OpenCV, faiss and BLAS on one thread for a while (then as they were): an image's
     encoding then has the same bits wherever it runs (a Dask worker, this process)."""
     import faiss
-    from threadpoolctl import threadpool_limits
 
     cv_threads, faiss_threads = cv2.getNumThreads(), faiss.omp_get_max_threads()
     cv2.setNumThreads(1)
     faiss.omp_set_num_threads(1)
     try:
-        with threadpool_limits(1):
+        with _thread_pools().limit(limits=1):
             yield
     finally:
         cv2.setNumThreads(cv_threads)
@@ -427,9 +435,9 @@ class DenseVladImageEncoder(PixelImageEncoder):
     (:mod:`perloc.features.vlad`).
 
     ``regularisation`` is the whitening's ``eps`` as a fraction of the mean eigenvalue
-    (:class:`perloc.features.vlad.Whitening`). The grid step is the paper's 2 pixels: the
-    whole encoding of a 640 x 480 image (about 180,000 descriptors) takes about 0.3 s on
-    one core (``benchmarks/bench_dense.py``).
+    (:class:`perloc.features.vlad.Whitening`, where the default of 1 is measured). The
+    grid step is the paper's 2 pixels: the whole encoding of a 640 x 480 image (about
+    180,000 descriptors) takes about 0.25 s on one core (``benchmarks/bench_dense.py``).
     """
 
     kind = "densevlad"
@@ -440,7 +448,7 @@ class DenseVladImageEncoder(PixelImageEncoder):
 
     def __init__(self, dim: int = 4096, seed: int = 0, dense: DenseConfig | None = None,
                  local_sample: int = 500_000, projection_sample: int = 5000,
-                 words: int = 128, regularisation: float = 0.1, n_iter: int = 20) -> None:
+                 words: int = 128, regularisation: float = 1.0, n_iter: int = 20) -> None:
         super().__init__(dim, seed, dense, local_sample, projection_sample)
         self.words = words
         self.regularisation = regularisation

@@ -110,10 +110,20 @@ class Whitening:
     above eps are still whitened, those below it are kept near their PCA scale. 0 is the
     unregularised whitening, a large value plain PCA. ``dim`` is capped at the sample's
     rank (``dim_``): a city with 500 images cannot support a 4,096-D whitening.
+
+    The default, eps = the mean eigenvalue (``regularisation=1``), was chosen on the
+    demo city (2,340 database views whitened on themselves to their 2,339 dimensions, 120
+    query photos; a recall@1 point is about one query): unregularised whitening gave
+    recall@1/5/20 of 15.0/38.3/69.2, against 25.0/40.8/63.3 for the raw 16,384-D VLAD
+    and 25.8/42.5/69.2 for plain PCA; 0.01 gave 19.2/41.7/70.8, 0.1 21.7/40.8/71.7,
+    1 22.5/40.8/74.2, 10 25.8/43.3/73.3. From 1 on, recall@1 is within the noise of PCA's
+    and recall@20 above it; 1 keeps the most whitening of those. Truncated to 1,024
+    dimensions, every value from 0 to 10 gave 22.5-25.0 recall@1: truncation regularises
+    too.
     """
 
     dim: int = 4096
-    regularisation: float = 0.1
+    regularisation: float = 1.0
     seed: int = 0
 
     def fit(self, vectors: np.ndarray) -> Whitening:

@@ -153,7 +153,7 @@ def test_dense_vlad_from_pixels_is_the_same_for_any_number_of_workers(pixel_data
     assert not (pixel_dataset / "features.h5").exists() and not (folder / PIXEL_PARTS).exists()
     info = enc.manifest
     assert info["kind"] == "densevlad" and info["source"] == "pixels"
-    assert "11 of the 16 asked" in info["dimension_capped"]
+    assert "11 of the 16 dimensions asked" in info["dimension_capped"]
     # a photo of a place, darker and shifted: its own view first
     queries = tmp_path / "queries"
     queries.mkdir()
