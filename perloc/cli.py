@@ -238,7 +238,8 @@ def _cmd_encode(args: argparse.Namespace) -> int:
                              "first")
         print(f"queries -> {encode_queries(encoding, args.queries)}")
         return 0
-    out = encode_dataset(args.dataset, method, sample_images=args.sample_images)
+    out = encode_dataset(args.dataset, method, sample_images=args.sample_images,
+                         scheduler=args.scheduler, n_workers=args.workers)
     print(f"{method.name} -> {out}")
     return 0
 
@@ -299,6 +300,7 @@ def _localizer(args: argparse.Namespace):
     config = LocalizeConfig(shortlist=args.shortlist, calibration=args.calibration,
                             precision=getattr(args, "precision", 0.95),
                             match=MatchConfig(ratio=args.ratio),
+                            dense_candidates=getattr(args, "dense_candidates", 0),
                             pose=PoseConfig(fov=args.fov)).validate()
     return Localizer(args.model, config, dataset=args.dataset)
 
@@ -473,7 +475,7 @@ def _encoders() -> list[str]:
 FLAGS = {"C1": "--C1", "C2": "--C2", "loss": "--loss", "negatives.count": "--negatives",
          "negatives.radius": "--negative-radius", "pvalue_k": "--pvalue-k",
          "calibration": "--calibration", "shortlist": "--shortlist", "precision": "--precision",
-         "fov": "--fov", "ratio": "--ratio"}
+         "fov": "--fov", "ratio": "--ratio", "dense_candidates": "--dense-candidates"}
 
 
 def _parser_cutout(sub) -> None:
@@ -559,13 +561,13 @@ def _parser_features(sub) -> None:
 
 
 def _parser_encode(sub) -> None:
-    p = sub.add_parser("encode", help="fit BOW or Fisher vectors and encode images")
+    p = sub.add_parser("encode", help="fit BOW, Fisher vectors or DenseVLAD and encode images")
     p.add_argument("dataset")
     p.add_argument("--method", default="bow",
                    help=f"one of {', '.join(k for k in _encoders() if k != 'import')}, or a "
                         "preset: bow100k, fv128, ...")
     p.add_argument("--words", type=int, help="vocabulary size for bow")
-    p.add_argument("--dim", type=int, help="final dimension for fv")
+    p.add_argument("--dim", type=int, help="final dimension for fv, densevlad, densefv")
     p.add_argument("--sample-images", type=int, default=5000,
                    help="database images whose descriptors train the models")
     p.add_argument("--queries", metavar="FOLDER",
@@ -575,6 +577,10 @@ def _parser_encode(sub) -> None:
                    help="global descriptors from elsewhere (.npy with --names, or .h5)")
     p.add_argument("--names", metavar="FILE", help="image names of an imported .npy")
     p.add_argument("--name", help="name of the imported encoding")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="an existing Dask scheduler (densevlad, densefv: they read pixels)")
+    p.add_argument("--workers", type=int,
+                   help="local Dask workers of densevlad, densefv (default: cores; 0: none)")
     p.set_defaults(func=_cmd_encode)
 
 
@@ -631,6 +637,9 @@ def _localize_options(p) -> None:
     p.add_argument("--fov", type=float, metavar="DEG",
                    help="the photos' horizontal field of view (default: estimated)")
     p.add_argument("--ratio", type=float, default=0.85, help="Lowe's ratio test (default 0.85)")
+    p.add_argument("--dense-candidates", type=int, default=0, metavar="N",
+                   help="also verify the first N shortlisted views with dense grid matches "
+                        "(default 0; measured no better on the synthetic city)")
     p.add_argument("--dataset", help="the dataset with the features and depth (default: the "
                                      "model's own)")
     p.add_argument("--workers", type=int, default=0,

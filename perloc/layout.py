@@ -5,6 +5,7 @@
       features.h5                 ``perloc features`` (:mod:`perloc.features.store`)
       encodings/<name>/           ``perloc encode`` (:class:`perloc.features.encoding.Encoding`)
         manifest.json  names.txt  database.npy | database.npz  encoder.json  encoder.npz
+        pixels.parts/             a dense encoding's raw vectors while it runs (then deleted)
         queries/                  the same matrix, names and manifest for query photos
       models/<name>/              ``perloc train`` (:mod:`perloc.learn.model`)
         manifest.json  biases.npy  norms.npy  classifiers.npy | coefficients.npz
@@ -37,6 +38,7 @@ ENCODER_PARAMETERS = "encoder.json"
 ENCODER_ARRAYS = "encoder.npz"
 LEGACY_ENCODER = "model.pkl"  # early perloc pickled its encoders: refused, never unpickled
 QUERIES = "queries"
+PIXEL_PARTS = "pixels.parts"  # a dense encoding's pass until it is done
 
 # a model
 BIASES = "biases.npy"

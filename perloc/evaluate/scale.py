@@ -52,7 +52,10 @@ class ScaleConfig:
     views: ViewConfig = ViewConfig(yaws=12, pitches=(8.0,), size=(640, 480))
     encodings: tuple[str, ...] = ("bow100k", "fv128")
     # the encoders' samples: 2M descriptors for the 100k words (bench_vocabulary's size)
-    samples: dict = field(default_factory=lambda: {"bow": (2000, 1000), "fv": (2000, 100)})
+    # the dense encoders' vocabulary / GMM: 500 images' descriptors, 1,000 of each
+    samples: dict = field(default_factory=lambda: {"bow": (2000, 1000), "fv": (2000, 100),
+                                                   "densevlad": (500, 1000),
+                                                   "densefv": (500, 1000)})
     negative_radius: float = 200.0  # the thesis' settings
     negative_count: int = 500
     threshold: float = 20.0
@@ -231,7 +234,7 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
                 method = parse_method(name)
                 enc = Encoding.of(dataset, method.name)
                 if not (enc.exists and enc.has_encoder):
-                    n_images, per_image = config.samples[method.kind]
+                    n_images, per_image = config.samples.get(method.kind, (2000, 1000))
                     encode_dataset(dataset, method, sample_images=n_images, per_image=per_image,
                                    progress=progress)
                     enc = Encoding.of(dataset, method.name)

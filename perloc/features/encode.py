@@ -54,7 +54,7 @@ from perloc.features.encoding import Encoding
 from perloc.features.images import list_images
 from perloc.features.store import FeatureStore
 from perloc.io import atomic_write_bytes, atomic_write_json
-from perloc.layout import FEATURES
+from perloc.layout import FEATURES, PIXEL_PARTS
 from perloc.locks import writing
 from perloc.parallel import Runner
 
@@ -131,7 +131,6 @@ def encode_dataset(dataset: str | Path, method: ImageEncoder, features: str | Pa
         return encoding.folder
 
 
-PIXEL_PARTS = "pixels.parts"  # in the encoding folder until a pixel encoder's pass is done
 PIXEL_BATCH = 8  # images per task and per part file
 
 

@@ -27,7 +27,9 @@ class SiftConfig:
 
     @classmethod
     def from_json(cls, d: dict) -> SiftConfig:
-        return cls(**{**d, "dense_scales": tuple(d["dense_scales"])})
+        if "dense_scales" in d:
+            d = {**d, "dense_scales": tuple(d["dense_scales"])}
+        return cls(**d)
 
     def to_json(self) -> dict:
         d = asdict(self)

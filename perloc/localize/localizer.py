@@ -201,7 +201,10 @@ class Localizer:
                                 "features' on the dataset")
         self.features = FeatureStore(root / FEATURES)
         self.encoder = db.encoding.encoder()
-        self.sift = SiftConfig.from_json(self.encoder.sift_ or {})
+        # the sparse features the photo is matched with are the dataset's (a dense encoder
+        # was fitted on pixels, not on them)
+        self.sift = SiftConfig.from_json(self.features.config if self.encoder.pixels
+                                         else self.encoder.sift_ or {})
         try:
             self.geometry = DatasetGeometry(root)
         except GeometryError:
