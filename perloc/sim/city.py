@@ -48,6 +48,9 @@ from perloc.sim.render import (
 
 CAMERA_HEIGHT = 2.5
 LAMP_HEAD = (5.6, 6.1)  # metres: bottom and top of a street lamp's head
+FACADE_DESIGNS = 800  # distinct facades before designs recur (and the atlas stays < 2k tiles)
+SIDE_DESIGNS = 200
+GROUND_KINDS = 8  # road surfaces and sidewalk pavings
 MAX_ZOOM = 3  # zoom levels served: 0..3
 
 
@@ -370,9 +373,16 @@ class City:
         c = self.config
         rng = np.random.default_rng([c.seed, 7])
         book = textures.TextureBook()
+        # streets are paved differently (repairs, slabs, bricks, cobbles), one surface per
+        # street segment and per block's sidewalk
+        asphalts = [book.add(textures.asphalt(rng, patches=k % 4)) for k in range(GROUND_KINDS)]
+        sidewalks = [book.add(textures.sidewalk(rng, pattern=k % 4))
+                     for k in range(GROUND_KINDS)]
         tex = {
-            "asphalt": book.add(textures.asphalt(rng)),
-            "sidewalk": book.add(textures.sidewalk(rng)),
+            "asphalt": asphalts[0],
+            "asphalts": asphalts,
+            "sidewalks": sidewalks,
+            "paving": rng.integers(0, GROUND_KINDS, (3, 16, 16)),  # v road, h road, sidewalk
             "zebra_x": book.add(_zebra(rng, along_u=True)),
             "zebra_y": book.add(_zebra(rng, along_u=False)),
             "marking": book.add(textures.marking(rng)),
@@ -380,8 +390,10 @@ class City:
             "bark": book.add(textures.bark(rng)),
             "signs": [book.add(textures.traffic_sign(k)) for k in range(3)],
         }
-        modules = [book.add(textures.facade(rng)) for _ in range(24)]
-        sides = [book.add(textures.facade(rng)) for _ in range(6)]
+        # every building its own facade up to FACADE_DESIGNS (then designs recur, as they do
+        # in real cities); the blank side walls are seen at grazing angles and share less
+        modules: list[int] = []
+        sides: list[int] = []
         n_blocks = c.blocks[0] * c.blocks[1]
         shops = [book.add(textures.shopfront(rng)) for _ in range(min(200, 40 + 14 * n_blocks))]
         chain_colour = np.array([40.0, 140.0, 20.0])
@@ -414,11 +426,18 @@ class City:
                         p1 = (ax + ux * (pos + f), ay + uy * (pos + f))
                         pick = int(rng.integers(len(shops)))
                         shop = chain if rng.random() < 0.06 else shops[pick]
-                        module = modules[int(rng.integers(len(modules)))]
+                        if len(modules) < FACADE_DESIGNS:
+                            modules.append(book.add(textures.facade(rng)))
+                            module = modules[-1]
+                        else:
+                            module = modules[int(rng.integers(len(modules)))]
+                        if not sides or (len(sides) < SIDE_DESIGNS and rng.random() < 0.25):
+                            sides.append(book.add(textures.facade(rng, bays=1, storeys=1)))
                         n_shop = max(1, round(f / 7))
                         rows.append((*p0, *p1, 0.0, 4.0, shop, f / n_shop, 4.0, 0.0, 1.0))
-                        rows.append((*p0, *p1, 4.0, h, module, float(rng.uniform(2.8, 4.0)),
-                                     float(rng.uniform(3.0, 3.5)),
+                        # a module is two bays by two storeys
+                        rows.append((*p0, *p1, 4.0, h, module, 2 * float(rng.uniform(2.8, 4.0)),
+                                     2 * float(rng.uniform(3.0, 3.5)),
                                      float(rng.uniform(0, 3)), float(rng.uniform(0.85, 1.1))))
                         side = sides[int(rng.integers(len(sides)))]
                         for end in (p0, p1):
@@ -552,8 +571,14 @@ class City:
             adx, ady = np.abs(dx), np.abs(dy)
             on_v = adx < half_road  # on a south-north road
             on_h = ady < half_road
-            out = np.full(gx.shape, tex["sidewalk"], np.int64)
-            out[on_v | on_h] = tex["asphalt"]
+            bi = np.floor(gx / self.pitch_x).astype(np.int64) % 16
+            bj = np.floor(gy / self.pitch_y).astype(np.int64) % 16
+            ri = np.round(gx / self.pitch_x).astype(np.int64) % 16
+            rj = np.round(gy / self.pitch_y).astype(np.int64) % 16
+            paving = tex["paving"]
+            out = np.asarray(tex["sidewalks"])[paving[2, bi, bj]]
+            out = np.where(on_h, np.asarray(tex["asphalts"])[paving[1, bi, rj]], out)
+            out = np.where(on_v, np.asarray(tex["asphalts"])[paving[0, ri, bj]], out)
             out[on_v & (ady > box + 0.5) & (ady < box + 3.5)] = tex["zebra_x"]
             out[on_h & (adx > box + 0.5) & (adx < box + 3.5)] = tex["zebra_y"]
             dash_v = on_v & (adx < 0.08) & (ady > box + 4) & ((gy % 6.0) < 3.0)

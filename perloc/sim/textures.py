@@ -35,42 +35,135 @@ def _finish(img: np.ndarray) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-def facade(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """One storey-by-bay module of a facade: wall material, a window, sometimes a balcony.
+def _wall_material(rng: np.random.Generator,
+                   size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """A building's wall: plaster, brick, stone blocks or panels, with weathering.
 
-    Returns the image and its emission mask (the window glass, lit at night).
+    Returns the image (float32) and the wall colour.
     """
+    h, w = size
     wall = rng.uniform(90, 220, 3)
-    img = _base(rng, wall, grain=12)
-    if rng.random() < 0.4:  # brick courses
-        for y in range(0, SIZE, 16):
-            cv2.line(img, (0, y), (SIZE, y), tuple(float(c) for c in wall * 0.7), 1)
-            off = 0 if (y // 16) % 2 else 16
-            for x in range(off, SIZE, 32):
-                cv2.line(img, (x, y), (x, y + 16), tuple(float(c) for c in wall * 0.7), 1)
-    ww, wh = int(rng.uniform(0.35, 0.55) * SIZE), int(rng.uniform(0.45, 0.65) * SIZE)
-    x0, y0 = (SIZE - ww) // 2, int(SIZE * 0.18)
-    frame = rng.uniform(20, 240, 3)
-    glass = rng.uniform(30, 90, 3)
-    cv2.rectangle(img, (x0 - 8, y0 - 8), (x0 + ww + 8, y0 + wh + 8), frame.tolist(), -1)
-    cv2.rectangle(img, (x0, y0), (x0 + ww, y0 + wh), glass.tolist(), -1)
-    emit = np.zeros((SIZE, SIZE), np.uint8)
+    wall = 0.5 * wall + 0.5 * wall.mean()  # real walls are muted
+    img = np.empty((h, w, 3), np.float32)
+    img[:] = wall
+    img += cv2.resize(rng.normal(0, 1, (max(2, h // 8), max(2, w // 8))).astype(np.float32),
+                      (w, h), interpolation=cv2.INTER_CUBIC)[..., None] * 12
+    img += rng.normal(0, 4, (h, w, 1))
+    dark = tuple(float(c) for c in wall * rng.uniform(0.6, 0.8))
+    kind = rng.choice(4, p=[0.35, 0.3, 0.2, 0.15])
+    if kind == 1:  # brick courses
+        course = int(rng.choice([12, 16, 20]))
+        for y in range(0, h, course):
+            cv2.line(img, (0, y), (w, y), dark, 1)
+            off = 0 if (y // course) % 2 else course
+            for x in range(off, w, 2 * course):
+                cv2.line(img, (x, y), (x, y + course), dark, 1)
+    elif kind == 2:  # stone blocks
+        bh, bw = int(rng.integers(24, 40)), int(rng.integers(48, 90))
+        for y in range(0, h, bh):
+            cv2.line(img, (0, y), (w, y), dark, 2)
+            off = int(rng.integers(0, bw))
+            for x in range(off % bw, w, bw):
+                cv2.line(img, (x, y), (x, y + bh), dark, 2)
+    elif kind == 3:  # horizontal panels
+        step = int(rng.integers(20, 48))
+        for y in range(0, h, step):
+            cv2.line(img, (0, y), (w, y), dark, 2)
+    # stains: a few soft blotches, different on every building
+    for _ in range(int(rng.integers(2, 7))):
+        centre = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        axes = (int(rng.integers(10, 60)), int(rng.integers(10, 60)))
+        blot = np.zeros((h, w), np.float32)
+        cv2.ellipse(blot, centre, axes, float(rng.uniform(0, 180)), 0, 360, 1.0, -1)
+        img *= (1 - 0.12 * cv2.GaussianBlur(blot, (0, 0), 8))[..., None]
+    return img, wall
+
+
+def _window(rng: np.random.Generator, img: np.ndarray, emit: np.ndarray,
+            box: tuple[int, int, int, int], style: dict) -> None:
+    """One window of a building's style, with what makes it differ from its neighbours:
+    curtains, blinds, plants, an open shutter, a light left on."""
+    x0, y0, ww, wh = box
+    f = style["frame_width"]
+    cv2.rectangle(img, (x0 - f, y0 - f), (x0 + ww + f, y0 + wh + f), style["frame"], -1)
+    if style["arched"]:
+        cv2.ellipse(img, (x0 + ww // 2, y0), (ww // 2 + f, ww // 3 + f), 0, 180, 360,
+                    style["frame"], -1)
+        cv2.ellipse(img, (x0 + ww // 2, y0), (ww // 2, ww // 3), 0, 180, 360, style["glass"], -1)
+    glass = [float(c) * rng.uniform(0.8, 1.2) for c in style["glass"]]
+    cv2.rectangle(img, (x0, y0), (x0 + ww, y0 + wh), glass, -1)
     if rng.random() < 0.7:
         cv2.rectangle(emit, (x0, y0), (x0 + ww, y0 + wh), 255, -1)
-    # reflections and curtains make windows differ
-    if rng.random() < 0.6:
+    r = rng.random()
+    if r < 0.35:  # curtain drawn to one side
         cx = x0 + int(rng.uniform(0.1, 0.6) * ww)
-        cv2.rectangle(img, (x0, y0), (cx, y0 + wh), rng.uniform(120, 230, 3).tolist(), -1)
-    cv2.line(img, (x0 + ww // 2, y0), (x0 + ww // 2, y0 + wh), frame.tolist(), 4)
-    cv2.line(img, (x0, y0 + wh // 3), (x0 + ww, y0 + wh // 3), frame.tolist(), 4)
-    cv2.rectangle(img, (x0 - 14, y0 + wh + 8), (x0 + ww + 14, y0 + wh + 18),
-                  (wall * 0.6).tolist(), -1)  # sill
-    if rng.random() < 0.35:  # balcony railing
+        cv2.rectangle(img, (x0, y0), (cx, y0 + wh), rng.uniform(110, 235, 3).tolist(), -1)
+    elif r < 0.6:  # blinds half down
+        by = y0 + int(rng.uniform(0.2, 0.8) * wh)
+        shade = rng.uniform(150, 230, 3).tolist()
+        cv2.rectangle(img, (x0, y0), (x0 + ww, by), shade, -1)
+        for y in range(y0, by, 5):
+            cv2.line(img, (x0, y), (x0 + ww, y), [c * 0.8 for c in shade], 1)
+    if rng.random() < 0.2:  # a plant on the sill
+        cv2.circle(img, (x0 + int(rng.uniform(0.2, 0.8) * ww), y0 + wh - 6),
+                   int(rng.integers(5, 11)), rng.uniform(20, 120, 3).tolist(), -1)
+    if style["panes"] == 2:
+        cv2.line(img, (x0 + ww // 2, y0), (x0 + ww // 2, y0 + wh), style["frame"], 3)
+    elif style["panes"] == 4:
+        cv2.line(img, (x0 + ww // 2, y0), (x0 + ww // 2, y0 + wh), style["frame"], 3)
+        cv2.line(img, (x0, y0 + wh // 3), (x0 + ww, y0 + wh // 3), style["frame"], 3)
+    cv2.rectangle(img, (x0 - f - 4, y0 + wh + f), (x0 + ww + f + 4, y0 + wh + f + 6),
+                  style["sill"], -1)
+    if style["shutters"]:
+        sw = ww // 3
+        for side, open_ in ((-1, rng.random() < 0.8), (1, rng.random() < 0.8)):
+            if open_:
+                xa = x0 - f - sw if side < 0 else x0 + ww + f
+                cv2.rectangle(img, (xa, y0 - f), (xa + sw, y0 + wh + f), style["shutter"], -1)
+                for y in range(y0, y0 + wh, 6):
+                    cv2.line(img, (xa, y), (xa + sw, y), [c * 0.75 for c in style["shutter"]], 1)
+    if style["balcony"] and rng.random() < 0.8:
         by = y0 + int(wh * 0.7)
-        rail = rng.uniform(10, 80, 3).tolist()
-        cv2.rectangle(img, (x0 - 20, by), (x0 + ww + 20, by + 6), rail, -1)
-        for x in range(x0 - 20, x0 + ww + 21, 12):
-            cv2.line(img, (x, by), (x, y0 + wh + 20), rail, 2)
+        cv2.rectangle(img, (x0 - f - 6, by), (x0 + ww + f + 6, by + 4), style["rail"], -1)
+        for x in range(x0 - f - 6, x0 + ww + f + 7, 8):
+            cv2.line(img, (x, by), (x, y0 + wh + f + 10), style["rail"], 1)
+
+
+def facade(rng: np.random.Generator, bays: int = 2,
+           storeys: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """A building's facade module: ``bays`` x ``storeys`` windows of one style.
+
+    Each building draws its own (wall material, window shape, frames, shutters,
+    balconies, cornices); each window differs from its neighbours as real ones
+    do (curtains, blinds, plants, which are lit at night), so that a facade
+    repeats its style but no two places show the same pixels.
+    Returns the image and its emission mask (the window glass, lit at night).
+    """
+    img, wall = _wall_material(rng, (SIZE, SIZE))
+    emit = np.zeros((SIZE, SIZE), np.uint8)
+    cw, ch = SIZE // bays, SIZE // storeys
+    style = {
+        "frame": rng.uniform(20, 240, 3).tolist(),
+        "glass": rng.uniform(30, 90, 3).tolist(),
+        "sill": (wall * 0.6).tolist(),
+        "shutter": rng.uniform(20, 200, 3).tolist(),
+        "rail": rng.uniform(10, 80, 3).tolist(),
+        "frame_width": int(rng.integers(2, 6)) * max(1, 4 // bays),
+        "arched": rng.random() < 0.2,
+        "panes": int(rng.choice([1, 2, 4])),
+        "shutters": rng.random() < 0.25,
+        "balcony": rng.random() < 0.3,
+    }
+    ww = int(rng.uniform(0.3, 0.5 if style["shutters"] else 0.6) * cw)
+    wh = int(rng.uniform(0.45, 0.65) * ch)
+    top = int(ch * rng.uniform(0.15, 0.25))
+    cornice = rng.random() < 0.5
+    for j in range(storeys):
+        if cornice:
+            cv2.rectangle(img, (0, j * ch), (SIZE, j * ch + 4), (wall * 0.75).tolist(), -1)
+        for i in range(bays):
+            box = (i * cw + (cw - ww) // 2, j * ch + top, ww, wh)
+            _window(rng, img, emit, box, style)
     return _finish(img), emit
 
 
@@ -113,20 +206,52 @@ def logo_shopfront(colour: np.ndarray, word: str, seed: int) -> np.ndarray:
     return img, emit
 
 
-def asphalt(rng: np.random.Generator) -> np.ndarray:
-    img = _base(rng, np.array([75, 75, 78]), grain=14)
+def asphalt(rng: np.random.Generator, patches: int = 0) -> np.ndarray:
+    """Road surface; ``patches`` repaired rectangles and cracks make one street's differ."""
+    tone = float(rng.uniform(62, 92))
+    img = _base(rng, np.array([tone, tone, tone + 3]), grain=14).astype(np.float32)
     for _ in range(40):
         x, y = rng.integers(0, SIZE, 2)
         cv2.circle(img, (int(x), int(y)), int(rng.integers(1, 4)), rng.uniform(40, 120, 3).tolist(),
                    -1)
+    for _ in range(patches):
+        x, y = (int(v) for v in rng.integers(0, SIZE, 2))
+        w, h = (int(v) for v in rng.integers(30, 120, 2))
+        img[y:y + h, x:x + w] *= rng.uniform(0.75, 1.25)
+        cv2.rectangle(img, (x, y), (x + w, y + h), (tone * 0.6,) * 3, 1)
+    for _ in range(patches):  # cracks
+        pts = np.cumsum(rng.normal(0, 12, (6, 2)), 0) + rng.integers(0, SIZE, 2)
+        cv2.polylines(img, [pts.astype(np.int32)], False, (tone * 0.5,) * 3, 1)
     return _finish(img)
 
 
-def sidewalk(rng: np.random.Generator) -> np.ndarray:
-    img = _base(rng, rng.uniform(140, 190, 3), grain=10)
-    for i in range(0, SIZE, 64):
-        cv2.line(img, (i, 0), (i, SIZE), (90, 90, 90), 2)
-        cv2.line(img, (0, i), (SIZE, i), (90, 90, 90), 2)
+def sidewalk(rng: np.random.Generator, pattern: int = 0) -> np.ndarray:
+    """Paving: square slabs (pattern 0) of several sizes, running bond bricks (1),
+    cobblestones (2) or plain concrete with joints (3)."""
+    colour = rng.uniform(140, 190, 3)
+    img = _base(rng, 0.4 * colour + 0.6 * colour.mean(), grain=10).astype(np.float32)
+    joint = tuple(float(c) for c in rng.uniform(70, 110, 3))
+    if pattern == 0:
+        step = int(rng.choice([32, 43, 64]))
+        for i in range(0, SIZE, step):
+            cv2.line(img, (i, 0), (i, SIZE), joint, 2)
+            cv2.line(img, (0, i), (SIZE, i), joint, 2)
+    elif pattern == 1:
+        for k, y in enumerate(range(0, SIZE, 16)):
+            cv2.line(img, (0, y), (SIZE, y), joint, 1)
+            for x in range(16 * (k % 2), SIZE, 32):
+                cv2.line(img, (x, y), (x, y + 16), joint, 1)
+    elif pattern == 2:
+        img[:] *= 0.8
+        for y in range(0, SIZE, 12):
+            for x in range(int(rng.integers(0, 12)), SIZE, 12):
+                cv2.circle(img, (x, y), 5, (rng.uniform(110, 200),) * 3, -1)
+    else:
+        for i in range(0, SIZE, 128):
+            cv2.line(img, (i, 0), (i, SIZE), joint, 1)
+        for _ in range(8):
+            x, y = (int(v) for v in rng.integers(0, SIZE, 2))
+            cv2.circle(img, (x, y), int(rng.integers(4, 16)), joint, -1)  # old stains
     return _finish(img)
 
 
