@@ -370,7 +370,9 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
         "test_seeds": tuple(int(s) for s in args.seeds) if args.seeds else None,
         "blocks": args.blocks, "queries": args.queries, "nordland": args.nordland,
         "imported": tuple(args.imported) if args.imported else None,
-        "localize_encoding": False if args.no_localize else None}.items() if v is not None}
+        "encodings": tuple(args.encodings.split(",")) if args.encodings else None,
+        "localize_encoding": False if args.no_localize else args.localize_encoding,
+    }.items() if v is not None}
     if changes.get("localize_encoding") is False:
         changes["localize_encoding"] = None
     summary = run_benchmark(replace(config, **changes), args.output)
@@ -412,6 +414,21 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     print(f"perloc serve: {args.model} at http://{args.host}:{args.port}/ "
           f"({workers} worker{'s' if workers > 1 else ''}; Ctrl-C to stop)", flush=True)
     serve(config, args.host, args.port, workers)
+    return 0
+
+
+def _cmd_synthesize(args: argparse.Namespace) -> int:
+    from perloc.collect.synthesis import SynthesisConfig
+    from perloc.collect.synthesize import main as synthesize
+
+    flags = {"grid": "--grid", "radius": "--radius", "yaws": "--yaws", "pitch": "--pitch",
+             "fov": "--fov", "size": "--size", "min_valid": "--min-valid"}
+    given = {k: getattr(args, k) for k in flags if getattr(args, k) is not None}
+    try:
+        config = SynthesisConfig(**given)
+    except ConfigError as exc:
+        raise UsageError(f"{flags.get(exc.field, exc.field)} {exc.value}: {exc.reason}") from None
+    print(synthesize(config, args.dataset, args.output, overwrite=args.overwrite))
     return 0
 
 
@@ -694,6 +711,26 @@ def _parser_evaluate(sub) -> None:
     p.set_defaults(func=_cmd_evaluate)
 
 
+def _parser_synthesize(sub) -> None:
+    p = sub.add_parser("synthesize", help="a new dataset with views synthesized at virtual "
+                                          "positions from the panoramas' depth (24/7)")
+    p.add_argument("dataset", help="a perloc dataset with depth models (perloc collect)")
+    p.add_argument("output", help="the new dataset: the source's views and the synthesized")
+    p.add_argument("--grid", type=float, metavar="M", help="metres between virtual "
+                                                           "positions (default 5)")
+    p.add_argument("--radius", type=float, metavar="M",
+                   help="how far from the panoramas they go (default 20)")
+    p.add_argument("--yaws", type=int, metavar="N", help="views per position (default 12)")
+    p.add_argument("--pitch", type=float, metavar="DEG", help="default 12")
+    p.add_argument("--fov", type=float, metavar="DEG", help="default 60")
+    p.add_argument("--size", type=_size, metavar="WxH", help="default 640x480")
+    p.add_argument("--min-valid", type=float, metavar="SHARE",
+                   help="keep a view with at least this share of valid pixels (default 0.5)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="synthesize every view again (other settings in the same folder)")
+    p.set_defaults(func=_cmd_synthesize)
+
+
 def _parser_import_positions(sub) -> None:
     p = sub.add_parser("import-positions",
                        help="positions from a benchmark layout, as the CSV train/evaluate read")
@@ -789,6 +826,11 @@ def _parser_benchmark(sub) -> None:
     p.add_argument("--imported", metavar="DIR", action="append",
                    help="an imported world (world.json, database/, queries/ and their CSVs); "
                         "repeatable")
+    p.add_argument("--encodings", metavar="A,B,...",
+                   help="the encodings compared (default bow10k,fv128,densevlad4096)")
+    p.add_argument("--localize-encoding", metavar="NAME",
+                   help="the shortlist's encoding for localization (default auto: the best "
+                        "on the tuning city)")
     p.add_argument("--no-localize", action="store_true",
                    help="leave out the localization step (verification, confidence)")
     p.add_argument("--tiny", action="store_true",
@@ -819,6 +861,7 @@ def build_parser() -> argparse.ArgumentParser:
     _parser_fit_confidence(sub)
     _parser_evaluate(sub)
     _parser_import_positions(sub)
+    _parser_synthesize(sub)
     _parser_report(sub)
     _parser_sim(sub)
     _parser_benchmark(sub)

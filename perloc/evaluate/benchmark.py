@@ -40,6 +40,9 @@ class BenchmarkError(PerlocError):
     """A benchmark that cannot run as configured."""
 
 
+AUTO = "auto"
+
+
 @dataclass(frozen=True)
 class BenchmarkConfig:
     tuning_seed: int = 100
@@ -47,7 +50,9 @@ class BenchmarkConfig:
     blocks: tuple[int, int] = (2, 2)
     queries: int = 480
     tuning_queries: int = 240
-    encodings: tuple[str, ...] = ("bow10k", "fv128")
+    # sparse detected rootSIFT and dense grid descriptors (Torii et al.'s DenseVLAD); the
+    # tuning city chooses which one localization's shortlist uses
+    encodings: tuple[str, ...] = ("bow10k", "fv128", "densevlad4096")
     zoom: int = 2
     views: ViewConfig = ViewConfig(yaws=12, pitches=(8.0,), size=(640, 480))
     negative_radius: float = 40.0  # the demo city spans ~150 m (thesis: 200 m of a city)
@@ -61,9 +66,11 @@ class BenchmarkConfig:
     sample_images: int = 600  # the encoders' training sample
     per_image: int = 150
     threshold: float = 20.0  # metres for a right answer
-    # the localization step: its confidence map is fitted on the tuning city and frozen;
-    # on every test city photos of another city (seed + 1000) are the unknown places
-    localize_encoding: str | None = "fv128"
+    # the localization step: its shortlist's encoding ("auto": the one with the best
+    # recall@1 on the tuning city, at its chosen settings) and confidence map are chosen
+    # and fitted on the tuning city and frozen; on every test city photos of another city
+    # (seed + 1000) are the unknown places
+    localize_encoding: str | None = AUTO
     unknown_photos: int = 160
     unknown_seed_offset: int = 1000
     imported: tuple[str, ...] = ()  # folders of imported worlds (perloc.evaluate.worlds)
@@ -78,7 +85,7 @@ class BenchmarkConfig:
             raise BenchmarkError("no test cities (--seeds)")
         if self.queries < 1 or self.tuning_queries < 1:
             raise BenchmarkError("cities need query photos (--queries, --tuning-queries)")
-        if self.localize_encoding is not None and self.localize_encoding not in self.encodings:
+        if self.localize_encoding not in (None, AUTO, *self.encodings):
             raise BenchmarkError(f"localize encoding {self.localize_encoding}: not one of the "
                                  f"benchmark's encodings {', '.join(self.encodings)}")
         for seed in self.test_seeds:
@@ -96,6 +103,14 @@ class FrozenSettings:
     tuning_seed: int
     per_encoding: dict[str, dict] = field(default_factory=dict)  # name -> TrainConfig fields
     chosen_on: dict = field(default_factory=dict)  # what the choice saw (grid, recall@1)
+    localize_encoding: str | None = None  # the shortlist's encoding for localization
+
+    def choose_localize_encoding(self, wanted: str | None) -> str | None:
+        """``wanted``, or for "auto" the encoding whose chosen settings gave the best
+        recall@1 on the tuning queries (the first of equals)."""
+        if wanted != AUTO:
+            return wanted
+        return max(self.per_encoding, key=lambda name: self.chosen_on[name]["recall@1"])
 
     def check(self, test_seeds: tuple[int, ...], source: str = SETTINGS_FILE) -> None:
         if self.tuning_seed in test_seeds:
@@ -114,7 +129,8 @@ class FrozenSettings:
             raise BenchmarkError(f"{path}: not a readable settings file ({exc})") from None
         if d.get("format") != "perloc-frozen-settings":
             raise BenchmarkError(f"{path}: not a perloc settings file")
-        return cls(int(d["tuning_seed"]), d["per_encoding"], d.get("chosen_on", {}))
+        return cls(int(d["tuning_seed"]), d["per_encoding"], d.get("chosen_on", {}),
+                   d.get("localize_encoding"))
 
 
 def _train_config(fields: dict):
@@ -295,9 +311,18 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
                                             progress)
             frozen = choose_settings(dataset, queries, config, progress)
             frozen.save(settings_path)
+        if frozen.localize_encoding is None and config.localize_encoding:
+            # (settings frozen before the shortlist's encoding was a choice of their own)
+            frozen.localize_encoding = frozen.choose_localize_encoding(config.localize_encoding)
+            frozen.save(settings_path)
         frozen.check(config.test_seeds, str(settings_path))
+        localize_encoding = frozen.localize_encoding if config.localize_encoding else None
+        if localize_encoding is not None and localize_encoding not in config.encodings:
+            raise BenchmarkError(f"{settings_path}: localization was frozen on "
+                                 f"{localize_encoding}, not among the encodings "
+                                 f"{', '.join(config.encodings)}; use another output folder")
         confidence = (frozen_confidence(out, config, frozen, progress)
-                      if config.localize_encoding else None)
+                      if localize_encoding else None)
         per_city: dict[int, tuple[list[MethodResult], list[str]]] = {}
         localization: dict[str, dict] = {}
         for seed in config.test_seeds:
@@ -316,7 +341,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
                                 EvaluateOptions(ks=KS, threshold=config.threshold))
             results, conditions = results_with_conditions(eval_dir, queries)
             if confidence is not None:
-                summary = localize_city(city_dir, seed, models[config.localize_encoding],
+                summary = localize_city(city_dir, seed, models[localize_encoding],
                                         confidence, config, progress)
                 localization[f"city {seed}"] = summary
                 results.append(_verified_result(summary, _query_order(eval_dir, results)))
@@ -336,7 +361,7 @@ def frozen_confidence(out: Path, config: BenchmarkConfig, frozen: FrozenSettings
     path = out / CONFIDENCE_FILE
     if path.is_file():
         return ConfidenceMap.load(path)
-    name = config.localize_encoding
+    name = frozen.localize_encoding
     tuning = out / f"tuning{config.tuning_seed}"
     dataset, queries = tuning / "dataset", tuning / "city" / "queries.csv"
     model = dataset / MODELS / name
@@ -576,7 +601,7 @@ def write_tables(out: Path, per_city: dict, frozen: FrozenSettings, config: Benc
 def tiny(config: BenchmarkConfig = BenchmarkConfig()) -> BenchmarkConfig:
     """Two 1x1 cities with a few queries and small grids: the whole code path in minutes."""
     return replace(config, test_seeds=(1,), tuning_seed=100, blocks=(1, 1), queries=16,
-                   tuning_queries=12, encodings=("bow1k", "fv128"), zoom=1,
+                   tuning_queries=12, encodings=("bow1k", "fv128", "densevlad64"), zoom=1,
                    views=ViewConfig(yaws=6, pitches=(8.0,), size=(320, 240)),
                    negative_radius=25.0, negative_radii=(25.0, 40.0), negative_counts=(20,),
                    grid_c1=(1.0,), grid_c2=(0.1,), pvalue_k=50, pvalue_ks=(20, 50),

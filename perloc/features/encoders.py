@@ -63,6 +63,9 @@ class ImageEncoder(ABC):
     kind: ClassVar[str]
     sparse: ClassVar[bool] = False
     pixels: ClassVar[bool] = False  # True: encodes from the pixels, not from features.h5
+    # how the database rows are stored ("float16" halves a long dense vector on disk: 4096
+    # dimensions in 8 KB; they are read back as float32)
+    storage_dtype: ClassVar[str] = "float32"
 
     def __init__(self, seed: int = 0) -> None:
         self.seed = seed
@@ -442,6 +445,7 @@ class DenseVladImageEncoder(PixelImageEncoder):
 
     kind = "densevlad"
     prefix = "densevlad"
+    storage_dtype = "float16"
     default_dim = 4096
     options = (("words", int), ("regularisation", float), ("n_iter", int))
     local_name, projection_name = "vlad", "whitening"

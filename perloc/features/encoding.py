@@ -46,15 +46,17 @@ from perloc.layout import (
 )
 
 
-def write_matrix(folder: Path, matrix: Matrix, names: list[str]) -> None:
-    """The matrix (``database.npz`` sparse or ``database.npy`` dense) and ``names.txt``."""
+def write_matrix(folder: Path, matrix: Matrix, names: list[str],
+                 dtype: str = "float32") -> None:
+    """The matrix (``database.npz`` sparse or ``database.npy`` dense, stored as ``dtype``)
+    and ``names.txt``."""
     buf = io.BytesIO()
     if sp.issparse(matrix):
         sp.save_npz(buf, sp.csr_matrix(matrix), compressed=False)
         atomic_write_bytes(folder / SPARSE_MATRIX, buf.getvalue())
         (folder / DENSE_MATRIX).unlink(missing_ok=True)
     else:
-        np.save(buf, np.ascontiguousarray(matrix, dtype=np.float32), allow_pickle=False)
+        np.save(buf, np.ascontiguousarray(matrix, dtype=np.dtype(dtype)), allow_pickle=False)
         atomic_write_bytes(folder / DENSE_MATRIX, buf.getvalue())
         (folder / SPARSE_MATRIX).unlink(missing_ok=True)
     atomic_write_text(folder / NAMES, "".join(f"{n}\n" for n in names))
@@ -72,7 +74,9 @@ def read_matrix(folder: Path) -> Matrix:
     path = matrix_file(folder)
     try:
         if path.suffix == ".npy":
-            return np.load(path, mmap_mode="r", allow_pickle=False)
+            matrix = np.load(path, mmap_mode="r", allow_pickle=False)
+            # rows stored at half precision are computed with at full
+            return np.asarray(matrix, np.float32) if matrix.dtype == np.float16 else matrix
         return sp.load_npz(path).tocsr()
     except (OSError, ValueError, zipfile.BadZipFile) as exc:
         raise EncodeError(f"{path}: unreadable ({exc})") from None
@@ -238,10 +242,11 @@ class Encoding:
         queries of an earlier encoder no longer match: they are removed."""
         shutil.rmtree(self.queries_folder, ignore_errors=True)
         save_encoder(self.folder, encoder)
-        write_matrix(self.folder, matrix, names)
+        write_matrix(self.folder, matrix, names, encoder.storage_dtype)
         atomic_write_json(self.folder / MANIFEST, {
             "method": encoder.name, "kind": encoder.kind, "images": len(names),
-            "dimension": int(matrix.shape[1]), "perloc_version": __version__, **manifest})
+            "dimension": int(matrix.shape[1]), "storage": encoder.storage_dtype,
+            "perloc_version": __version__, **manifest})
         self.__dict__.pop("manifest", None)
         return self
 

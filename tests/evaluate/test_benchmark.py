@@ -33,14 +33,18 @@ def tiny_run(tmp_path_factory):
 def test_tiny_benchmark_runs_the_whole_path(tiny_run, capsys):
     out = tiny_run
     frozen = FrozenSettings.load(out / "settings.json")
-    assert frozen.tuning_seed == 100 and set(frozen.per_encoding) == {"bow1k", "fv128"}
+    assert frozen.tuning_seed == 100
+    assert set(frozen.per_encoding) == {"bow1k", "fv128", "densevlad64"}
+    # localization's shortlist uses the encoding that did best on the tuning city
+    best = max(frozen.chosen_on[n]["recall@1"] for n in frozen.per_encoding)
+    assert frozen.chosen_on[frozen.localize_encoding]["recall@1"] == best
     refined = frozen.chosen_on["fv128"]["refined"]
     assert {"negative_radius", "extra_positives", "pvalue_k"} <= {k for r in refined for k in r}
     with open(out / "benchmark.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     methods = {r["method"] for r in rows}
-    assert {"FV128 raw", "FV128 w-norm", "BOW1K raw", "BOW1K p-value",
-            "FV128 w-norm + verification"} <= methods
+    assert {"FV128 raw", "FV128 w-norm", "BOW1K raw", "BOW1K p-value", "DENSEVLAD64 raw",
+            f"{frozen.localize_encoding.upper()} w-norm + verification"} <= methods
     for r in rows:
         assert float(r["recall@1_low"]) <= float(r["recall@1"]) <= float(r["recall@1_high"])
     text = (out / "benchmark.md").read_text()

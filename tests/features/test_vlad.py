@@ -154,6 +154,10 @@ def test_dense_vlad_from_pixels_is_the_same_for_any_number_of_workers(pixel_data
     info = enc.manifest
     assert info["kind"] == "densevlad" and info["source"] == "pixels"
     assert "11 of the 16 dimensions asked" in info["dimension_capped"]
+    # DenseVLAD rows are stored at half precision (4096-D in 8 KB) and computed at full
+    assert info["storage"] == "float16" and matrices[0].dtype == np.float16
+    assert (folder / "database.npy").stat().st_size < 128 + 12 * 11 * 2 + 1
+    assert enc.matrix().dtype == np.float32
     # a photo of a place, darker and shifted: its own view first
     queries = tmp_path / "queries"
     queries.mkdir()
