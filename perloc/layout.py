@@ -2,6 +2,9 @@
 
     DATASET/                      written by ``perloc collect`` (:mod:`perloc.collect.dataset`)
       dataset.json  panoramas.csv  views.csv  panoramas.geojson  crawl_state.sqlite
+      views/                      the perspective views (and their depth)
+      synthesis.json              ``perloc synthesize``'s state in the dataset it writes
+                                  (:mod:`perloc.collect.synthesize`)
       features.h5                 ``perloc features`` (:mod:`perloc.features.store`)
       encodings/<name>/           ``perloc encode`` (:class:`perloc.features.encoding.Encoding`)
         manifest.json  names.txt  database.npy | database.npz  encoder.json  encoder.npz
@@ -25,6 +28,8 @@ DATASET_MANIFEST = "dataset.json"
 PANORAMAS_TABLE = "panoramas.csv"
 VIEWS_TABLE = "views.csv"
 PANORAMAS_GEOJSON = "panoramas.geojson"
+VIEWS_FOLDER = "views"
+SYNTHESIS_MANIFEST = "synthesis.json"  # a synthesized dataset: config, counts, what was left out
 FEATURES = "features.h5"
 ENCODINGS = "encodings"
 MODELS = "models"
