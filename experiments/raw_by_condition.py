@@ -1,7 +1,8 @@
 """Raw recall@1 of encodings (no classifiers) on a set of query photos, by condition, with
 95% bootstrap intervals and each encoding's paired difference to the first (exact McNemar).
 
-    python experiments/raw_by_condition.py QUERIES.csv ENCODING_FOLDER... [--out FILE.json]
+    python experiments/raw_by_condition.py QUERIES.csv ENCODING_FOLDER... [--fuse A+B]
+        [--out FILE.json]
 
 The query photos are encoded here from their pixels (never written into the encodings'
 ``queries/``), so that two worlds' photos of the same places can be scored on one database:
@@ -27,8 +28,8 @@ from perloc.features.encoding import Encoding
 from perloc.features.images import list_images
 
 
-def top1_right(folder: Path, images: list[np.ndarray], positions: np.ndarray,
-               threshold: float) -> np.ndarray:
+def scores_of(folder: Path, images: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(database x queries similarities, database positions) of one encoding."""
     enc = Encoding(folder)
     encoder = enc.encoder()
     root, _ = list_images(folder.parent.parent)
@@ -38,8 +39,19 @@ def top1_right(folder: Path, images: list[np.ndarray], positions: np.ndarray,
     q = sp.vstack(rows).tocsr() if sp.issparse(rows[0]) else np.vstack(rows)
     scores = enc.matrix() @ q.T
     scores = scores.toarray() if sp.issparse(scores) else np.asarray(scores)
+    return scores, database
+
+
+def top1_right(scores: np.ndarray, database: np.ndarray, positions: np.ndarray,
+               threshold: float) -> np.ndarray:
     top = np.argmax(scores, axis=0)
     return np.hypot(*(database[top] - positions).T) < threshold
+
+
+def standardised(scores: np.ndarray) -> np.ndarray:
+    """Each query's similarities to the database as z-scores (so that encodings whose
+    similarities have different ranges add with equal weight: a late fusion)."""
+    return (scores - scores.mean(0)) / np.maximum(scores.std(0), 1e-12)
 
 
 def main() -> None:
@@ -48,6 +60,9 @@ def main() -> None:
     ap.add_argument("encodings", type=Path, nargs="+")
     ap.add_argument("--threshold", type=float, default=20.0)
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--fuse", action="append", metavar="A+B",
+                    help="also the sum of these encodings' per-query z-scored similarities "
+                         "(folder names; repeatable)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     rows = list(csv.DictReader(open(args.queries)))
@@ -55,7 +70,15 @@ def main() -> None:
     positions = np.array([[u.easting, u.northing] for u in utm])
     conditions = np.array([r["condition"] for r in rows])
     images = [cv2.imread(str(args.queries.parent / r["file"])) for r in rows]
-    hits = {f.name: top1_right(f, images, positions, args.threshold) for f in args.encodings}
+    scored = {f.name: scores_of(f, images) for f in args.encodings}
+    hits = {name: top1_right(sc, db, positions, args.threshold)
+            for name, (sc, db) in scored.items()}
+    for pair in args.fuse or []:
+        names = pair.split("+")
+        if any(not np.array_equal(scored[n][1], scored[names[0]][1]) for n in names):
+            raise SystemExit(f"--fuse {pair}: the encodings list the database differently")
+        fused = sum(standardised(scored[n][0]) for n in names)
+        hits[pair] = top1_right(fused, scored[names[0]][1], positions, args.threshold)
     first = args.encodings[0].name
     result = {}
     for name, h in hits.items():

@@ -827,7 +827,8 @@ def _parser_benchmark(sub) -> None:
                    help="an imported world (world.json, database/, queries/ and their CSVs); "
                         "repeatable")
     p.add_argument("--encodings", metavar="A,B,...",
-                   help="the encodings compared (default bow10k,fv128,densevlad4096)")
+                   help="the encodings compared (default bow10k,fv128,densevlad4096,"
+                        "fv128+densevlad4096)")
     p.add_argument("--localize-encoding", metavar="NAME",
                    help="the shortlist's encoding for localization (default auto: the best "
                         "on the tuning city)")

@@ -50,9 +50,9 @@ class BenchmarkConfig:
     blocks: tuple[int, int] = (2, 2)
     queries: int = 480
     tuning_queries: int = 240
-    # sparse detected rootSIFT and dense grid descriptors (Torii et al.'s DenseVLAD); the
-    # tuning city chooses which one localization's shortlist uses
-    encodings: tuple[str, ...] = ("bow10k", "fv128", "densevlad4096")
+    # sparse detected rootSIFT, dense grid descriptors (Torii et al.'s DenseVLAD) and their
+    # fusion; the tuning city chooses which one localization's shortlist uses
+    encodings: tuple[str, ...] = ("bow10k", "fv128", "densevlad4096", "fv128+densevlad4096")
     zoom: int = 2
     views: ViewConfig = ViewConfig(yaws=12, pitches=(8.0,), size=(640, 480))
     negative_radius: float = 40.0  # the demo city spans ~150 m (thesis: 200 m of a city)
@@ -601,7 +601,8 @@ def write_tables(out: Path, per_city: dict, frozen: FrozenSettings, config: Benc
 def tiny(config: BenchmarkConfig = BenchmarkConfig()) -> BenchmarkConfig:
     """Two 1x1 cities with a few queries and small grids: the whole code path in minutes."""
     return replace(config, test_seeds=(1,), tuning_seed=100, blocks=(1, 1), queries=16,
-                   tuning_queries=12, encodings=("bow1k", "fv128", "densevlad64"), zoom=1,
+                   tuning_queries=12,
+                   encodings=("bow1k", "fv128", "densevlad64", "fv128+densevlad64"), zoom=1,
                    views=ViewConfig(yaws=6, pitches=(8.0,), size=(320, 240)),
                    negative_radius=25.0, negative_radii=(25.0, 40.0), negative_counts=(20,),
                    grid_c1=(1.0,), grid_c2=(0.1,), pvalue_k=50, pvalue_ks=(20, 50),

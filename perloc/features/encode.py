@@ -43,11 +43,13 @@ from tqdm import tqdm
 from perloc.features.dense import DIMENSION, DenseConfig, dense_sift
 from perloc.features.encoders import (
     EncodeError,
+    FusedImageEncoder,
     ImageEncoder,
     ImportedDescriptors,
     Matrix,
     PixelImageEncoder,
     one_thread,
+    parse_method,
     projection_rows,
 )
 from perloc.features.encoding import Encoding
@@ -104,6 +106,9 @@ def encode_dataset(dataset: str | Path, method: ImageEncoder, features: str | Pa
     A pixel encoder (``densevlad``, ``densefv``) reads the dataset's images instead of
     ``features``, on Dask: ``scheduler`` or a local cluster of ``n_workers`` (0: in this
     process); see the module's description."""
+    if isinstance(method, FusedImageEncoder):
+        return _encode_fused(Path(dataset), method, features, sample_images, per_image, seed,
+                             progress, scheduler, n_workers)
     if method.pixels:
         return _encode_pixels(Path(dataset), method, sample_images, per_image, seed, progress,
                               scheduler, n_workers)
@@ -128,6 +133,33 @@ def encode_dataset(dataset: str | Path, method: ImageEncoder, features: str | Pa
         encoding = Encoding.of(dataset, method.name).write(
             method, matrix, names, missing_features=len(missing),
             sample_descriptors=int(len(sample)))
+        return encoding.folder
+
+
+def _encode_fused(dataset: Path, method: FusedImageEncoder, features: str | Path | None,
+                  sample_images: int, per_image: int, seed: int, progress: bool,
+                  scheduler: str | None, n_workers: int | None) -> Path:
+    """A fusion from its parts' encodings, each made first if missing (with these
+    settings)."""
+    parts = []
+    for name in method.parts:
+        enc = Encoding.of(dataset, name)
+        if not (enc.exists and enc.has_encoder):
+            encode_dataset(dataset, parse_method(name), features, sample_images, per_image,
+                           seed, progress, scheduler, n_workers)
+        parts.append(Encoding.of(dataset, name))
+    names = parts[0].names()
+    for enc in parts[1:]:
+        if enc.names() != names:
+            raise EncodeError(f"{enc.folder}: not the images of {parts[0].folder} in the same "
+                              f"order; re-encode both before fusing them")
+    method.seed = seed
+    with writing(Encoding.of(dataset, method.name).folder, "perloc encode"):
+        matrix = method.fit_parts([enc.encoder() for enc in parts],
+                                  [enc.matrix() for enc in parts])
+        encoding = Encoding.of(dataset, method.name).write(
+            method, matrix, names, parts={enc.name: enc.checksum() for enc in parts},
+            weights=[float(w) for w in method.weights_])
         return encoding.folder
 
 

@@ -17,6 +17,8 @@ code (:mod:`perloc.features.encoding` stores them).
     densefv    DenseFisherImageEncoder   densefv (= densefv128),        dense float32, L2
                                          densefv512, ...
     import     ImportedDescriptors       (perloc encode --import)       dense float32, L2
+    fused      FusedImageEncoder         fv128+densevlad4096 (any dense  dense float32, L2
+                                         parts joined by +)
 
 ``densevlad`` and ``densefv`` are :class:`PixelImageEncoder` s: they start from the
 pixels (dense rootSIFT on a grid, :mod:`perloc.features.dense`, computed as each image
@@ -101,6 +103,12 @@ class ImageEncoder(ABC):
         config = SiftConfig.from_json(self.sift_ or {})
         sift = cv2.SIFT_create()
         return self.encode([extract(im, config, sift)[1] for im in images])
+
+    def encode_photo(self, image: np.ndarray, descriptors: np.ndarray) -> Matrix:
+        """The row of one photo whose rootSIFT (with the dataset's settings) is already
+        extracted, as localization has it: from the descriptors, or from the pixels for an
+        encoder of pixels."""
+        return self.encode_images([image]) if self.pixels else self.encode([descriptors])
 
     @abstractmethod
     def state(self) -> tuple[dict, dict[str, np.ndarray]]:
@@ -543,9 +551,114 @@ class ImportedDescriptors(ImageEncoder):
         return cls(str(parameters.get("label", "imported")), str(parameters.get("source", "")))
 
 
+class FusedImageEncoder(ImageEncoder):
+    """A late fusion of dense encodings of the same database (``fv128+densevlad4096``:
+    detected sparse rootSIFT and a dense grid): each part's rows weighted by
+    ``1 / sqrt(spread)``, concatenated, L2-normalised. ``spread`` is the standard
+    deviation of the part's similarities between database images (a seeded sample), so a
+    dot product of fused rows is, up to one constant, the sum of the parts' similarities
+    in units of their spread: the z-score fusion of rankings, with no weight to tune, in one
+    vector that the classifiers, calibrations and localization use like any other.
+
+    Built from its parts' encodings (:func:`perloc.features.encode.encode_dataset` makes
+    the missing ones first); a photo is encoded by every part, from its pixels and its
+    rootSIFT. Each part's fitted state is stored inside the fused encoder's files.
+    """
+
+    kind = "fused"
+    pixels = True  # a photo's row needs its pixels (and its rootSIFT)
+    storage_dtype = "float16"
+
+    def __init__(self, parts: tuple[str, ...], seed: int = 0) -> None:
+        super().__init__(seed)
+        if len(parts) < 2 or len(set(parts)) != len(parts):
+            raise EncodeError(f"fusion {'+'.join(parts)}: needs two or more different parts")
+        self.parts = tuple(parts)
+        self.encoders_: list[ImageEncoder] | None = None
+        self.weights_: np.ndarray | None = None
+
+    @property
+    def name(self) -> str:
+        return "+".join(self.parts)
+
+    @classmethod
+    def parse(cls, text: str, **options: Any) -> ImageEncoder | None:
+        if "+" not in text:
+            return None
+        parts = tuple(text.split("+"))
+        for part in parts:
+            try:
+                encoder = parse_method(part)
+            except EncodeError as exc:
+                raise EncodeError(f"--method {text!r}: part {part!r} is not an encoding "
+                                  f"({str(exc).split(': ', 1)[1]})") from None
+            if encoder.sparse or isinstance(encoder, FusedImageEncoder):
+                raise EncodeError(f"--method {text!r}: {part} cannot be fused (only dense "
+                                  "encodings such as fv128 or densevlad4096)")
+        return cls(parts)
+
+    def fit_parts(self, encoders: list[ImageEncoder], matrices: list[np.ndarray],
+                  sample: int = 500) -> np.ndarray:
+        """Learn the weights from the parts' fitted encoders and database matrices (rows of
+        the same images in the same order); the fused database matrix."""
+        rng = np.random.default_rng(self.seed)
+        rows = np.sort(rng.choice(len(matrices[0]), min(sample, len(matrices[0])),
+                                  replace=False))
+        spreads = [float(np.std(np.asarray(m[rows], np.float32) @ np.asarray(m, np.float32).T))
+                   for m in matrices]
+        self.encoders_ = list(encoders)
+        self.weights_ = 1.0 / np.sqrt(np.maximum(spreads, 1e-12))
+        return self.combine([np.asarray(m, np.float32) for m in matrices])
+
+    def combine(self, rows: list[Matrix]) -> np.ndarray:
+        """Fused rows from each part's rows (in the parts' order)."""
+        dense = [np.asarray(r.toarray() if sp.issparse(r) else r, np.float32) for r in rows]
+        out = np.hstack([w * r for w, r in zip(self.weights_, dense, strict=True)])
+        return (out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+                ).astype(np.float32)
+
+    def fit_encode(self, sample, descriptor_lists, progress: bool = False) -> np.ndarray:
+        raise EncodeError(f"{self.name}: a fusion is built from its parts' encodings "
+                          f"('perloc encode DATASET --method {self.name}')")
+
+    def encode(self, descriptor_lists) -> np.ndarray:
+        raise EncodeError(f"{self.name}: a fusion encodes photos (their pixels and rootSIFT), "
+                          "not descriptor lists")
+
+    def encode_images(self, images: list[np.ndarray]) -> np.ndarray:
+        return self.combine([e.encode_images(images) for e in self.encoders_])
+
+    def encode_photo(self, image: np.ndarray, descriptors: np.ndarray) -> np.ndarray:
+        return self.combine([e.encode_photo(image, descriptors) for e in self.encoders_])
+
+    def state(self) -> tuple[dict, dict[str, np.ndarray]]:
+        parts, arrays = [], {}
+        for i, encoder in enumerate(self.encoders_):
+            parameters, part_arrays = encoder.state()
+            parts.append({"name": self.parts[i], "kind": encoder.kind,
+                          "parameters": parameters, "sift": encoder.sift_})
+            arrays.update({f"part{i}_{k}": v for k, v in part_arrays.items()})
+        return {"parts": parts, "weights": [float(w) for w in self.weights_],
+                "seed": self.seed}, arrays
+
+    @classmethod
+    def from_state(cls, parameters: dict, arrays: dict[str, np.ndarray]) -> FusedImageEncoder:
+        fused = cls(tuple(p["name"] for p in parameters["parts"]), int(parameters["seed"]))
+        fused.encoders_ = []
+        for i, part in enumerate(parameters["parts"]):
+            prefix = f"part{i}_"
+            encoder = ENCODERS[part["kind"]].from_state(
+                part["parameters"],
+                {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)})
+            encoder.sift_ = part["sift"]
+            fused.encoders_.append(encoder)
+        fused.weights_ = np.asarray(parameters["weights"], np.float64)
+        return fused
+
+
 ENCODERS: dict[str, type[ImageEncoder]] = {
     cls.kind: cls for cls in (BowImageEncoder, FisherImageEncoder, DenseVladImageEncoder,
-                              DenseFisherImageEncoder, ImportedDescriptors)}
+                              DenseFisherImageEncoder, ImportedDescriptors, FusedImageEncoder)}
 
 
 def parse_method(text: str, words: int | None = None, dim: int | None = None) -> ImageEncoder:
@@ -555,5 +668,6 @@ def parse_method(text: str, words: int | None = None, dim: int | None = None) ->
         encoder = cls.parse(text, words=words, dim=dim)
         if encoder is not None:
             return encoder
-    raise EncodeError(f"--method {text!r}: use bow, fv, densevlad, densefv or a preset like "
-                      "bow100k, fv128, densevlad4096, densevlad1024, densefv128")
+    raise EncodeError(f"--method {text!r}: use bow, fv, densevlad, densefv, a preset like "
+                      "bow100k, fv128, densevlad4096, densevlad1024, densefv128, or a fusion "
+                      "like fv128+densevlad4096")

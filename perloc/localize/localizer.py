@@ -345,8 +345,7 @@ class Localizer:
                                 f"needs {cfg.min_features})", timings=timings)
         t = time.perf_counter()
         # a dense encoder describes the pixels itself; the others encode the photo's rootSIFT
-        row = (self.encoder.encode_images([image]) if self.encoder.pixels
-               else self.encoder.encode([desc]))
+        row = self.encoder.encode_photo(image, desc)
         idx, scores = self.model.query(row, top=cfg.shortlist, calibration=cfg.calibration)
         idx, scores = idx[0], scores[0]
         timings["shortlist"] = time.perf_counter() - t

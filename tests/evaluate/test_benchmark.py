@@ -34,7 +34,7 @@ def test_tiny_benchmark_runs_the_whole_path(tiny_run, capsys):
     out = tiny_run
     frozen = FrozenSettings.load(out / "settings.json")
     assert frozen.tuning_seed == 100
-    assert set(frozen.per_encoding) == {"bow1k", "fv128", "densevlad64"}
+    assert set(frozen.per_encoding) == {"bow1k", "fv128", "densevlad64", "fv128+densevlad64"}
     # localization's shortlist uses the encoding that did best on the tuning city
     best = max(frozen.chosen_on[n]["recall@1"] for n in frozen.per_encoding)
     assert frozen.chosen_on[frozen.localize_encoding]["recall@1"] == best
@@ -44,6 +44,7 @@ def test_tiny_benchmark_runs_the_whole_path(tiny_run, capsys):
         rows = list(csv.DictReader(f))
     methods = {r["method"] for r in rows}
     assert {"FV128 raw", "FV128 w-norm", "BOW1K raw", "BOW1K p-value", "DENSEVLAD64 raw",
+            "FV128+DENSEVLAD64 w-norm",
             f"{frozen.localize_encoding.upper()} w-norm + verification"} <= methods
     for r in rows:
         assert float(r["recall@1_low"]) <= float(r["recall@1"]) <= float(r["recall@1_high"])
