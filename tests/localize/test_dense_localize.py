@@ -13,7 +13,7 @@ import pytest
 
 from perloc.features.dense import DenseConfig
 from perloc.features.encode import encode_dataset
-from perloc.features.encoders import DenseVladImageEncoder
+from perloc.features.encoders import DenseVladImageEncoder, FusedImageEncoder, parse_method
 from perloc.learn.train import train
 from perloc.localize import LocalizeConfig, Localizer
 from perloc.sim.build import load_city
@@ -93,3 +93,21 @@ def test_a_night_photo_is_found_and_verified_with_dense_matches(sparse_model, ci
     # city's repeated textures verify wrong places too, see the README)
     assert verified >= 1, verified
     assert added >= 1, added
+
+
+def test_a_fused_model_shortlists_from_the_photos_pixels_and_rootsift(dense_model,
+                                                                      tmp_path):
+    _, dataset = dense_model
+    # the sparse part is made from the dataset's features, the dense part is the one above
+    encoding = encode_dataset(dataset, parse_method("fv128+densevlad256"), sample_images=40,
+                              per_image=300, n_workers=0, progress=False)
+    model = train(encoding, tmp_path / "fused", replace(SMALL_TRAIN, pvalue=False),
+                  n_workers=0, progress=False)
+    loc = Localizer(model, dataset=dataset)
+    assert isinstance(loc.encoder, FusedImageEncoder)
+    names = loc.model.database.names
+    for index in (3, 40, 77):
+        view = cv2.imread(str(dataset / names[index]))
+        answer = loc.localize(view, names[index])
+        assert answer.shortlist[0] == index
+        assert answer.supports and answer.supports[0].image == names[index]
