@@ -5,7 +5,8 @@ history, 26,000 views) goes through every step a user runs: the city and its que
 photos, the crawl with history (the server rendering in a pool of processes), rootSIFT
 features on Dask, BOW100k (vocabulary from a sample) and FV128, per-location
 classifiers with the thesis' settings (500 hard negatives farther than 200 m, verified
-extra positives for BOW, p-value tables), and the evaluation with intervals. Each
+extra positives for BOW, p-value tables), the evaluation with intervals, and ``perloc
+localize`` of every query with the fusion of FV128 and DenseVLAD. Each
 stage's wall time and the peak memory (RSS summed over perloc's processes: the Dask
 workers, the render pool) go into ``OUT/<size>/stages.json``; ``OUT/scale.md`` compares
 the sizes. Reruns skip finished stages and resume the unfinished one (each step resumes
@@ -50,7 +51,10 @@ class ScaleConfig:
     queries: int = 2000
     zoom: int = 2
     views: ViewConfig = ViewConfig(yaws=12, pitches=(8.0,), size=(640, 480))
-    encodings: tuple[str, ...] = ("bow100k", "fv128")
+    encodings: tuple[str, ...] = ("bow100k", "fv128", "densevlad4096", "fv128+densevlad4096")
+    # the model whose shortlist ``perloc localize`` verifies for every query (None: no
+    # localization stage); no confidence map: a city this size has no tuning photos
+    localize_encoding: str | None = "fv128+densevlad4096"
     # the encoders' samples: 2M descriptors for the 100k words (bench_vocabulary's size)
     # the dense encoders' vocabulary / GMM: 500 images' descriptors, 1,000 of each
     samples: dict = field(default_factory=lambda: {"bow": (2000, 1000), "fv": (2000, 100),
@@ -71,6 +75,9 @@ class ScaleConfig:
             raise ScaleError(f"--queries {self.queries}: at least 1")
         if self.workers < 1:
             raise ScaleError(f"--workers {self.workers}: at least 1")
+        if self.localize_encoding not in (None, *self.encodings):
+            raise ScaleError(f"localize encoding {self.localize_encoding}: not one of "
+                             f"{', '.join(self.encodings)}")
         return self
 
     @property
@@ -270,6 +277,20 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
                                                           confusers=False))
             return {"methods": [r.method for r in load_results(eval_dir)]}
 
+        def localize() -> dict:
+            from perloc.evaluate.localization import evaluate_localization
+            from perloc.localize import Localizer
+
+            summary = evaluate_localization(
+                Localizer(dataset / MODELS / config.localize_encoding), queries_csv,
+                out / "evaluation", ks=KS, n_workers=config.workers,
+                progress=progress)
+            # string keys, as stages.json gives them back on a rerun
+            return {"method": summary["method"],
+                    **{key: {str(k): v for k, v in summary[key].items()}
+                       for key in ("recall_before", "recall_after")},
+                    "pose": summary["pose"]}
+
         def check_workers() -> dict:
             return workers_check(dataset, config, train_config(), progress)
 
@@ -281,6 +302,8 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
         for name in config.encodings:
             log.run(f"train {name}", train_one(name), progress)
         log.run("evaluate", evaluate, progress)
+        if config.localize_encoding:
+            log.run(f"localize ({config.localize_encoding})", localize, progress)
         log.run("1 worker = 2 workers", check_workers, progress)
         return log.data
 
@@ -389,7 +412,8 @@ def scale_table(runs: dict[str, dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-PIPELINE = ("city", "crawl", "features", "encode", "train", "evaluate", "1 worker")
+PIPELINE = ("city", "crawl", "features", "encode", "train", "evaluate", "localize",
+            "1 worker")
 
 
 def _pipeline_order(stage: str) -> tuple[int, str]:
@@ -422,6 +446,16 @@ def run_sizes(config: ScaleConfig, sizes: list[tuple[int, int]], out: str | Path
                 out / cfg.label / "evaluation", out / cfg.label / "city" / "queries.csv")
             trained = runs[cfg.label]["stages"].get(f"train {cfg.encodings[0]}", {})
             radius = trained.get("notes", {}).get("negative_radius", cfg.negative_radius)
+            localized = runs[cfg.label]["stages"].get(f"localize ({cfg.localize_encoding})",
+                                                      {}).get("notes")
+            if localized:
+                before, after = localized["recall_before"], localized["recall_after"]
+                parts.append(f"## {cfg.label} blocks: perloc localize ({localized['method']})"
+                             "\n\n| | " + " | ".join(f"r@{k}" for k in KS) + " |\n|"
+                             + "---|" * (len(KS) + 1) + "\n| shortlist | "
+                             + " | ".join(f"{100 * before[str(k)]:.1f}" for k in KS)
+                             + " |\n| + verification | "
+                             + " | ".join(f"{100 * after[str(k)]:.1f}" for k in KS) + " |\n")
             parts.append(f"## {cfg.label} blocks: recall@K with 95% intervals\n\n"
                          f"Negatives farther than {radius:g} m.\n\n"
                          f"{intervals_markdown(results, KS)}\n"
@@ -440,5 +474,7 @@ def tiny(config: ScaleConfig = ScaleConfig()) -> ScaleConfig:
     """A 1x1 city with small views and vocabularies: every stage in a couple of minutes."""
     return replace(config, blocks=(1, 1), queries=12, zoom=1,
                    views=ViewConfig(yaws=6, pitches=(8.0,), size=(320, 240)),
-                   encodings=("bow1k", "fv128"), samples={"bow": (100, 100), "fv": (100, 100)},
+                   encodings=("bow1k", "fv128", "densevlad64", "fv128+densevlad64"),
+                   localize_encoding="fv128+densevlad64",
+                   samples={"bow": (100, 100), "fv": (100, 100), "densevlad": (40, 300)},
                    negative_radius=25.0, negative_count=20, check_images=10)

@@ -70,6 +70,12 @@ def test_tiny_scale_run_every_stage(tmp_path, capsys):
     assert check["features"]["identical"] == check["features"]["images"] > 0
     assert "| **total** |" in printed and "FV128 w-norm" in printed
     assert "recall@1 by query condition" in printed
+    # every query localized with the fusion of the sparse and the dense encoding
+    localized = stages["localize (fv128+densevlad64)"]["notes"]
+    assert localized["method"].startswith("FV128+DENSEVLAD64")
+    assert 0 <= localized["recall_before"]["1"] <= localized["recall_before"]["20"] <= 1
+    assert "perloc localize (FV128+DENSEVLAD64" in printed and "| + verification |" in printed
+    assert "DENSEVLAD64 raw" in printed
     # the radius: 25 m, or narrower where the city leaves an image fewer than 20 far images
     trained = stages["train fv128"]["notes"]
     assert 0 < trained["negative_radius"] <= 25.0
