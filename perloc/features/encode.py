@@ -384,6 +384,12 @@ def encode_queries(encoding: str | Path | Encoding, folder: str | Path,
     encoding = encoding if isinstance(encoding, Encoding) else Encoding(Path(encoding))
     with writing(encoding.folder, "perloc encode --queries"):
         encoder = encoding.encoder()
+        if isinstance(encoder, FusedImageEncoder):
+            combined = _fused_queries(encoding, encoder, folder)
+            if combined is not None:  # the parts encoded these photos already
+                matrix, kept, failed = combined
+                return encoding.write_queries(matrix, kept, folder=str(folder),
+                                              unreadable=failed, from_parts=True)
         root, names = list_images(folder)
         images, kept, failed = [], [], []
         for name in tqdm(names, desc="queries", unit="img", disable=not progress):
@@ -397,6 +403,27 @@ def encode_queries(encoding: str | Path | Encoding, folder: str | Path,
             raise EncodeError(f"{folder}: no readable query image")
         matrix = encoder.encode_images(images)
         return encoding.write_queries(matrix, kept, folder=str(folder), unreadable=failed)
+
+
+def _fused_queries(encoding: Encoding, encoder: FusedImageEncoder, folder: str | Path
+                   ) -> tuple[np.ndarray, list[str], list[str]] | None:
+    """The fused rows of a query folder from its parts' encoded queries, when every part
+    (the very encoding the fusion was built from) holds that folder's; else None."""
+    recorded = encoding.manifest.get("parts", {})
+    rows, names, failed = [], None, None
+    for name in encoder.parts:
+        part = Encoding.of(encoding.dataset, name)
+        if not (part.exists and part.has_queries and recorded.get(name) == part.checksum()):
+            return None
+        info = part.query_manifest()
+        if info.get("folder") != str(folder):
+            return None
+        matrix, part_names = part.query_rows()
+        if names is not None and part_names != names:
+            return None
+        rows.append(matrix)
+        names, failed = part_names, info.get("unreadable", [])
+    return encoder.combine(rows), names, failed
 
 
 def _read_descriptors(file: Path, names_file: str | Path | None, names: list[str]

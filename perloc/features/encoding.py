@@ -269,6 +269,16 @@ class Encoding:
     def query_names(self) -> list[str]:
         return read_names(self.queries_folder)
 
+    def query_manifest(self) -> dict:
+        """What ``queries/`` holds: the folder the photos came from, counts."""
+        try:
+            return json.loads((self.queries_folder / MANIFEST).read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def query_rows(self) -> tuple[Matrix, list[str]]:
+        return read_rows(self.queries_folder)
+
     def load_queries(self, positions_csv: str | Path) -> QuerySet:
         """The encoded query photos (``perloc encode --queries``) and their positions from
         ``positions_csv`` (matched by name, or by file name alone)."""

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from perloc.features.encode import encode_dataset
+from perloc.features.encode import encode_dataset, encode_queries
 from perloc.features.encoders import EncodeError, FusedImageEncoder, parse_method
 from perloc.features.encoding import Encoding
 from perloc.features.sift import SiftConfig, extract
@@ -60,3 +60,20 @@ def test_a_fusion_adds_its_parts_similarities_in_units_of_their_spread(city_data
     # as localization encodes it: from the photo and its rootSIFT, the same row
     _, desc = extract(image, SiftConfig.from_json(encoder.encoders_[0].sift_))
     np.testing.assert_allclose(encoder.encode_photo(image, desc), row, atol=1e-6)
+
+
+def test_a_fusion_encodes_queries_from_its_parts_queries(city_dataset, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(city_dataset, data, symlinks=True)
+    queries = city_dataset.parent / "city" / "queries"  # the folder fv128's queries came from
+    fused = Encoding(encode_dataset(data, parse_method("fv128+densevlad64"), sample_images=40,
+                                    per_image=200, progress=False, n_workers=0))
+    # the dense part has no queries yet: the fusion encodes the photos itself
+    encode_queries(fused, queries, progress=False)
+    direct, names = fused.query_rows()
+    assert not fused.query_manifest().get("from_parts")
+    encode_queries(Encoding.of(data, "densevlad64"), queries, progress=False)
+    encode_queries(fused, queries, progress=False)
+    combined, again = fused.query_rows()
+    assert fused.query_manifest()["from_parts"] and again == names
+    np.testing.assert_allclose(combined, direct, atol=1e-6)
