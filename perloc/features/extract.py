@@ -9,6 +9,7 @@ an interrupted run resumes. Unreadable images are reported and skipped.
 
 from __future__ import annotations
 
+import io
 import os
 import shutil
 from dataclasses import dataclass, field
@@ -21,7 +22,7 @@ from tqdm import tqdm
 from perloc.errors import PerlocError
 from perloc.features.sift import SiftConfig, extract
 from perloc.features.store import FeatureStore, FeatureStoreError
-from perloc.io import TMP_SUFFIX
+from perloc.io import TMP_SUFFIX, atomic_write_bytes
 from perloc.locks import writing
 from perloc.parallel import close_client, make_client
 
@@ -73,9 +74,11 @@ def parts_folder(out: Path) -> Path:
 
 
 class _PartWriter:
-    """New features go to small part files, each written under a temporary name and renamed
-    when complete, so that a kill at any moment loses at most one part and never damages
-    what is stored; :func:`_merge` folds them into the feature file at the end."""
+    """New features go to small part files, each built in memory and written atomically
+    (a temporary name, renamed when complete) so that a kill at any moment loses at most
+    one part and never damages what is stored; :func:`_merge` folds them into the feature
+    file at the end. In memory, because HDF5 crashes the process (a segmentation fault)
+    when a full disk fails one of its metadata writes; a failed write of ours is one line."""
 
     def __init__(self, folder: Path, config: dict, size: int) -> None:
         self.folder, self.config, self.size = folder, config, size
@@ -87,9 +90,9 @@ class _PartWriter:
     def put(self, name: str, keypoints: np.ndarray, descriptors: np.ndarray) -> None:
         if self.store is None:
             self.index += 1
-            self.folder.mkdir(parents=True, exist_ok=True)
-            tmp = self.folder / f".part-{self.index:06d}.h5{TMP_SUFFIX}"
-            self.store = FeatureStore(tmp, "w", config=self.config)
+            self.buffer = io.BytesIO()
+            self.store = FeatureStore(self.folder / f"part-{self.index:06d}.h5", "w",
+                                      config=self.config, file=self.buffer)
         self.store.put(name, keypoints, descriptors)
         self.count += 1
         if self.count == self.size:
@@ -98,17 +101,16 @@ class _PartWriter:
     def commit(self) -> None:
         if self.store is not None:
             self.store.close()
-            os.replace(self.store.path, self.folder / f"part-{self.index:06d}.h5")
-            self.store, self.count = None, 0
+            atomic_write_bytes(self.store.path, self.buffer.getvalue())
+            self.store, self.buffer, self.count = None, None, 0
 
     def discard(self) -> None:
         if self.store is not None:
             try:
                 self.store.close()
             except PerlocError:
-                pass  # a part that could not be written (a full disk): dropped anyway
-            self.store.path.unlink(missing_ok=True)
-            self.store = None
+                pass  # dropped anyway
+            self.store, self.buffer = None, None
 
 
 def _stored_names(out: Path, parts: Path, config: dict | None) -> tuple[set[str], dict | None]:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 import h5py
 import numpy as np
@@ -44,10 +45,13 @@ def _hdf5_errno(exc: Exception) -> int:
 
 
 class FeatureStore:
-    def __init__(self, path: str | Path, mode: str = "r", config: dict | None = None) -> None:
+    def __init__(self, path: str | Path, mode: str = "r", config: dict | None = None,
+                 file: BinaryIO | None = None) -> None:
+        """The feature file at ``path``, or held in ``file`` (a file object, e.g. a BytesIO:
+        ``path`` then only names it in messages)."""
         self.path = Path(path)
         try:
-            self.h5 = h5py.File(self.path, mode)
+            self.h5 = h5py.File(file if file is not None else self.path, mode)
         except OSError as exc:
             raise FeatureStoreError(f"{self.path}: not a readable feature file ({exc})") from None
         if config is not None and mode != "r":
