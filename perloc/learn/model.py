@@ -205,6 +205,10 @@ def checksums(folder: Path, files: list[str]) -> dict[str, str]:
 def _link_or_copy(src: Path, dst: Path) -> None:
     """A hard link (no extra space; perloc replaces files by rename, never in place, so the
     link keeps the bytes of training time), or a copy across file systems."""
+    if dst.exists() and os.path.samefile(src, dst):
+        # already this very file; and rename(2) of one hard link onto another of the same
+        # file does nothing, which would leave the temporary link behind
+        return
     tmp = dst.with_name(f".{dst.name}.perloc-tmp")
     tmp.unlink(missing_ok=True)
     try:
