@@ -292,7 +292,7 @@ def _cmd_query(args: argparse.Namespace) -> int:
     return 0
 
 
-def _localizer(args: argparse.Namespace):
+def _localizer(args: argparse.Namespace, confidence: bool | None = None):
     from perloc.features.matching import MatchConfig
     from perloc.localize.localizer import LocalizeConfig, Localizer
     from perloc.localize.pose import PoseConfig
@@ -302,7 +302,7 @@ def _localizer(args: argparse.Namespace):
                             match=MatchConfig(ratio=args.ratio),
                             dense_candidates=getattr(args, "dense_candidates", 0),
                             pose=PoseConfig(fov=args.fov)).validate()
-    return Localizer(args.model, config, dataset=args.dataset)
+    return Localizer(args.model, config, dataset=args.dataset, confidence=confidence)
 
 
 def _cmd_localize(args: argparse.Namespace) -> int:
@@ -326,10 +326,18 @@ def _cmd_fit_confidence(args: argparse.Namespace) -> int:
     from perloc.localize.batch import fit_confidence
     from perloc.localize.confidence import CONFIDENCE_FILE
 
-    loc = _localizer(args)
-    m = fit_confidence(loc, args.queries, n_workers=args.workers, progress=True)
+    loc = _localizer(args, confidence=False)  # the stored map is what this replaces
+    if args.queries is None:
+        from perloc.localize.self_tuning import SelfTuningConfig, fit_self_confidence
+
+        m = fit_self_confidence(loc, SelfTuningConfig(photos=args.photos, seed=args.seed),
+                                n_workers=args.workers, progress=True)
+        what = "tuning photos cut from the dataset's own panoramas"
+    else:
+        m = fit_confidence(loc, args.queries, n_workers=args.workers, progress=True)
+        what = "queries"
     t = m.threshold(0.95)
-    print(f"confidence map fitted on {m.fitted_on['count']} queries "
+    print(f"confidence map fitted on {m.fitted_on['count']} {what} "
           f"({m.fitted_on['right']} answered within {m.fitted_on['correct_radius']:g} m); "
           f"threshold for precision 0.95: {t:.3f} -> {loc.model.folder / CONFIDENCE_FILE}")
     return 0
@@ -677,9 +685,19 @@ def _parser_localize(sub) -> None:
 
 def _parser_fit_confidence(sub) -> None:
     p = sub.add_parser("fit-confidence",
-                       help="fit the localization probability on tuning queries")
+                       help="fit the localization probability on tuning photos: cut from the "
+                            "dataset's own panoramas, or given as a CSV",
+                       epilog="examples:\n  perloc fit-confidence demo_output/dataset/models/"
+                              "fv128\n  perloc fit-confidence MODEL tuning.csv --workers 2",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("model", help="a model folder from 'perloc train'")
-    p.add_argument("queries", help="tuning queries: CSV with file, lat, lng")
+    p.add_argument("queries", nargs="?",
+                   help="tuning photos of known position: CSV with file, lat, lng (default: "
+                        "photos cut from the model's dataset, each localized without its own "
+                        "panorama's views)")
+    p.add_argument("--photos", type=int, default=600,
+                   help="how many tuning photos to cut when no CSV is given (default 600)")
+    p.add_argument("--seed", type=int, default=0, help="their random seed (default 0)")
     _localize_options(p)
     p.set_defaults(func=_cmd_fit_confidence)
 

@@ -14,6 +14,8 @@
         manifest.json  biases.npy  norms.npy  classifiers.npy | coefficients.npz
         pvalue.npz  negatives.npy  positives.npz  positions.npy  latlng.npy
         confidence.json           ``perloc fit-confidence`` (:mod:`perloc.localize.confidence`)
+        self_tuning/              its tuning photos cut from the dataset's panoramas when no
+          recipe.json  tuning.csv  photos/   CSV is given (:mod:`perloc.localize.self_tuning`)
         encoding/                 the encoding's essentials, so that a moved model loads
     OUT/                          ``perloc evaluate``: results.md  results.csv  ranks/  cache/
 """
@@ -56,6 +58,7 @@ POSITIVES = "positives.npz"
 MODEL_ENCODING = "encoding"  # the encoding's essentials inside a model folder
 POSITIONS = "positions.npy"  # metric positions of the database images
 LATLNG = "latlng.npy"  # their lat/lng where known (NaN elsewhere)
+SELF_TUNING = "self_tuning"  # fit-confidence's own tuning photos
 
 # an evaluation
 RESULTS_TABLE = "results.md"

@@ -11,9 +11,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from perloc.collect.dataset import read_views
 from perloc.collect.naming import to_utm
 from perloc.io import file_digest
-from perloc.localize.confidence import CONFIDENCE_FILE, ConfidenceMap, evidence_vector
+from perloc.localize.confidence import (
+    CONFIDENCE_FILE,
+    ConfidenceError,
+    ConfidenceMap,
+    evidence_vector,
+)
 from perloc.localize.localizer import (
     UNKNOWN,
     Localization,
@@ -39,7 +45,8 @@ def read_photo(path: str | Path) -> np.ndarray:
 
 
 def _localize_chunk(model: str, dataset: str | None, confidence_json: str | None,
-                    config_json: str, paths: list[str]) -> list[Localization]:
+                    config_json: str, paths: list[str],
+                    exclusions: list[list[int]] | None = None) -> list[Localization]:
     key = (model, dataset, confidence_json, config_json)
     loc = _WORKER_LOCALIZERS.get(key)
     if loc is None:  # one per worker process, reused by its later chunks
@@ -48,13 +55,8 @@ def _localize_chunk(model: str, dataset: str | None, confidence_json: str | None
         loc = Localizer(model, _config_from_json(config_json), dataset, confidence)
         _WORKER_LOCALIZERS.clear()
         _WORKER_LOCALIZERS[key] = loc
-    out = []
-    for p in paths:
-        try:
-            out.append(loc.localize(read_photo(p), str(p)))
-        except LocalizeError as exc:
-            out.append(Localization(str(p), UNKNOWN, str(exc).split(": ", 1)[-1]))
-    return out
+    return [_one(loc, p, ex) for p, ex in zip(paths, exclusions or [()] * len(paths),
+                                              strict=True)]
 
 
 def _config_to_json(config: LocalizeConfig) -> str:
@@ -73,22 +75,29 @@ def _config_from_json(text: str) -> LocalizeConfig:
 def localize_photos(localizer: Localizer, paths: list[str | Path], runner: Runner | None = None,
                     scheduler: str | None = None, n_workers: int | None = 0,
                     chunk: int = 8, progress: bool = False,
-                    confidence: str | Path | None = "") -> list[Localization]:
+                    confidence: str | Path | None = "",
+                    exclusions: list[list[int]] | None = None) -> list[Localization]:
     """The answers for photo files, in order; on a Dask cluster unless ``n_workers=0``.
 
     An unreadable photo gets an "unknown" answer with the reason, not an exception.
     ``confidence``: "" = the localizer's own map (the model's, or one given to it, e.g.
-    fitted on another city), None = none, a path = that map.
+    fitted on another city), None = none, a path = that map. ``exclusions``: per photo,
+    database indices left out of its shortlist (:meth:`Localizer.localize`).
     """
     paths = [str(p) for p in paths]
+    if exclusions is None:
+        exclusions = [[] for _ in paths]
+    elif len(exclusions) != len(paths):
+        raise ValueError(f"{len(exclusions)} exclusions for {len(paths)} photos")
     runner, own = local_runner(runner, scheduler, n_workers)
     try:
         if runner.inline:
-            chunks = [paths[i:i + chunk] for i in range(0, len(paths), chunk)]
+            chunks = [(paths[i:i + chunk], exclusions[i:i + chunk])
+                      for i in range(0, len(paths), chunk)]
             results = []
-            for part in runner.map(lambda ps: [_one(localizer, p) for p in ps],
-                                   [(c,) for c in chunks], desc="localize",
-                                   progress=progress):
+            for part in runner.map(lambda ps, ex: [_one(localizer, p, e)
+                                                   for p, e in zip(ps, ex, strict=True)],
+                                   chunks, desc="localize", progress=progress):
                 results.extend(part)
             return results
         chosen = (localizer.confidence if confidence == "" else
@@ -97,7 +106,8 @@ def localize_photos(localizer: Localizer, paths: list[str | Path], runner: Runne
         conf = json.dumps(chosen.to_json()) if chosen is not None else None
         args = [(str(localizer.model.folder),
                  str(localizer.dataset), conf, _config_to_json(localizer.config),
-                 paths[i:i + chunk]) for i in range(0, len(paths), chunk)]
+                 paths[i:i + chunk], exclusions[i:i + chunk])
+                for i in range(0, len(paths), chunk)]
         results = []
         for part in runner.map(_localize_chunk, args, desc="localize", progress=progress):
             results.extend(part)
@@ -107,9 +117,9 @@ def localize_photos(localizer: Localizer, paths: list[str | Path], runner: Runne
             runner.close()
 
 
-def _one(localizer: Localizer, path: str) -> Localization:
+def _one(localizer: Localizer, path: str, exclude=()) -> Localization:
     try:
-        return localizer.localize(read_photo(path), path)
+        return localizer.localize(read_photo(path), path, exclude)
     except LocalizeError as exc:
         return Localization(path, UNKNOWN, str(exc).split(": ", 1)[-1])
 
@@ -141,21 +151,65 @@ def position_errors(answers: list[Localization], rows: list[dict]) -> np.ndarray
     return out
 
 
+def current_confidence_map(path: Path, localizer: Localizer, queries_csv: str | Path,
+                 recipe: dict | None) -> ConfidenceMap | None:
+    """The map at ``path`` when it was fitted on exactly these inputs, else None."""
+    try:
+        m = ConfidenceMap.load(path)
+    except (ConfidenceError, KeyError, TypeError):
+        return None  # none, or unreadable: fit it again
+    done = m.fitted_on
+    wanted = {"queries_checksum": file_digest(queries_csv),
+              "model_checksum": localizer.model_checksum,
+              "config": json.loads(_config_to_json(localizer.config)),
+              "self_tuning": recipe}
+    return m if all(done.get(k) == v for k, v in wanted.items()) else None
+
+
+def panorama_exclusions(localizer: Localizer, rows: list[dict]) -> list[list[int]] | None:
+    """Per row with a ``pano_id`` (a photo cut from that panorama), the database indices of
+    the panorama's views, and of views synthesized from it; None when no row names one."""
+    if not any(r.get("pano_id") for r in rows):
+        return None
+    index = {name: i for i, name in enumerate(localizer.model.database.names)}
+    of_pano: dict[str, list[int]] = {}
+    for v in read_views(localizer.dataset) or []:
+        i = index.get(v["file"])
+        if i is None:
+            continue
+        for pano in {v.get("pano_id"), v.get("source_pano")} - {None, ""}:
+            of_pano.setdefault(pano, []).append(i)
+    return [sorted(of_pano.get(r.get("pano_id") or "", [])) for r in rows]
+
+
 def fit_confidence(localizer: Localizer, queries_csv: str | Path, runner: Runner | None = None,
                    n_workers: int | None = 0, progress: bool = False,
-                   save: bool = True) -> ConfidenceMap:
+                   save: bool = True, recipe: dict | None = None,
+                   overwrite: bool = False) -> ConfidenceMap:
     """Localize the tuning queries, fit the map of evidence to P(right), store it in the
-    model folder (``confidence.json``) with what it was fitted on."""
+    model folder (``confidence.json``) with what it was fitted on. Rows with a ``pano_id``
+    (photos cut from the dataset's own panoramas, :mod:`perloc.localize.self_tuning`) are
+    localized without that panorama's views.
+
+    A map already stored for the same model, queries (by checksum), settings and recipe is
+    loaded, not fitted again, unless ``overwrite``."""
     if save:  # it writes into the model folder: one writer at a time, refused at once
         with writing(localizer.model.folder, "perloc fit-confidence"):
-            fitted = fit_confidence(localizer, queries_csv, runner, n_workers, progress, False)
+            path = localizer.model.folder / CONFIDENCE_FILE
+            current = (None if overwrite else
+                       current_confidence_map(path, localizer, queries_csv, recipe))
+            if current is not None:
+                return current
+            fitted = fit_confidence(localizer, queries_csv, runner, n_workers, progress, False,
+                                    recipe)
             fitted.save(localizer.model.folder / CONFIDENCE_FILE)
             return fitted
     rows = read_query_table(queries_csv)
     plain = localizer.with_config()
     plain.confidence, plain._threshold = None, None
     answers = localize_photos(plain, [r["path"] for r in rows], runner, n_workers=n_workers,
-                              progress=progress, confidence=None)
+                              progress=progress, confidence=None,
+                              exclusions=panorama_exclusions(localizer, rows))
     errors = position_errors(answers, rows)
     right = errors <= localizer.config.correct_radius
     X = np.array([evidence_vector(a.evidence) for a in answers])  # noqa: N806
@@ -169,4 +223,6 @@ def fit_confidence(localizer: Localizer, queries_csv: str | Path, runner: Runner
                  "model_checksum": localizer.model_checksum,
                  "correct_radius": localizer.config.correct_radius,
                  "config": json.loads(_config_to_json(localizer.config))}
+    if recipe is not None:  # how the tuning photos were made (self-supervised ones)
+        fitted_on["self_tuning"] = recipe
     return ConfidenceMap(fitted_on=fitted_on, radius=radius).fit(X, right)

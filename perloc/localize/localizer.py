@@ -21,6 +21,7 @@ For one photo (thesis' classifiers first, geometry second):
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -184,7 +185,7 @@ class Localizer:
 
     def __init__(self, model: Model | str | Path, config: LocalizeConfig = LocalizeConfig(),
                  dataset: str | Path | None = None,
-                 confidence: ConfidenceMap | str | Path | None = None) -> None:
+                 confidence: ConfidenceMap | str | Path | bool | None = None) -> None:
         self.config = config.validate()
         self.model = model if isinstance(model, Model) else load_model(model)
         db = self.model.database
@@ -223,8 +224,12 @@ class Localizer:
             self._zone = None
 
     def _confidence(self, confidence) -> ConfidenceMap | None:
+        """A map given, or the one at a path, or (None) the model folder's if it has one;
+        False: none (``fit-confidence`` replaces the folder's, readable or not)."""
         if isinstance(confidence, ConfidenceMap):
             return confidence
+        if confidence is False:
+            return None
         path = Path(confidence) if confidence is not None else \
             (self.model.folder / CONFIDENCE_FILE if self.model.folder else None)
         if path is None or not path.is_file():
@@ -318,19 +323,36 @@ class Localizer:
                 cand.inliers = inliers
         return cand
 
-    def localize(self, image: np.ndarray, photo: str = "photo") -> Localization:
+    def localize(self, image: np.ndarray, photo: str = "photo",
+                 exclude: Sequence[int] = ()) -> Localization:
         """The answer for one photo (a BGR or gray array), on one core: photos run in
         parallel on Dask workers (:func:`perloc.localize.batch.localize_photos`), and
-        OpenMP threads would fight over the cores for matrices this small (7x slower)."""
+        OpenMP threads would fight over the cores for matrices this small (7x slower).
+
+        ``exclude``: database indices left out of the shortlist, as if they were not in the
+        database (a tuning photo cut from a panorama never sees that panorama's views)."""
         threads = faiss.omp_get_max_threads()
         faiss.omp_set_num_threads(1)
         try:
             with threadpool_limits(1):
-                return self._localize(image, photo)
+                return self._localize(image, photo, exclude)
         finally:
             faiss.omp_set_num_threads(threads)
 
-    def _localize(self, image: np.ndarray, photo: str) -> Localization:
+    def _shortlist(self, row: np.ndarray, exclude: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """The top ``shortlist`` database indices and their calibrated scores, without
+        ``exclude`` (calibrated per database image, so leaving some out moves no score)."""
+        n = self.config.shortlist
+        top = min(n + len(exclude), len(self.model.database))
+        idx, scores = self.model.query(row, top=top, calibration=self.config.calibration)
+        idx, scores = idx[0], scores[0]
+        if len(exclude):
+            keep = ~np.isin(idx, np.asarray(exclude, np.int64))
+            idx, scores = idx[keep], scores[keep]
+        return idx[:n], scores[:n]
+
+    def _localize(self, image: np.ndarray, photo: str, exclude: Sequence[int] = ()
+                  ) -> Localization:
         cfg = self.config
         timings: dict[str, float] = {}
         t = time.perf_counter()
@@ -346,8 +368,10 @@ class Localizer:
         t = time.perf_counter()
         # a dense encoder describes the pixels itself; the others encode the photo's rootSIFT
         row = self.encoder.encode_photo(image, desc)
-        idx, scores = self.model.query(row, top=cfg.shortlist, calibration=cfg.calibration)
-        idx, scores = idx[0], scores[0]
+        idx, scores = self._shortlist(row, exclude)
+        if not len(idx):
+            return Localization(photo, UNKNOWN, "every database view was left out",
+                                timings=timings)
         timings["shortlist"] = time.perf_counter() - t
         t = time.perf_counter()
         qxy, qdesc = kps[: cfg.query_features, :2], desc[: cfg.query_features]

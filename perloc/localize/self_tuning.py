@@ -1,0 +1,241 @@
+"""Tuning photos cut from the dataset's own panoramas: a confidence map with no labelled photos.
+
+``perloc fit-confidence MODEL`` without a CSV. A confidence map needs photos whose true
+position is known; a person building perloc for their own city has none, but the crawl
+holds thousands of panoramas whose positions are known. Each tuning photo is a random
+perspective cut of a random panorama (so of a random capture date too), made to look
+less like a database view: a random yaw, pitch, roll, field of view, aspect and size, an
+exposure and colour change, for some photos the phone camera's low light
+(:mod:`perloc.sim.camera`: metering, Poisson-Gaussian noise, shake, glare; applied to the
+daytime panorama, so the scene keeps its daylight, only the camera's night is modelled),
+for some a flat occluder (a passing van, a person), and a JPEG at a phone's quality.
+
+It is localized with every view of its own panorama left out of the shortlist
+(``pano_id`` in the CSV: :func:`perloc.localize.batch.panorama_exclusions`): the other
+panoramas and the other capture dates of the same place stay, as a real photo would find
+them. It is right within ``correct_radius`` of its panorama's position.
+
+The photos are a pure function of the dataset, the config and each photo's index (seeded
+by ``(seed, index)``), written one by one, atomically; a rerun keeps those on disk.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from perloc.collect.cutouts import CutoutPlan, View
+from perloc.errors import ConfigError, PerlocError
+from perloc.io import atomic_write_json, atomic_write_text, write_image
+from perloc.layout import PANORAMAS_TABLE, SELF_TUNING
+from perloc.sim.camera import expose, linear_to_srgb, srgb_to_linear
+
+TUNING_TABLE = "tuning.csv"
+RECIPE_FILE = "recipe.json"
+PHOTO_FIELDS = ["file", "lat", "lng", "pano_id", "condition", "yaw", "pitch", "roll", "fov",
+                "width", "height", "occluded"]
+
+
+class SelfTuningError(PerlocError):
+    """A dataset from which no tuning photos can be cut."""
+
+
+@dataclass(frozen=True)
+class SelfTuningConfig:
+    photos: int = 600
+    seed: int = 0
+    # a phone's main camera sees ~65-75 degrees across; zoomed or cropped photos less
+    fov: tuple[float, float] = (40.0, 75.0)
+    pitch: tuple[float, float] = (-5.0, 20.0)  # degrees; people tilt up to buildings
+    roll: float = 3.0  # degrees either way: a hand-held phone is rarely level
+    widths: tuple[int, ...] = (480, 640, 800, 1024)
+    aspects: tuple[float, ...] = (4 / 3, 3 / 4, 16 / 9, 1.0)  # width / height
+    exposure_stops: float = 1.0  # daylight exposure changed by up to this many stops
+    colour: float = 0.15  # per-channel gain changed by up to this share (white balance)
+    night: float = 0.2  # share of photos through the phone camera at night ...
+    dusk: float = 0.15  # ... and at dusk
+    occluded: float = 0.3  # share of photos with an occluder ...
+    occluder_area: tuple[float, float] = (0.05, 0.3)  # ... covering this share of the frame
+    jpeg_quality: int = 90
+
+    def validate(self) -> SelfTuningConfig:
+        if self.photos < 10:
+            raise ConfigError("photos", self.photos, "must be at least 10 (the map needs them)")
+        lo, hi = self.fov
+        if not 0 < lo <= hi < 180:
+            raise ConfigError("fov", self.fov, "must be 0 < low <= high < 180 degrees")
+        if not 0 <= self.night + self.dusk <= 1 or not 0 <= self.occluded <= 1:
+            raise ConfigError("night, dusk, occluded", (self.night, self.dusk, self.occluded),
+                              "shares must lie in [0, 1]")
+        return self
+
+    def digest(self) -> str:
+        """Which photos these are: everything but their number (more photos of the same
+        recipe keep the first ones)."""
+        d = asdict(self)
+        d.pop("photos")
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+
+@dataclass(frozen=True)
+class _Plan:
+    index: int
+    pano: dict
+    view: View
+    condition: str  # "day", "dusk" or "night"
+    stops: float
+    gains: tuple[float, float, float]
+    occluder: tuple[float, float, float, float, tuple[int, int, int]] | None  # x, y, w, h, bgr
+
+
+def _panoramas(dataset: Path) -> list[dict]:
+    path = dataset / PANORAMAS_TABLE
+    if not path.is_file():
+        raise SelfTuningError(f"{dataset}: no {PANORAMAS_TABLE}; tuning photos are cut from a "
+                              "crawled dataset's panoramas (or give tuning photos as a CSV)")
+    with open(path, newline="") as f:
+        rows = [r for r in csv.DictReader(f)
+                if r.get("image") and (dataset / r["image"]).is_file()]
+    if not rows:
+        raise SelfTuningError(f"{dataset}: no panorama images on disk to cut tuning photos "
+                              "from (give tuning photos as a CSV)")
+    return rows
+
+
+def _plan(i: int, panos: list[dict], config: SelfTuningConfig) -> _Plan:
+    rng = np.random.default_rng([config.seed, i])
+    pano = panos[int(rng.integers(len(panos)))]
+    width = int(rng.choice(config.widths))
+    height = max(16, int(round(width / float(rng.choice(config.aspects)))))
+    view = View(float(rng.uniform(0, 360)), float(rng.uniform(*config.pitch)),
+                float(rng.uniform(*config.fov)), width, height,
+                float(rng.uniform(-config.roll, config.roll)))
+    u = rng.random()
+    condition = "night" if u < config.night else "dusk" if u < config.night + config.dusk \
+        else "day"
+    stops = float(rng.uniform(-config.exposure_stops, config.exposure_stops))
+    gains = tuple(float(g) for g in 1 + rng.uniform(-config.colour, config.colour, 3))
+    occluder = None
+    if rng.random() < config.occluded:
+        area = rng.uniform(*config.occluder_area)
+        aspect = math.exp(rng.uniform(math.log(0.4), math.log(2.5)))  # width / height
+        w = min(1.0, math.sqrt(area * aspect * height / width))
+        h = min(1.0, area / w)
+        occluder = (float(rng.uniform(0, 1 - w)), float(rng.uniform(0, 1 - h)), w, h,
+                    tuple(int(c) for c in rng.integers(0, 256, 3)))
+    return _Plan(i, pano, view, condition, stops, gains, occluder)
+
+
+def _photo(panorama: np.ndarray, plan: _Plan, config: SelfTuningConfig) -> np.ndarray:
+    """The tuning photo of one plan: the cut, its light, its occluder (BGR uint8)."""
+    image = CutoutPlan(panorama.shape[1], panorama.shape[0]).cut_image(
+        panorama, float(plan.pano["heading"]), plan.view)
+    linear = srgb_to_linear(image.astype(np.float32) / 255.0) * np.float32(plan.gains)
+    if plan.condition == "day":
+        linear *= np.float32(2.0 ** plan.stops)
+    image = np.clip(np.rint(linear_to_srgb(linear) * 255.0), 0, 255).astype(np.uint8)
+    if plan.occluder is not None:
+        x, y, w, h, bgr = plan.occluder
+        H, W = image.shape[:2]  # noqa: N806
+        x0, y0 = int(x * W), int(y * H)
+        x1, y1 = max(x0 + 1, int((x + w) * W)), max(y0 + 1, int((y + h) * H))
+        rng = np.random.default_rng([config.seed, plan.index, 1])
+        shade = rng.normal(0.0, 12.0, (y1 - y0, x1 - x0, 1))  # not a flat, featureless patch
+        image[y0:y1, x0:x1] = np.clip(np.float32(bgr) + shade, 0, 255).astype(np.uint8)
+    if plan.condition != "day":
+        image, _ = expose(image, plan.condition, [config.seed, plan.index, 2])
+    return image
+
+
+def make_tuning_photos(dataset: str | Path, out: str | Path,
+                       config: SelfTuningConfig = SelfTuningConfig(),
+                       progress: bool = False) -> Path:
+    """Cut ``config.photos`` tuning photos from ``dataset``'s panoramas into ``out`` (its
+    ``photos/`` and ``tuning.csv``: file, lat, lng, pano_id, ...); return the CSV. Photos
+    already there for the same recipe are kept; another recipe starts the folder afresh."""
+    from tqdm import tqdm
+
+    config = config.validate()
+    dataset, out = Path(dataset), Path(out)
+    panos = _panoramas(dataset)
+    recipe = {"format": "perloc-self-tuning", "version": 1, "digest": config.digest(),
+              "dataset": str(dataset.resolve()), "panoramas": len(panos), **asdict(config)}
+    table, written = out / TUNING_TABLE, out / RECIPE_FILE
+    try:
+        same = json.loads(written.read_text()).get("digest") == recipe["digest"]
+    except (OSError, ValueError):
+        same = False
+    if same and table.is_file() and sum(1 for _ in open(table)) - 1 == config.photos:
+        return table
+    photos = out / "photos"
+    if not same:  # another recipe's photos (or none): not these
+        table.unlink(missing_ok=True)
+        for p in photos.glob("*.jpg") if photos.is_dir() else []:
+            p.unlink()
+        photos.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(written, recipe)
+    plans = [_plan(i, panos, config) for i in range(config.photos)]
+    rows = []
+    by_pano: dict[str, list[_Plan]] = {}
+    for p in plans:
+        by_pano.setdefault(p.pano["pano_id"], []).append(p)
+    bar = tqdm(total=len(plans), desc="tuning photos", unit="photo", disable=not progress)
+    for pano_id, group in sorted(by_pano.items()):
+        panorama = None
+        for p in group:
+            name = f"photos/tuning_{p.index:05d}.jpg"
+            if not (out / name).is_file():
+                if panorama is None:
+                    panorama = cv2.imread(str(dataset / p.pano["image"]), cv2.IMREAD_COLOR)
+                    if panorama is None:
+                        raise SelfTuningError(f"{dataset / p.pano['image']}: not a readable "
+                                              "panorama image")
+                write_image(out / name, _photo(panorama, p, config), config.jpeg_quality)
+            v = p.view
+            rows.append({"file": name, "lat": p.pano["lat"], "lng": p.pano["lng"],
+                         "pano_id": pano_id, "condition": p.condition, "yaw": f"{v.yaw:.2f}",
+                         "pitch": f"{v.pitch:.2f}", "roll": f"{v.roll:.2f}",
+                         "fov": f"{v.fov:.2f}", "width": v.width, "height": v.height,
+                         "occluded": int(p.occluder is not None), "_i": p.index})
+            bar.update()
+    bar.close()
+    rows.sort(key=lambda r: r.pop("_i"))
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=PHOTO_FIELDS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(table, buf.getvalue())
+    return table
+
+
+def fit_self_confidence(localizer, config: SelfTuningConfig = SelfTuningConfig(),
+                        runner=None, n_workers: int | None = 0, progress: bool = False,
+                        overwrite: bool = False):
+    """The confidence map of ``localizer``'s model fitted on tuning photos cut from its own
+    dataset (in ``MODEL/self_tuning/``), stored as ``confidence.json`` with the recipe; the
+    stored map when it was fitted so already (unless ``overwrite``)."""
+    from perloc.localize.batch import current_confidence_map, fit_confidence
+    from perloc.localize.confidence import CONFIDENCE_FILE
+    from perloc.locks import writing
+
+    folder = localizer.model.folder
+    with writing(folder, "perloc fit-confidence"):
+        out = folder / SELF_TUNING
+        table = make_tuning_photos(localizer.dataset, out, config, progress)
+        recipe = json.loads((out / RECIPE_FILE).read_text())
+        current = (None if overwrite else
+                   current_confidence_map(folder / CONFIDENCE_FILE, localizer, table, recipe))
+        if current is not None:
+            return current
+        fitted = fit_confidence(localizer, table, runner, n_workers, progress, save=False,
+                                recipe=recipe)
+        fitted.save(folder / CONFIDENCE_FILE)
+        return fitted

@@ -1,0 +1,114 @@
+"""A confidence map with no labelled photos: tuning photos cut from the dataset's own
+panoramas, each localized without its panorama's views."""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+
+from perloc.cli import main
+from perloc.collect.dataset import read_views
+from perloc.learn.train import train
+from perloc.localize import ConfidenceMap, LocalizeError, Localizer
+from perloc.localize.batch import localize_photos, panorama_exclusions, read_query_table
+from perloc.localize.confidence import CONFIDENCE_FILE
+from perloc.localize.self_tuning import (
+    SelfTuningConfig,
+    fit_self_confidence,
+    make_tuning_photos,
+)
+from tests.learn.conftest import SMALL_TRAIN
+
+FEW = SelfTuningConfig(photos=40, seed=3)
+
+
+@pytest.fixture(scope="module")
+def model(city_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("self_tuning") / "fv128"
+    return train(city_dataset / "encodings" / "fv128", out,
+                 replace(SMALL_TRAIN, pvalue=False), n_workers=0, progress=False)
+
+
+def test_tuning_photos_are_deterministic_and_kept(city_dataset, tmp_path):
+    a = make_tuning_photos(city_dataset, tmp_path / "a", FEW)
+    b = make_tuning_photos(city_dataset, tmp_path / "b", FEW)
+    assert a.read_text() == b.read_text()
+    rows = list(csv.DictReader(open(a)))
+    assert len(rows) == FEW.photos
+    for r in rows[:5]:
+        pa = (tmp_path / "a" / r["file"]).read_bytes()
+        assert pa == (tmp_path / "b" / r["file"]).read_bytes()
+        image = cv2.imread(str(tmp_path / "a" / r["file"]))
+        assert image.shape[:2] == (int(r["height"]), int(r["width"]))
+    conditions = {r["condition"] for r in rows}
+    assert "day" in conditions and conditions & {"night", "dusk"}
+    assert len({r["pano_id"] for r in rows}) > FEW.photos // 2  # spread over the city
+    # the positions are the panoramas'
+    panos = {p["pano_id"]: p for p in csv.DictReader(open(city_dataset / "panoramas.csv"))}
+    assert all(r["lat"] == panos[r["pano_id"]]["lat"] for r in rows)
+    # a rerun keeps the photos on disk (their times do not change)
+    first = tmp_path / "a" / rows[0]["file"]
+    stamp = first.stat().st_mtime_ns
+    (tmp_path / "a" / "tuning.csv").unlink()
+    make_tuning_photos(city_dataset, tmp_path / "a", FEW)
+    assert first.stat().st_mtime_ns == stamp
+    # another recipe starts afresh: not one photo of the old one stays
+    make_tuning_photos(city_dataset, tmp_path / "a", replace(FEW, seed=4))
+    assert first.read_bytes() != pa or rows[0]["pano_id"] != \
+        next(csv.DictReader(open(tmp_path / "a" / "tuning.csv")))["pano_id"]
+
+
+def test_the_left_out_panorama_is_never_in_the_shortlist(model, city_dataset, tmp_path):
+    table = make_tuning_photos(city_dataset, tmp_path / "t", replace(FEW, photos=12))
+    loc = Localizer(model)
+    rows = read_query_table(table)
+    exclusions = panorama_exclusions(loc, rows)
+    views = {v["file"]: v["pano_id"] for v in read_views(city_dataset)}
+    names = loc.model.database.names
+    for r, ex in zip(rows, exclusions, strict=True):
+        assert ex and {views[names[i]] for i in ex} == {r["pano_id"]}
+        assert len(ex) == sum(1 for p in views.values() if p == r["pano_id"])
+    answers = localize_photos(loc, [r["path"] for r in rows], n_workers=0,
+                              exclusions=exclusions)
+    for a, ex in zip(answers, exclusions, strict=True):
+        assert a.shortlist and not set(a.shortlist) & set(ex)
+        assert not {s.image for s in a.supports} & {names[i] for i in ex}
+    # without the exclusion the photo finds its own panorama's views
+    plain = localize_photos(loc, [r["path"] for r in rows], n_workers=0)
+    assert sum(bool(set(a.shortlist) & set(ex))
+               for a, ex in zip(plain, exclusions, strict=True)) >= len(rows) // 2
+
+
+def test_self_fitted_map_is_stored_loaded_and_refused_after_retraining(model, tmp_path, capsys):
+    loc = Localizer(model)
+    m = fit_self_confidence(loc, FEW)
+    saved = json.loads((model / CONFIDENCE_FILE).read_text())
+    recipe = saved["fitted_on"]["self_tuning"]
+    assert recipe["seed"] == FEW.seed and recipe["photos"] == FEW.photos
+    assert saved["fitted_on"]["count"] == FEW.photos
+    assert np.allclose(ConfidenceMap.load(model / CONFIDENCE_FILE).coef_, m.coef_)
+    assert Localizer(model).confidence is not None
+    # the command line: no CSV -> the dataset's own photos; fitted on the same inputs
+    # already, the stored map is kept as it is
+    conf = model / CONFIDENCE_FILE
+    stamp = conf.stat().st_mtime_ns
+    argv = ["fit-confidence", str(model), "--photos", str(FEW.photos), "--seed", str(FEW.seed)]
+    assert main(argv) == 0
+    assert "cut from the dataset's own panoramas" in capsys.readouterr().out
+    assert conf.stat().st_mtime_ns == stamp
+    # a damaged map is fitted again, to the same numbers
+    conf.write_text("{not json")
+    assert main(argv) == 0
+    assert np.allclose(ConfidenceMap.load(conf).coef_, m.coef_)
+    assert main(["fit-confidence", str(model), "--photos", "3"]) == 2
+    assert "photos" in capsys.readouterr().err
+    # retrained: the map belongs to another model and is refused, as a CSV-fitted one is
+    manifest = model / "manifest.json"
+    manifest.write_text(manifest.read_text().replace("{", "{ ", 1))
+    with pytest.raises(LocalizeError, match="fitted for another model"):
+        Localizer(model)
