@@ -15,18 +15,18 @@ endif
 BENCHES := benchmarks/bench_$(NAME).py
 endif
 
-.PHONY: demo test browser lint bench fuzz clean
+.PHONY: demo test browser lint bench fuzz clean constraints
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 
-$(VENV)/.installed: $(BIN)/activate pyproject.toml
-	$(BIN)/pip install --quiet -e .
+$(VENV)/.installed: $(BIN)/activate pyproject.toml constraints.txt
+	$(BIN)/pip install --quiet -c constraints.txt -e .
 	touch $@
 
-$(VENV)/.installed-test: $(BIN)/activate pyproject.toml
-	$(BIN)/pip install --quiet -e ".[test,bench]"
+$(VENV)/.installed-test: $(BIN)/activate pyproject.toml constraints.txt
+	$(BIN)/pip install --quiet -c constraints.txt -e ".[test,bench]"
 	touch $@ $(VENV)/.installed
 
 demo: $(VENV)/.installed
@@ -66,3 +66,8 @@ bench: $(VENV)/.installed-test
 
 clean:
 	rm -rf $(VENV) $(DEMO_DIR) build *.egg-info
+
+# the versions of every dependency, as installed now, into constraints.txt (then re-measure)
+constraints: $(VENV)/.installed-test
+	{ sed -n '1,3p' constraints.txt; $(BIN)/pip freeze --exclude-editable | grep -v '^perloc'; } \
+	    > constraints.txt.tmp && mv constraints.txt.tmp constraints.txt

@@ -19,6 +19,11 @@ from typing import Any
 
 from tqdm import tqdm
 
+# Learned state (a GMM's EM, k-means) depends on the thread count of the BLAS and OpenMP
+# reductions it runs on: FV128's GMM of the demo took 53 EM iterations on one thread and 57
+# on two, to other means. Every fit runs on this many threads, whatever the machine has,
+# so that the same inputs give the same encoder (and recall) on a laptop and on 2-core CI.
+FIT_THREADS = 2
 
 def _is_main_test(test: ast.expr) -> bool:
     """``__name__ == "__main__"`` (either way round)."""

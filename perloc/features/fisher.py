@@ -18,8 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 from sklearn.decomposition import PCA
 from sklearn.mixture import GaussianMixture
+from threadpoolctl import threadpool_limits
 
 from perloc.errors import PerlocError
+from perloc.parallel import FIT_THREADS
 
 
 class FisherError(PerlocError):
@@ -95,11 +97,12 @@ class FisherEncoder:
         if len(x) < max(self.n_components * 4, self.pca_dim):
             raise FisherError(f"Fisher vectors: {len(x)} descriptors are too few to learn "
                               f"{self.n_components} components")
-        self.pca_ = PCA(self.pca_dim, random_state=self.seed).fit(x)
-        y = self.pca_.transform(x)
-        self.gmm_ = GaussianMixture(self.n_components, covariance_type="diag",
-                                    max_iter=self.gmm_iter, random_state=self.seed,
-                                    reg_covar=1e-4).fit(y)
+        with threadpool_limits(FIT_THREADS):  # the same GMM on every machine
+            self.pca_ = PCA(self.pca_dim, random_state=self.seed).fit(x)
+            y = self.pca_.transform(x)
+            self.gmm_ = GaussianMixture(self.n_components, covariance_type="diag",
+                                        max_iter=self.gmm_iter, random_state=self.seed,
+                                        reg_covar=1e-4).fit(y)
         # the fitted state is these five arrays (what an encoder file stores)
         self.set_arrays(self.pca_.mean_, self.pca_.components_, self.gmm_.weights_,
                         self.gmm_.means_, self.gmm_.covariances_)

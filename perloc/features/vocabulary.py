@@ -19,6 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from perloc.errors import PerlocError
+from perloc.parallel import FIT_THREADS
 
 APPROXIMATE_FROM = 4096  # vocabularies at least this big are searched approximately
 
@@ -44,8 +45,16 @@ class Vocabulary:
             raise VocabularyError(
                 f"vocabulary: {len(x)} descriptors cannot make {self.n_words} words "
                 "(need at least as many descriptors as words)")
-        if self.n_threads:
-            faiss.omp_set_num_threads(self.n_threads)
+        # the same centroids on every machine: faiss' k-means depends on its thread count
+        threads = faiss.omp_get_max_threads()
+        faiss.omp_set_num_threads(self.n_threads or FIT_THREADS)
+        try:
+            self._fit(x)
+        finally:
+            faiss.omp_set_num_threads(threads)
+        return self
+
+    def _fit(self, x: np.ndarray) -> None:
         d = x.shape[1]
         clus = faiss.Clustering(d, self.n_words)
         clus.niter = self.n_iter
@@ -69,7 +78,6 @@ class Vocabulary:
         # exhaustive search of inertia() took minutes at 100k words and 1.6M descriptors.
         dist, _ = self._build_index().search(x, 1)
         self.inertia_ = float(dist.sum())
-        return self
 
     def _build_index(self):
         d = self.centroids_.shape[1]

@@ -213,11 +213,15 @@ def fit_confidence(localizer: Localizer, queries_csv: str | Path, runner: Runner
     errors = position_errors(answers, rows)
     right = errors <= localizer.config.correct_radius
     X = np.array([evidence_vector(a.evidence) for a in answers])  # noqa: N806
-    radius = {}
+    radius, scale = {}, {}
+    sigma = np.array([a.evidence.get("position_sigma", np.nan) for a in answers])
     for source in ("pose", "view"):
-        e = errors[right & np.array([a.position_source == source for a in answers])]
-        if len(e) >= 5:
-            radius[source] = float(np.quantile(e, 0.9))
+        m = right & np.array([a.position_source == source for a in answers])
+        if m.sum() >= 5:
+            radius[source] = float(np.quantile(errors[m], 0.9))
+            ok = m & (sigma > 0)
+            if ok.sum() >= 5:  # the radius of an answer: this times its own sigma
+                scale[source] = float(np.quantile(errors[ok] / sigma[ok], 0.9))
     fitted_on = {"queries": str(Path(queries_csv).resolve()), "count": len(rows),
                  "right": int(right.sum()), "queries_checksum": file_digest(queries_csv),
                  "model_checksum": localizer.model_checksum,
@@ -225,4 +229,4 @@ def fit_confidence(localizer: Localizer, queries_csv: str | Path, runner: Runner
                  "config": json.loads(_config_to_json(localizer.config))}
     if recipe is not None:  # how the tuning photos were made (self-supervised ones)
         fitted_on["self_tuning"] = recipe
-    return ConfidenceMap(fitted_on=fitted_on, radius=radius).fit(X, right)
+    return ConfidenceMap(fitted_on=fitted_on, radius=radius, radius_scale=scale).fit(X, right)

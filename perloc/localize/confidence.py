@@ -58,6 +58,9 @@ class ConfidenceMap:
     fitted_on: dict = field(default_factory=dict)
     # 90th percentile of the position error of right tuning answers, by position source
     radius: dict = field(default_factory=dict)
+    # by position source, the 90th percentile of error / position_sigma of right tuning
+    # answers: an answer's error radius is this times its own sigma (perloc.localize)
+    radius_scale: dict = field(default_factory=dict)
 
     def fit(self, X: np.ndarray, y: np.ndarray) -> ConfidenceMap:  # noqa: N803 - sklearn
         X, y = np.asarray(X, np.float64), np.asarray(y, bool)  # noqa: N806
@@ -113,7 +116,8 @@ class ConfidenceMap:
                 "coef": self.coef_.tolist(), "intercept": self.intercept_,
                 "tuning_probability": self.tuning_probability_.tolist(),
                 "tuning_correct": self.tuning_correct_.astype(int).tolist(),
-                "fitted_on": self.fitted_on, "radius": self.radius}
+                "fitted_on": self.fitted_on, "radius": self.radius,
+                "radius_scale": self.radius_scale}
 
     @classmethod
     def from_json(cls, d: dict, source: str = "confidence map") -> ConfidenceMap:
@@ -121,7 +125,8 @@ class ConfidenceMap:
                 d.get("evidence") != list(EVIDENCE):
             raise ConfidenceError(f"{source}: not a confidence map of this perloc; refit it "
                                   "with 'perloc fit-confidence'")
-        m = cls(C=d["C"], fitted_on=d.get("fitted_on", {}), radius=d.get("radius", {}))
+        m = cls(C=d["C"], fitted_on=d.get("fitted_on", {}), radius=d.get("radius", {}),
+                radius_scale=d.get("radius_scale", {}))
         m.C_ = float(d["chosen_C"])
         m.mean_ = np.asarray(d["mean"], np.float64)
         m.scale_ = np.asarray(d["scale"], np.float64)

@@ -48,6 +48,11 @@ from perloc.localize.geometry import DatasetGeometry, GeometryError
 from perloc.localize.pose import Pose, PoseConfig, estimate_pose, verify_2d
 
 UNKNOWN, KNOWN = "unknown", "known"
+# an answer's error radius is a scale times its position's sigma: the scale fitted with the
+# confidence map (90% of right tuning answers within it), or without a map the radius of a
+# 2-D Gaussian's 90% circle, sqrt(-2 ln 0.1) = 2.146 sigma
+GAUSSIAN_90 = 2.146
+MIN_SIGMA = {"pose": 0.05, "view": 1.0}  # metres: below, the sigma is not to be believed
 
 
 class LocalizeError(PerlocError):
@@ -461,9 +466,11 @@ class Localizer:
                   if source == "pose" else
                   "position of the best-verified view" + ("" if self.has_depth else
                                                           " (the dataset has no depth)"))
-        radius = (self.confidence.radius.get(source) if self.confidence is not None else None)
-        if radius is None:
-            radius = 2.0 if source == "pose" else cfg.place_radius
+        sigma = self._position_sigma(source, pose, group, np.array([east, north]))
+        evidence["position_sigma"] = sigma
+        scale = self.confidence.radius_scale.get(source) if self.confidence is not None \
+            else None
+        radius = (scale or GAUSSIAN_90) * sigma
         answer = Localization(photo, KNOWN, reason, lat, lng, float(heading), float(pitch),
                               float(radius), None, source, best.name, focal, east, north,
                               evidence, supports, ranking, shortlist,
@@ -479,6 +486,16 @@ class Localizer:
         qxy = np.concatenate([c.query_xy[k] for c, k in zip(group, keep, strict=True)])
         world = np.concatenate([c.world[k] for c, k in zip(group, keep, strict=True)])
         return estimate_pose(qxy, world, *size, self.config.pose)
+
+    def _position_sigma(self, source: str, pose: Pose | None, group: list[_Candidate],
+                        centre: np.ndarray) -> float:
+        """How uncertain the answer's position is (m): a pose's refined covariance (its least
+        certain ground direction), or for a view's position the spread of the place's
+        verified views around it; at least ``MIN_SIGMA`` of the source."""
+        if source == "pose" and pose is not None and pose.position_sigma is not None:
+            return max(pose.position_sigma, MIN_SIGMA["pose"])
+        d = np.hypot(*(self.positions[[c.index for c in group]] - centre).T)
+        return max(float(np.sqrt(np.mean(d ** 2))), MIN_SIGMA["view"])
 
     def _spread(self, cands: list[_Candidate], centre: np.ndarray) -> dict[str, float]:
         """How the top-10 shortlist gathers around ``centre`` (SUE-like spatial evidence)."""

@@ -35,6 +35,9 @@ class Pose:
     translation: np.ndarray  # (3,)
     focal: float  # pixels
     inliers: np.ndarray  # (M,) bool over the matches given
+    # (3, 3) covariance of the camera centre in the world frame (m^2), from the refinement's
+    # covariance of the translation; None when the refinement gave none
+    centre_covariance: np.ndarray | None = None
 
     @property
     def centre(self) -> np.ndarray:
@@ -61,6 +64,15 @@ class Pose:
     def n_inliers(self) -> int:
         return int(self.inliers.sum())
 
+    @property
+    def position_sigma(self) -> float | None:
+        """The standard deviation (m) of the centre's ground position along its least
+        certain direction; None without a covariance."""
+        if self.centre_covariance is None:
+            return None
+        ground = self.centre_covariance[:2, :2]
+        return float(np.sqrt(max(np.linalg.eigvalsh(ground).max(), 0.0)))
+
 
 def focal_from_fov(width: int, fov: float) -> float:
     return (width / 2) / math.tan(math.radians(fov) / 2)
@@ -86,13 +98,26 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, width: int, height
     refine = pycolmap.AbsolutePoseRefinementOptions()
     refine.refine_focal_length = estimate
     result = pycolmap.estimate_and_refine_absolute_pose(points2d + 0.5, points3d, camera,
-                                                        options, refine)
+                                                        options, refine, return_covariance=True)
     if result is None or result["num_inliers"] < config.min_inliers:
         return None
     pose = result["cam_from_world"]
-    return Pose(np.asarray(pose.rotation.matrix(), np.float64),
-                np.asarray(pose.translation, np.float64), float(camera.params[0]),
-                np.asarray(result["inlier_mask"], bool))
+    rotation = np.asarray(pose.rotation.matrix(), np.float64)
+    return Pose(rotation, np.asarray(pose.translation, np.float64), float(camera.params[0]),
+                np.asarray(result["inlier_mask"], bool),
+                _centre_covariance(result.get("covariance"), rotation))
+
+
+def _centre_covariance(covariance, rotation: np.ndarray) -> np.ndarray | None:
+    """The centre's covariance from COLMAP's 6x6 (rotation, translation) covariance of
+    camera-from-world. The centre is -R^T t; the world origin is the best view's panorama,
+    metres from the camera, so the rotation's share (|t| times its ~1e-4 rad) is left out."""
+    if covariance is None:
+        return None
+    c = np.asarray(covariance, np.float64)
+    if c.shape != (6, 6) or not np.isfinite(c).all():
+        return None
+    return rotation.T @ c[3:, 3:] @ rotation
 
 
 def project(pose: Pose, points3d: np.ndarray, width: int, height: int) -> np.ndarray:

@@ -62,6 +62,13 @@ def test_answers_have_a_pose_close_to_the_truth(model, queries):
     assert set(a.timings) >= {"features", "shortlist", "verification", "pose"}
     # without a confidence map the answer says so and carries no probability
     assert a.probability is None and "fit-confidence" in a.reason
+    # each answer its own radius: a 2-D Gaussian's 90% circle of its pose's covariance
+    radii = [answers[i].error_radius for i in posed]
+    assert len(set(radii)) > 1
+    for i in posed:
+        sigma = answers[i].evidence["position_sigma"]
+        assert answers[i].error_radius == pytest.approx(2.146 * sigma)
+    assert all(answers[i].error_radius < 5.0 for i in good)
 
 
 def test_a_new_view_of_a_database_panorama_gives_its_pose(model, city_dataset):

@@ -91,6 +91,9 @@ def test_self_fitted_map_is_stored_loaded_and_refused_after_retraining(model, tm
     recipe = saved["fitted_on"]["self_tuning"]
     assert recipe["seed"] == FEW.seed and recipe["photos"] == FEW.photos
     assert saved["fitted_on"]["count"] == FEW.photos
+    # an answer's radius: its own sigma times a scale fitted on the right tuning answers
+    assert set(m.radius_scale) <= {"pose", "view"} and all(v > 0 for v in
+                                                          m.radius_scale.values())
     assert np.allclose(ConfidenceMap.load(model / CONFIDENCE_FILE).coef_, m.coef_)
     assert Localizer(model).confidence is not None
     # the command line: no CSV -> the dataset's own photos; fitted on the same inputs
