@@ -380,6 +380,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
         "imported": tuple(args.imported) if args.imported else None,
         "encodings": tuple(args.encodings.split(",")) if args.encodings else None,
         "localize_encoding": False if args.no_localize else args.localize_encoding,
+        "settings": args.settings,
     }.items() if v is not None}
     if changes.get("localize_encoding") is False:
         changes["localize_encoding"] = None
@@ -850,6 +851,9 @@ def _parser_benchmark(sub) -> None:
     p.add_argument("--localize-encoding", metavar="NAME",
                    help="the shortlist's encoding for localization (default auto: the best "
                         "on the tuning city)")
+    p.add_argument("--settings", metavar="FILE",
+                   help="settings frozen by an earlier run on the same tuning city (its "
+                        "settings.json): used instead of choosing them again")
     p.add_argument("--no-localize", action="store_true",
                    help="leave out the localization step (verification, confidence)")
     p.add_argument("--tiny", action="store_true",

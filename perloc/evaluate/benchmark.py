@@ -76,6 +76,9 @@ class BenchmarkConfig:
     imported: tuple[str, ...] = ()  # folders of imported worlds (perloc.evaluate.worlds)
     nordland: str | None = None  # a folder with Nordland's summer/ and winter/ frames
     nordland_frames: int = 2400
+    # a settings file frozen by an earlier run on the same tuning city (perloc benchmark
+    # --settings): its choices are used instead of choosing them again
+    settings: str | None = None
 
     def validate(self) -> BenchmarkConfig:
         if self.tuning_seed in self.test_seeds:
@@ -127,7 +130,7 @@ class FrozenSettings:
             d = json.loads(Path(path).read_text())
         except (OSError, ValueError) as exc:
             raise BenchmarkError(f"{path}: not a readable settings file ({exc})") from None
-        if d.get("format") != "perloc-frozen-settings":
+        if not isinstance(d, dict) or d.get("format") != "perloc-frozen-settings":
             raise BenchmarkError(f"{path}: not a perloc settings file")
         return cls(int(d["tuning_seed"]), d["per_encoding"], d.get("chosen_on", {}),
                    d.get("localize_encoding"))
@@ -300,6 +303,12 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
     with writing(out, "perloc benchmark"):
         imported = imported_worlds(out, config)  # a world that cannot be used: say so first
         settings_path = out / SETTINGS_FILE
+        if config.settings and not settings_path.is_file():
+            given = FrozenSettings.load(config.settings)  # refused with one line if not one
+            if given.tuning_seed != config.tuning_seed:
+                raise BenchmarkError(f"{config.settings}: chosen on city {given.tuning_seed}, "
+                                     f"not the tuning city {config.tuning_seed}")
+            given.save(settings_path)
         if settings_path.is_file():
             frozen = FrozenSettings.load(settings_path)
             if frozen.tuning_seed != config.tuning_seed:
@@ -362,8 +371,10 @@ def frozen_confidence(out: Path, config: BenchmarkConfig, frozen: FrozenSettings
     if path.is_file():
         return ConfidenceMap.load(path)
     name = frozen.localize_encoding
-    tuning = out / f"tuning{config.tuning_seed}"
-    dataset, queries = tuning / "dataset", tuning / "city" / "queries.csv"
+    # (the settings may come from another run's file: the tuning city is built if missing)
+    dataset, queries = prepare_city(out / f"tuning{config.tuning_seed}", config.tuning_seed,
+                                    replace(config, encodings=(name,)),
+                                    config.tuning_queries, progress)
     model = dataset / MODELS / name
     if not (model / "manifest.json").is_file():
         train(dataset / "encodings" / name, model, _train_config(frozen.per_encoding[name]),

@@ -23,6 +23,25 @@ def test_settings_chosen_on_a_test_city_are_refused(tmp_path):
     again.check((1, 2))
 
 
+def test_settings_of_an_earlier_run_are_used_or_refused_with_one_line(tmp_path, capsys):
+    from pathlib import Path
+
+    shipped = Path(__file__).parents[2] / "benchmarks" / "settings" / "tuning100.json"
+    frozen = FrozenSettings.load(shipped)  # the file the README's test cities ran with
+    assert frozen.tuning_seed == 100 and frozen.localize_encoding in frozen.per_encoding
+    assert set(frozen.per_encoding) == set(BenchmarkConfig().encodings)
+    # chosen on another city than this run's tuning city: refused before anything is built
+    out = tmp_path / "bench"
+    assert main(["benchmark", "--tuning-seed", "7", "--settings", str(shipped),
+                 "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "chosen on city 100" in err, err
+    assert not (out / "settings.json").exists()
+    (tmp_path / "junk.json").write_text("[]")
+    assert main(["benchmark", "--settings", str(tmp_path / "junk.json"), "-o", str(out)]) == 2
+    assert "not a perloc settings file" in capsys.readouterr().err
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "bench"
