@@ -17,6 +17,10 @@ import pycolmap
 
 from perloc.features.matching import fundamental_inliers
 
+# COLMAP logs a warning for every pose whose covariance is degenerate ("Jacobian matrix is
+# rank deficient"): the answer then has no covariance and says so by its sigma; errors stay
+pycolmap.logging.minloglevel = max(int(pycolmap.logging.minloglevel), 2)
+
 
 @dataclass(frozen=True)
 class PoseConfig:
