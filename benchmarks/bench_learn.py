@@ -41,7 +41,8 @@ from common import median_time  # noqa: E402
 from perloc.features.encoding import Encoding  # noqa: E402
 from perloc.learn.calibration import PValueCalibration, pvalue_chunk  # noqa: E402
 from perloc.learn.database import Database  # noqa: E402
-from perloc.learn.model import Classifiers, Model  # noqa: E402
+from perloc.learn.model import Model  # noqa: E402
+from perloc.learn.svm import Classifiers  # noqa: E402
 
 TOP = 10
 

@@ -15,8 +15,8 @@ from perloc.evaluate.recall import recall_at_k
 from perloc.features.encoding import QuerySet
 from perloc.learn.calibration import CALIBRATIONS, rank
 from perloc.learn.database import Database
-from perloc.learn.model import Classifiers, Model
-from perloc.learn.svm import Problems
+from perloc.learn.model import Model
+from perloc.learn.svm import Classifiers, Problems
 from perloc.learn.train import Selector, TrainConfig, fit_classifiers
 from perloc.parallel import Runner
 

@@ -10,11 +10,11 @@ From an encoding to a model that answers queries: :func:`load_database`,
 
 from perloc.learn.calibration import CALIBRATIONS, Calibration, PValueCalibration, rank
 from perloc.learn.database import Database, load_database
-from perloc.learn.model import Classifiers, Model, ModelError, load_model
+from perloc.learn.model import Model, ModelError, load_model
 from perloc.learn.negatives import NegativeConfig, mine_negatives
 from perloc.learn.positives import PositiveConfig, positives_from_graph
 from perloc.learn.query import query_images
-from perloc.learn.svm import ExemplarSVM, Problems
+from perloc.learn.svm import Classifiers, ExemplarSVM, Problems
 from perloc.learn.train import (
     TrainConfig,
     TrainError,

@@ -29,7 +29,7 @@ from perloc.learn.negatives import far_mask
 
 if TYPE_CHECKING:
     from perloc.learn.database import Database
-    from perloc.learn.model import Classifiers
+    from perloc.learn.svm import Classifiers
     from perloc.parallel import Runner
 
 

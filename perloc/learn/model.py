@@ -53,6 +53,7 @@ from perloc.layout import (
 )
 from perloc.learn.calibration import CALIBRATIONS, Calibration, rank
 from perloc.learn.database import Database
+from perloc.learn.svm import Classifiers
 
 FORMAT = "perloc-model"
 FORMAT_VERSION = 2  # 2: the model carries its encoding (version 1 pointed to it)
@@ -60,27 +61,6 @@ FORMAT_VERSION = 2  # 2: the model carries its encoding (version 1 pointed to it
 
 class ModelError(PerlocError):
     """A model folder that is missing, incomplete, or does not match its encoding."""
-
-
-@dataclass
-class Classifiers:
-    """The N per-location classifiers of a database, stored compactly.
-
-    ``weights`` is w_j / ||w_j|| as rows (N x d float32) for dense encodings, or the
-    sparse dual coefficients A (N_database x N, columns scaled by 1 / ||w_j||) for BOW;
-    ``norms`` ||w_j|| and ``biases`` b_j. Raw scores are ||w_j|| (q . w_j/||w_j||) + b_j.
-    """
-
-    weights: np.ndarray | sp.csc_matrix
-    norms: np.ndarray
-    biases: np.ndarray
-
-    @property
-    def dual(self) -> bool:
-        return sp.issparse(self.weights)
-
-    def __len__(self) -> int:
-        return len(self.biases)
 
 
 def dual_scores(q: sp.csr_matrix, xt: sp.csr_matrix, a: sp.csc_matrix) -> np.ndarray:

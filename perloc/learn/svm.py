@@ -276,3 +276,24 @@ def dual_coefficients(problems: Problems, alpha: np.ndarray, n_database: int,
     coef = alpha * lab if scale is None else alpha * lab / scale[:, None]
     return sp.coo_matrix((coef[keep].astype(np.float32), (ex[keep], cols[keep])),
                          shape=(n_database, len(ex))).tocsc()
+
+
+@dataclass
+class Classifiers:
+    """The N per-location classifiers of a database, stored compactly.
+
+    ``weights`` is w_j / ||w_j|| as rows (N x d float32) for dense encodings, or the
+    sparse dual coefficients A (N_database x N, columns scaled by 1 / ||w_j||) for BOW;
+    ``norms`` ||w_j|| and ``biases`` b_j. Raw scores are ||w_j|| (q . w_j/||w_j||) + b_j.
+    """
+
+    weights: np.ndarray | sp.csc_matrix
+    norms: np.ndarray
+    biases: np.ndarray
+
+    @property
+    def dual(self) -> bool:
+        return sp.issparse(self.weights)
+
+    def __len__(self) -> int:
+        return len(self.biases)
