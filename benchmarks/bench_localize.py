@@ -69,7 +69,6 @@ RATIO = 0.85
 
 def build(out: Path) -> Path:
     """The small demo city crawled, featured, encoded and trained in ``out``; resumable."""
-    from perloc.demo import DEMO_VIEWS, run_demo
     from perloc.features.encode import encode_dataset
     from perloc.features.encoders import parse_method
     from perloc.features.encoding import Encoding
@@ -77,6 +76,7 @@ def build(out: Path) -> Path:
     from perloc.features.images import list_images
     from perloc.learn.negatives import NegativeConfig
     from perloc.learn.train import TrainConfig, train
+    from perloc.pipeline.demo import DEMO_VIEWS, run_demo
     from perloc.sim.city import CityConfig
 
     t0 = time.perf_counter()

@@ -1,10 +1,10 @@
 """How good ``perloc localize`` is on synthetic cities, with enough queries to tell.
 
 For each seed a city of ``--blocks`` blocks is built, served and crawled as in ``make
-demo`` (:func:`perloc.demo.run_demo`, the demo's views and zoom), with ``--queries``
+demo`` (:func:`perloc.pipeline.demo.run_demo`, the demo's views and zoom), with ``--queries``
 query photos. Then, for the FV128 encoding only: features, encoding, the per-location
 classifiers (the demo's settings), ``evaluate_models`` on the queries (raw FV128 and
-the calibrations) and :func:`perloc.demo.run_localization`: the confidence map is
+the calibrations) and :func:`perloc.pipeline.demo.run_localization`: the confidence map is
 fitted on tuning photos of the same city (another random stream, as many as the
 queries, never the reported ones) and the reported queries are localized, with
 photos of another city mixed in as unknown places.
@@ -185,8 +185,7 @@ def ensure_consistent(run_dir: Path, n: int) -> None:
 
 def recognition(dataset: Path, queries_csv: Path) -> tuple[Path, list]:
     """Features, the FV128 encoding, its classifiers (the demo's settings: see
-    ``perloc.demo.run_recognition``) and ``evaluate_models`` on the queries."""
-    from perloc.demo import _trained_with
+    ``perloc.pipeline.demo.run_recognition``) and ``evaluate_models`` on the queries."""
     from perloc.evaluate.evaluate import evaluate_models
     from perloc.evaluate.recall import results_markdown
     from perloc.features.encode import encode_dataset, encode_queries
@@ -197,6 +196,7 @@ def recognition(dataset: Path, queries_csv: Path) -> tuple[Path, list]:
     from perloc.layout import FEATURES, MODELS
     from perloc.learn.negatives import NegativeConfig
     from perloc.learn.train import TrainConfig, train
+    from perloc.pipeline.demo import _trained_with
 
     root, names = list_images(dataset)
     log(f"features: {extract_features(root, names, dataset / FEATURES)}")
@@ -264,8 +264,8 @@ def _canonical(s: dict) -> dict:
 
 def localization(dataset: Path, queries_csv: Path, model: Path, out_eval: Path, n: int,
                  force: bool, n_workers: int | None) -> dict:
-    from perloc.demo import run_localization
     from perloc.evaluate.localization import summary_markdown
+    from perloc.pipeline.demo import run_localization
 
     if force:  # after a change to perloc's localization: fit the map again, too
         _remove(model / "confidence.json")
@@ -477,9 +477,9 @@ def code_version() -> dict:
 
 
 def main() -> None:
-    from perloc.demo import run_demo
     from perloc.evaluate.localization import summary_markdown
     from perloc.evaluate.recall import results_markdown
+    from perloc.pipeline.demo import run_demo
     from perloc.sim.city import CityConfig
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

@@ -370,7 +370,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _cmd_benchmark(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from perloc.evaluate.benchmark import BenchmarkConfig, run_benchmark, tiny
+    from perloc.pipeline.benchmark import BenchmarkConfig, run_benchmark, tiny
 
     config = tiny() if args.tiny else BenchmarkConfig()
     changes = {k: v for k, v in {
@@ -392,7 +392,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
 def _cmd_scale(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from perloc.evaluate.scale import ScaleConfig, run_sizes, tiny
+    from perloc.pipeline.scale import ScaleConfig, run_sizes, tiny
 
     config = tiny() if args.tiny else ScaleConfig()
     changes = {k: v for k, v in {"queries": args.queries, "workers": args.workers,
@@ -468,7 +468,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from perloc.demo import DEMO_QUERIES, run_demo, run_recognition
+    from perloc.pipeline.demo import DEMO_QUERIES, run_demo, run_recognition
 
     if args.queries is not None and args.queries < 1:
         raise UsageError(f"--queries {args.queries}: give at least one query photo")

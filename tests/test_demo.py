@@ -2,7 +2,7 @@ import csv
 
 from perloc.cli import main
 from perloc.collect.dataset import ViewConfig
-from perloc.demo import run_demo
+from perloc.pipeline.demo import run_demo
 from perloc.sim.city import CityConfig
 
 

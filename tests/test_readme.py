@@ -6,7 +6,7 @@ import re
 import shutil
 from pathlib import Path
 
-from perloc.demo import DEMO_TUNING_STREAM
+from perloc.pipeline.demo import DEMO_TUNING_STREAM
 from perloc.sim.build import load_city, write_queries
 
 README = Path(__file__).resolve().parents[1] / "README.md"

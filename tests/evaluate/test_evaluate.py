@@ -89,7 +89,7 @@ def check_report_in_browser(page) -> None:
 
 
 def test_demo_recognition_half_reuses_what_is_done(city_dataset, capsys):
-    from perloc.demo import run_recognition
+    from perloc.pipeline.demo import run_recognition
 
     queries = city_dataset.parent / "city" / "queries.csv"
     report = run_recognition(city_dataset, queries, encodings=("bow1k", "fv128"))

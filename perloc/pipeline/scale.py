@@ -196,7 +196,6 @@ def _config_json(config: ScaleConfig) -> dict:
 
 def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> dict:
     """Every stage of one size into ``out``; the stage log."""
-    from perloc.demo import run_demo
     from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
     from perloc.features.encode import encode_dataset, encode_queries
     from perloc.features.encoders import parse_method
@@ -205,6 +204,7 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
     from perloc.features.images import list_images
     from perloc.learn import NegativeConfig, TrainConfig
     from perloc.learn.train import train
+    from perloc.pipeline.demo import run_demo
     from perloc.sim.build import build_city
     from perloc.sim.city import CityConfig
 
@@ -433,8 +433,8 @@ def _duration(seconds: float) -> str:
 def run_sizes(config: ScaleConfig, sizes: list[tuple[int, int]], out: str | Path,
               progress: bool = True) -> str:
     """:func:`run_scale` for every size (smallest first), then ``OUT/scale.md``."""
-    from perloc.evaluate.benchmark import results_with_conditions
     from perloc.evaluate.stats import conditions_markdown, intervals_markdown
+    from perloc.pipeline.benchmark import results_with_conditions
 
     out = Path(out)
     with writing(out, "perloc scale"):

@@ -150,12 +150,12 @@ def prepare_city(out: Path, seed: int, config: BenchmarkConfig, n_queries: int,
                  progress: bool = True) -> tuple[Path, Path]:
     """A city built, served, crawled, with features and every encoding (its encoded
     queries too); (dataset, queries.csv). Reuses what is there."""
-    from perloc.demo import run_demo
     from perloc.features.encode import encode_dataset, encode_queries
     from perloc.features.encoders import parse_method
     from perloc.features.encoding import Encoding
     from perloc.features.extract import extract_features
     from perloc.features.images import list_images
+    from perloc.pipeline.demo import run_demo
     from perloc.sim.city import CityConfig
 
     city = CityConfig(seed=seed, blocks=config.blocks)

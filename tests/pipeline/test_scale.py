@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from perloc.cli import main
-from perloc.evaluate.scale import ScaleConfig, ScaleError, StageLog, StageMonitor, scale_table
+from perloc.pipeline.scale import ScaleConfig, ScaleError, StageLog, StageMonitor, scale_table
 
 
 def test_monitor_sees_memory_of_the_stage(tmp_path):

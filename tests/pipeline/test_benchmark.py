@@ -8,7 +8,7 @@ import json
 import pytest
 
 from perloc.cli import main
-from perloc.evaluate.benchmark import BenchmarkConfig, BenchmarkError, FrozenSettings
+from perloc.pipeline.benchmark import BenchmarkConfig, BenchmarkError, FrozenSettings
 
 
 def test_settings_chosen_on_a_test_city_are_refused(tmp_path):
