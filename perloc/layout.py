@@ -59,6 +59,8 @@ MODEL_ENCODING = "encoding"  # the encoding's essentials inside a model folder
 POSITIONS = "positions.npy"  # metric positions of the database images
 LATLNG = "latlng.npy"  # their lat/lng where known (NaN elsewhere)
 SELF_TUNING = "self_tuning"  # fit-confidence's own tuning photos
+CONFIDENCE_FILE = "confidence.json"  # a model's confidence map; the benchmark's, fitted on
+#                                      its tuning city, in its output folder
 
 # an evaluation
 RESULTS_TABLE = "results.md"

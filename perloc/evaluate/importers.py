@@ -77,7 +77,7 @@ def dbstruct(path: str | Path) -> tuple[Rows, Rows]:
     """(database rows, query rows) of a ``dbStruct`` .mat file."""
     from scipy.io import loadmat
 
-    from perloc.matcheck import MatFileError, check_mat
+    from perloc.evaluate.matcheck import MatFileError, check_mat
 
     path = Path(path)
     try:

@@ -29,10 +29,10 @@ from sklearn.linear_model import LogisticRegression, LogisticRegressionCV
 
 from perloc.errors import PerlocError
 from perloc.io import atomic_write_json
+from perloc.layout import CONFIDENCE_FILE  # noqa: F401 - re-exported: the map's file
 
 EVIDENCE = ("pose_inliers", "best_inliers", "other_place_inliers", "supporting_views",
             "top_score", "best_score", "shortlist_agreement", "shortlist_spread")
-CONFIDENCE_FILE = "confidence.json"
 FORMAT = "perloc-confidence"
 VERSION = 2
 

@@ -28,11 +28,10 @@ from perloc.errors import PerlocError
 from perloc.evaluate.recall import MethodResult, load_results, recall_from_ranks
 from perloc.evaluate.stats import compare, conditions_markdown, intervals_markdown, recall_intervals
 from perloc.io import atomic_write_json, atomic_write_text
-from perloc.layout import FEATURES, MODELS, RANKS
+from perloc.layout import CONFIDENCE_FILE, FEATURES, MODELS, RANKS
 from perloc.locks import writing
 
 SETTINGS_FILE = "settings.json"
-CONFIDENCE_FILE = "confidence.json"  # the localization's map, fitted on the tuning city
 KS = (1, 5, 10, 20)
 
 
