@@ -14,6 +14,19 @@ from pathlib import Path
 from perloc import __version__
 from perloc.errors import ConfigError, PerlocError
 
+DESCRIPTION = """perloc: visual place recognition for your own city. Given a photo, it says
+where it was taken, which way it faced, and how sure that is (or "unknown")."""
+PATH = """from an area to answers:
+  perloc collect --circle LAT,LNG,RADIUS --history -o city/   # panoramas, depth, views
+  perloc features city/ && perloc encode city/ --method fv128
+  perloc train city/ --encoding fv128 -o city/models/fv128
+  perloc fit-confidence city/models/fv128 tuning.csv           # photos of known position
+  perloc localize city/models/fv128 photo.jpg                  # position, heading, probability
+  perloc serve city/models/fv128                               # a page and a JSON API
+
+try it offline first: make demo (a synthetic city served on loopback), then
+  perloc serve demo_output/dataset/models/fv128"""
+
 
 class UsageError(PerlocError):
     """Bad command-line arguments."""
@@ -871,7 +884,8 @@ def _parser_demo(sub) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="perloc", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="perloc", description=DESCRIPTION, epilog=PATH,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"perloc {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     _parser_cutout(sub)

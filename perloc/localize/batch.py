@@ -101,7 +101,7 @@ def localize_photos(localizer: Localizer, paths: list[str | Path], runner: Runne
                 results.extend(part)
             return results
         chosen = (localizer.confidence if confidence == "" else
-                  localizer._confidence(confidence) if confidence else None)
+                  localizer.load_confidence(confidence) if confidence else None)
         # the map itself travels to the workers: it may be in no file they can read
         conf = json.dumps(chosen.to_json()) if chosen is not None else None
         args = [(str(localizer.model.folder),
@@ -205,8 +205,7 @@ def fit_confidence(localizer: Localizer, queries_csv: str | Path, runner: Runner
             fitted.save(localizer.model.folder / CONFIDENCE_FILE)
             return fitted
     rows = read_query_table(queries_csv)
-    plain = localizer.with_config()
-    plain.confidence, plain._threshold = None, None
+    plain = localizer.with_confidence(False)
     answers = localize_photos(plain, [r["path"] for r in rows], runner, n_workers=n_workers,
                               progress=progress, confidence=None,
                               exclusions=panorama_exclusions(localizer, rows))

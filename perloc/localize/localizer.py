@@ -20,6 +20,7 @@ For one photo (thesis' classifiers first, geometry second):
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -218,7 +219,7 @@ class Localizer:
         self.has_depth = self.geometry is not None and self.geometry.has_depth
         self.latlng = self.model.latlng(np.arange(len(db)))
         self.positions = np.asarray(db.positions, np.float64)
-        self.confidence = self._confidence(confidence)
+        self.confidence = self.load_confidence(confidence)
         self._threshold = (self.confidence.threshold(self.config.precision)
                            if self.confidence is not None else None)
         finite = np.isfinite(self.latlng).all(axis=1)
@@ -228,7 +229,7 @@ class Localizer:
         else:
             self._zone = None
 
-    def _confidence(self, confidence) -> ConfidenceMap | None:
+    def load_confidence(self, confidence) -> ConfidenceMap | None:
         """A map given, or the one at a path, or (None) the model folder's if it has one;
         False: none (``fit-confidence`` replaces the folder's, readable or not)."""
         if isinstance(confidence, ConfidenceMap):
@@ -254,11 +255,19 @@ class Localizer:
 
     def with_config(self, **changes) -> Localizer:
         """The same loaded model with other settings (``precision``, ``shortlist``...)."""
-        other = object.__new__(Localizer)
-        other.__dict__.update(self.__dict__)
+        other = copy.copy(self)  # the loaded model, features and depth are shared
         other.config = replace(self.config, **changes).validate()
-        other._threshold = (self.confidence.threshold(other.config.precision)
-                            if self.confidence is not None else None)
+        return other.with_confidence(self.confidence)
+
+    def with_confidence(self, confidence: ConfidenceMap | str | Path | bool | None
+                        ) -> Localizer:
+        """The same loaded model with another confidence map (one, a path to one, or
+        False: none; its threshold read for this localizer's precision)."""
+        other = copy.copy(self)
+        other.confidence = self.load_confidence(confidence if confidence is not None
+                                                else False)
+        other._threshold = (other.confidence.threshold(other.config.precision)
+                            if other.confidence is not None else None)
         return other
 
     # -- the steps ----------------------------------------------------------------
