@@ -325,8 +325,11 @@ def _cmd_localize(args: argparse.Namespace) -> int:
 
     for photo in args.photos:  # every photo readable before the model is loaded
         read_photo(photo)
+    from perloc.localize.localizer import Prior
+
+    near = Prior.parse(args.near) if args.near else None
     answers = localize_photos(_localizer(args), args.photos, n_workers=args.workers,
-                              progress=len(args.photos) > 1 and not args.json)
+                              progress=len(args.photos) > 1 and not args.json, near=near)
     if args.json:
         print(json.dumps([a.to_json() for a in answers], indent=1))
     else:
@@ -514,7 +517,8 @@ def _encoders() -> list[str]:
 FLAGS = {"C1": "--C1", "C2": "--C2", "loss": "--loss", "negatives.count": "--negatives",
          "negatives.radius": "--negative-radius", "pvalue_k": "--pvalue-k",
          "calibration": "--calibration", "shortlist": "--shortlist", "precision": "--precision",
-         "fov": "--fov", "ratio": "--ratio", "dense_candidates": "--dense-candidates"}
+         "fov": "--fov", "ratio": "--ratio", "dense_candidates": "--dense-candidates",
+         "near": "--near", "photos": "--photos"}
 
 
 def _parser_cutout(sub) -> None:
@@ -693,6 +697,10 @@ def _parser_localize(sub) -> None:
                    help="answers below the probability threshold of this precision are "
                         "'unknown' (default 0.95)")
     p.add_argument("--json", action="store_true", help="the full evidence as JSON")
+    p.add_argument("--near", metavar="LAT,LNG,RADIUS_M",
+                   help="a position prior (e.g. the phone's GPS fix and its accuracy): only "
+                        "database views within it are shortlisted, and an answer outside it "
+                        "is 'unknown'")
     _localize_options(p)
     p.set_defaults(func=_cmd_localize)
 

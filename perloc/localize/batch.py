@@ -26,6 +26,7 @@ from perloc.localize.localizer import (
     LocalizeConfig,
     LocalizeError,
     Localizer,
+    Prior,
 )
 from perloc.locks import writing
 from perloc.parallel import Runner, local_runner
@@ -46,7 +47,8 @@ def read_photo(path: str | Path) -> np.ndarray:
 
 def _localize_chunk(model: str, dataset: str | None, confidence_json: str | None,
                     config_json: str, paths: list[str],
-                    exclusions: list[list[int]] | None = None) -> list[Localization]:
+                    exclusions: list[list[int]] | None = None,
+                    near: Prior | None = None) -> list[Localization]:
     key = (model, dataset, confidence_json, config_json)
     loc = _WORKER_LOCALIZERS.get(key)
     if loc is None:  # one per worker process, reused by its later chunks
@@ -55,8 +57,8 @@ def _localize_chunk(model: str, dataset: str | None, confidence_json: str | None
         loc = Localizer(model, _config_from_json(config_json), dataset, confidence)
         _WORKER_LOCALIZERS.clear()
         _WORKER_LOCALIZERS[key] = loc
-    return [_one(loc, p, ex) for p, ex in zip(paths, exclusions or [()] * len(paths),
-                                              strict=True)]
+    return [_one(loc, p, ex, near) for p, ex in zip(paths, exclusions or [()] * len(paths),
+                                                    strict=True)]
 
 
 def _config_to_json(config: LocalizeConfig) -> str:
@@ -76,13 +78,15 @@ def localize_photos(localizer: Localizer, paths: list[str | Path], runner: Runne
                     scheduler: str | None = None, n_workers: int | None = 0,
                     chunk: int = 8, progress: bool = False,
                     confidence: str | Path | None = "",
-                    exclusions: list[list[int]] | None = None) -> list[Localization]:
+                    exclusions: list[list[int]] | None = None,
+                    near: Prior | None = None) -> list[Localization]:
     """The answers for photo files, in order; on a Dask cluster unless ``n_workers=0``.
 
     An unreadable photo gets an "unknown" answer with the reason, not an exception.
     ``confidence``: "" = the localizer's own map (the model's, or one given to it, e.g.
     fitted on another city), None = none, a path = that map. ``exclusions``: per photo,
-    database indices left out of its shortlist (:meth:`Localizer.localize`).
+    database indices left out of its shortlist; ``near``: a position prior for every photo
+    (:meth:`Localizer.localize`).
     """
     paths = [str(p) for p in paths]
     if exclusions is None:
@@ -95,7 +99,7 @@ def localize_photos(localizer: Localizer, paths: list[str | Path], runner: Runne
             chunks = [(paths[i:i + chunk], exclusions[i:i + chunk])
                       for i in range(0, len(paths), chunk)]
             results = []
-            for part in runner.map(lambda ps, ex: [_one(localizer, p, e)
+            for part in runner.map(lambda ps, ex: [_one(localizer, p, e, near)
                                                    for p, e in zip(ps, ex, strict=True)],
                                    chunks, desc="localize", progress=progress):
                 results.extend(part)
@@ -106,7 +110,7 @@ def localize_photos(localizer: Localizer, paths: list[str | Path], runner: Runne
         conf = json.dumps(chosen.to_json()) if chosen is not None else None
         args = [(str(localizer.model.folder),
                  str(localizer.dataset), conf, _config_to_json(localizer.config),
-                 paths[i:i + chunk], exclusions[i:i + chunk])
+                 paths[i:i + chunk], exclusions[i:i + chunk], near)
                 for i in range(0, len(paths), chunk)]
         results = []
         for part in runner.map(_localize_chunk, args, desc="localize", progress=progress):
@@ -117,9 +121,10 @@ def localize_photos(localizer: Localizer, paths: list[str | Path], runner: Runne
             runner.close()
 
 
-def _one(localizer: Localizer, path: str, exclude=()) -> Localization:
+def _one(localizer: Localizer, path: str, exclude=(), near: Prior | None = None
+         ) -> Localization:
     try:
-        return localizer.localize(read_photo(path), path, exclude)
+        return localizer.localize(read_photo(path), path, exclude, near)
     except LocalizeError as exc:
         return Localization(path, UNKNOWN, str(exc).split(": ", 1)[-1])
 

@@ -31,7 +31,7 @@ import faiss
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from perloc.collect.naming import from_utm, utm_zone
+from perloc.collect.naming import from_utm, to_utm, utm_zone
 from perloc.errors import PerlocError
 from perloc.features.dense import DenseConfig, dense_sift
 from perloc.features.matching import MatchConfig, match_descriptors
@@ -101,6 +101,37 @@ class LocalizeConfig:
         if self.dense_candidates < 0:
             raise ConfigError("dense_candidates", self.dense_candidates, "must be 0 or more")
         return self
+
+
+@dataclass(frozen=True)
+class Prior:
+    """A rough position of the photo (a phone's GPS fix): lat, lng and a radius in metres
+    within which the photo was taken."""
+
+    lat: float
+    lng: float
+    radius: float
+
+    def __post_init__(self) -> None:
+        from perloc.errors import ConfigError
+
+        if not (-90 <= self.lat <= 90 and -180 <= self.lng <= 180):
+            raise ConfigError("near", f"{self.lat},{self.lng}", "not a latitude, longitude")
+        if not self.radius > 0:
+            raise ConfigError("near", self.radius, "the radius must be positive metres")
+
+    @classmethod
+    def parse(cls, text: str) -> Prior:
+        try:
+            lat, lng, radius = (float(v) for v in text.split(","))
+        except ValueError:
+            from perloc.errors import ConfigError
+
+            raise ConfigError("near", text, "must be LAT,LNG,RADIUS_M") from None
+        return cls(lat, lng, radius)
+
+    def describe(self) -> str:
+        return f"with a position prior of {self.radius:g} m"
 
 
 @dataclass
@@ -338,20 +369,46 @@ class Localizer:
         return cand
 
     def localize(self, image: np.ndarray, photo: str = "photo",
-                 exclude: Sequence[int] = ()) -> Localization:
+                 exclude: Sequence[int] = (), near: Prior | None = None) -> Localization:
         """The answer for one photo (a BGR or gray array), on one core: photos run in
         parallel on Dask workers (:func:`perloc.localize.batch.localize_photos`), and
         OpenMP threads would fight over the cores for matrices this small (7x slower).
 
         ``exclude``: database indices left out of the shortlist, as if they were not in the
-        database (a tuning photo cut from a panorama never sees that panorama's views)."""
+        database (a tuning photo cut from a panorama never sees that panorama's views).
+        ``near``: a position prior (a GPS fix and its radius): the shortlist holds only views
+        within it, and an answer outside it is "unknown"."""
         threads = faiss.omp_get_max_threads()
         faiss.omp_set_num_threads(1)
         try:
             with threadpool_limits(1):
-                return self._localize(image, photo, exclude)
+                if near is None:
+                    return self._localize(image, photo, exclude)
+                outside = self.outside(near)
+                answer = self._localize(image, photo, np.union1d(outside, exclude))
+                return self._within(answer, near)
         finally:
             faiss.omp_set_num_threads(threads)
+
+    def outside(self, near: Prior) -> np.ndarray:
+        """Database indices farther than the prior's radius from its position."""
+        utm = to_utm(near.lat, near.lng)
+        d = np.hypot(self.positions[:, 0] - utm.easting, self.positions[:, 1] - utm.northing)
+        return np.flatnonzero(~(d <= near.radius))
+
+    def _within(self, answer: Localization, near: Prior) -> Localization:
+        answer.evidence["prior_radius"] = near.radius
+        if answer.east is None:
+            answer.reason += f"; {near.describe()}"
+            return answer
+        utm = to_utm(near.lat, near.lng)
+        off = float(np.hypot(answer.east - utm.easting, answer.north - utm.northing))
+        if answer.verdict == KNOWN and off > near.radius:
+            answer.verdict = UNKNOWN
+            answer.reason += f"; {off:.0f} m from the position prior, outside its radius"
+        else:
+            answer.reason += f"; {near.describe()}"
+        return answer
 
     def _shortlist(self, row: np.ndarray, exclude: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
         """The top ``shortlist`` database indices and their calibrated scores, without

@@ -115,3 +115,34 @@ def test_self_fitted_map_is_stored_loaded_and_refused_after_retraining(model, tm
     manifest.write_text(manifest.read_text().replace("{", "{ ", 1))
     with pytest.raises(LocalizeError, match="fitted for another model"):
         Localizer(model)
+
+
+def test_a_position_prior_restricts_the_shortlist_and_the_answer(model, city_dataset,
+                                                                  tmp_path, capsys):
+    from perloc.collect.naming import from_utm, to_utm
+    from perloc.localize.localizer import Prior
+
+    table = make_tuning_photos(city_dataset, tmp_path / "t", replace(FEW, photos=10, night=0,
+                                                                     dusk=0, occluded=0))
+    rows = read_query_table(table)
+    loc = Localizer(model)
+    near = [Prior(float(r["lat"]), float(r["lng"]), 30.0) for r in rows]
+    for r, prior in zip(rows, near, strict=True):
+        a = loc.localize(cv2.imread(r["path"]), r["file"], near=prior)
+        inside = set(range(len(loc.positions))) - set(loc.outside(prior))
+        assert a.shortlist and set(a.shortlist) <= inside
+        assert a.evidence["prior_radius"] == 30.0
+    # a prior 500 m away from the photo: nothing near it matches, so nothing is answered
+    r = rows[0]
+    utm = to_utm(float(r["lat"]), float(r["lng"]))
+    lat, lng = from_utm(utm.easting + 500.0, utm.northing, utm.zone, float(r["lat"]) < 0)
+    far = loc.localize(cv2.imread(r["path"]), r["file"], near=Prior(lat, lng, 30.0))
+    assert far.verdict == "unknown"
+    # the command line: --near, and a bad one is one line naming the flag
+    assert main(["localize", str(model), r["path"], "--json", "--near",
+                 f"{r['lat']},{r['lng']},30"]) == 0
+    said = json.loads(capsys.readouterr().out)[0]
+    assert "position prior of 30 m" in said["reason"] or "outside its radius" in said["reason"]
+    assert main(["localize", str(model), r["path"], "--near", "1,2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--near" in err, err
