@@ -136,6 +136,23 @@ def encode_dataset(dataset: str | Path, method: ImageEncoder, features: str | Pa
         return encoding.folder
 
 
+def encoding_step(dataset: str | Path, name: str, queries: str | Path | None = None, *,
+                  sample_images: int = 5000, per_image: int = 1000,
+                  progress: bool = False) -> Encoding:
+    """A pipeline's step (hloc's idiom: it skips what is done): the dataset's encoding
+    ``name`` and, given a folder of query photos, their rows, each made only when missing
+    (or when the encoding is an early perloc's pickled one); the :class:`Encoding`."""
+    method = parse_method(name)
+    enc = Encoding.of(dataset, method.name)
+    if not (enc.exists and enc.has_encoder):
+        encode_dataset(dataset, method, sample_images=sample_images, per_image=per_image,
+                       progress=progress)
+        enc = Encoding.of(dataset, method.name)
+    if queries is not None and not enc.has_queries:
+        encode_queries(enc, queries, progress=progress)
+    return enc
+
+
 def _encode_fused(dataset: Path, method: FusedImageEncoder, features: str | Path | None,
                   sample_images: int, per_image: int, seed: int, progress: bool,
                   scheduler: str | None, n_workers: int | None) -> Path:

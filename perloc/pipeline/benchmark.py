@@ -149,9 +149,7 @@ def prepare_city(out: Path, seed: int, config: BenchmarkConfig, n_queries: int,
                  progress: bool = True) -> tuple[Path, Path]:
     """A city built, served, crawled, with features and every encoding (its encoded
     queries too); (dataset, queries.csv). Reuses what is there."""
-    from perloc.features.encode import encode_dataset, encode_queries
-    from perloc.features.encoders import parse_method
-    from perloc.features.encoding import Encoding
+    from perloc.features.encode import encoding_step
     from perloc.features.extract import extract_features
     from perloc.features.images import list_images
     from perloc.pipeline.demo import run_demo
@@ -162,14 +160,9 @@ def prepare_city(out: Path, seed: int, config: BenchmarkConfig, n_queries: int,
     root, names = list_images(dataset)
     extract_features(root, names, dataset / FEATURES, progress=progress)
     for name in config.encodings:
-        method = parse_method(name)
-        enc = Encoding.of(dataset, method.name)
-        if not (enc.exists and enc.has_encoder):
-            encode_dataset(dataset, method, sample_images=config.sample_images,
-                           per_image=config.per_image, progress=progress)
-            enc = Encoding.of(dataset, method.name)
-        if not enc.has_queries:
-            encode_queries(enc, out / "city" / "queries", progress=progress)
+        encoding_step(dataset, name, out / "city" / "queries",
+                      sample_images=config.sample_images, per_image=config.per_image,
+                      progress=progress)
     return dataset, out / "city" / "queries.csv"
 
 
@@ -435,9 +428,7 @@ def run_world(world, frozen: FrozenSettings, progress: bool = True) -> list[Meth
     negative radius and threshold: its positions' units are not the cities' metres; no
     extra positives, whose radius is in metres)."""
     from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
-    from perloc.features.encode import encode_dataset, encode_queries
-    from perloc.features.encoders import parse_method
-    from perloc.features.encoding import Encoding
+    from perloc.features.encode import encoding_step
     from perloc.features.extract import extract_features
     from perloc.features.images import list_images
     from perloc.features.sift import SiftConfig
@@ -454,14 +445,9 @@ def run_world(world, frozen: FrozenSettings, progress: bool = True) -> list[Meth
         if name not in frozen.per_encoding:
             raise BenchmarkError(f"{world.folder}: encoding {name} has no frozen settings "
                                  f"(the benchmark chose {', '.join(frozen.per_encoding)})")
-        method = parse_method(name)
-        enc = Encoding.of(db, method.name)
-        if not (enc.exists and enc.has_encoder):
-            encode_dataset(db, method, sample_images=world.sample_images,
-                           per_image=world.per_image, progress=progress)
-            enc = Encoding.of(db, method.name)
-        if not enc.has_queries:
-            encode_queries(enc, world.folder / "queries", progress=progress)
+        enc = encoding_step(db, name, world.folder / "queries",
+                            sample_images=world.sample_images, per_image=world.per_image,
+                            progress=progress)
         cfg = _train_config(frozen.per_encoding[name])
         # the world's radius, narrowed where a small world (a short Nordland excerpt)
         # would leave an image fewer far images than the negatives asked for

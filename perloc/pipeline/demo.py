@@ -99,9 +99,7 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
     from perloc.evaluate.evaluate import evaluate_models
     from perloc.evaluate.recall import results_markdown
     from perloc.evaluate.report import write_report
-    from perloc.features.encode import encode_dataset, encode_queries
-    from perloc.features.encoders import parse_method
-    from perloc.features.encoding import Encoding
+    from perloc.features.encode import encoding_step
     from perloc.features.extract import extract_features
     from perloc.features.images import list_images
     from perloc.layout import FEATURES, MODELS
@@ -122,14 +120,9 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
     config = TrainConfig(negatives=NegativeConfig(radius=negative_radius, count=50),
                          pvalue_k=300, use_positives=False)
     for name in encodings:
-        method = parse_method(name)
-        enc = Encoding.of(dataset, method.name)
-        if not (enc.exists and enc.has_encoder):  # none yet, or pickled by an early perloc
-            encode_dataset(dataset, method, sample_images=600, per_image=150)
-            enc = Encoding.of(dataset, method.name)
-        if not enc.has_queries:
-            encode_queries(enc, queries_csv.parent / "queries")
-        model = dataset / MODELS / method.name
+        enc = encoding_step(dataset, name, queries_csv.parent / "queries", sample_images=600,
+                            per_image=150, progress=True)
+        model = dataset / MODELS / enc.name
         if not _trained_with(model, config):
             train(enc, model, config)
         models.append(model)

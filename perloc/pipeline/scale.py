@@ -197,9 +197,8 @@ def _config_json(config: ScaleConfig) -> dict:
 def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> dict:
     """Every stage of one size into ``out``; the stage log."""
     from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
-    from perloc.features.encode import encode_dataset, encode_queries
+    from perloc.features.encode import encoding_step
     from perloc.features.encoders import parse_method
-    from perloc.features.encoding import Encoding
     from perloc.features.extract import extract_features
     from perloc.features.images import list_images
     from perloc.learn import NegativeConfig, TrainConfig
@@ -238,15 +237,9 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
 
         def encode(name: str) -> Callable[[], dict]:
             def work() -> dict:
-                method = parse_method(name)
-                enc = Encoding.of(dataset, method.name)
-                if not (enc.exists and enc.has_encoder):
-                    n_images, per_image = config.samples.get(method.kind, (2000, 1000))
-                    encode_dataset(dataset, method, sample_images=n_images, per_image=per_image,
-                                   progress=progress)
-                    enc = Encoding.of(dataset, method.name)
-                if not enc.has_queries:
-                    encode_queries(enc, city_dir / "queries", progress=progress)
+                n_images, per_image = config.samples.get(parse_method(name).kind, (2000, 1000))
+                enc = encoding_step(dataset, name, city_dir / "queries", sample_images=n_images,
+                                    per_image=per_image, progress=progress)
                 return {"dimension": int(enc.matrix().shape[1])}
             return work
 
