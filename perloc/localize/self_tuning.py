@@ -3,7 +3,9 @@
 ``perloc fit-confidence MODEL`` without a CSV. A confidence map needs photos whose true
 position is known; a person building perloc for their own city has none, but the crawl
 holds thousands of panoramas whose positions are known. Each tuning photo is a random
-perspective cut of a random panorama (so of a random capture date too), made to look
+view from a random panorama (so of a random capture date too), taken 2-8 m off its centre
+(each pixel's ray cast on the panorama's piecewise-planar depth model and coloured from the
+panorama, so that facades move as they do between two real photos), made to look
 less like a database view: a random yaw, pitch, roll, field of view, aspect and size, an
 exposure and colour change, for some photos the phone camera's low light
 (:mod:`perloc.sim.camera`: metering, Poisson-Gaussian noise, shake, glare; applied to the
@@ -13,7 +15,7 @@ for some a flat occluder (a passing van, a person), and a JPEG at a phone's qual
 It is localized with every view of its own panorama left out of the shortlist
 (``pano_id`` in the CSV: :func:`perloc.localize.batch.panorama_exclusions`): the other
 panoramas and the other capture dates of the same place stay, as a real photo would find
-them. It is right within ``correct_radius`` of its panorama's position.
+them. It is right within ``correct_radius`` of its own position.
 
 The photos are a pure function of the dataset, the config and each photo's index (seeded
 by ``(seed, index)``), written one by one, atomically; a rerun keeps those on disk.
@@ -33,6 +35,7 @@ import cv2
 import numpy as np
 
 from perloc.collect.cutouts import CutoutPlan, View
+from perloc.collect.naming import from_utm
 from perloc.errors import ConfigError, PerlocError
 from perloc.io import atomic_write_json, atomic_write_text, write_image
 from perloc.layout import PANORAMAS_TABLE, SELF_TUNING
@@ -40,8 +43,8 @@ from perloc.sim.camera import expose, linear_to_srgb, srgb_to_linear
 
 TUNING_TABLE = "tuning.csv"
 RECIPE_FILE = "recipe.json"
-PHOTO_FIELDS = ["file", "lat", "lng", "pano_id", "condition", "yaw", "pitch", "roll", "fov",
-                "width", "height", "occluded"]
+PHOTO_FIELDS = ["file", "lat", "lng", "pano_id", "offset_east", "offset_north", "condition",
+                "yaw", "pitch", "roll", "fov", "width", "height", "occluded"]
 
 
 class SelfTuningError(PerlocError):
@@ -64,6 +67,10 @@ class SelfTuningConfig:
     dusk: float = 0.15  # ... and at dusk
     occluded: float = 0.3  # share of photos with an occluder ...
     occluder_area: tuple[float, float] = (0.05, 0.3)  # ... covering this share of the frame
+    # metres from the panorama's centre, in a random direction: a photo is taken between
+    # panoramas, not at one (ray-cast on its depth model; halved until the position is free
+    # space, else at the centre; none without a depth model). (0, 0): cut at the centre
+    offset: tuple[float, float] = (2.0, 8.0)
     jpeg_quality: int = 90
 
     def validate(self) -> SelfTuningConfig:
@@ -94,6 +101,7 @@ class _Plan:
     stops: float
     gains: tuple[float, float, float]
     occluder: tuple[float, float, float, float, tuple[int, int, int]] | None  # x, y, w, h, bgr
+    offset: tuple[float, float]  # wanted (east, north) metres from the panorama's centre
 
 
 def _panoramas(dataset: Path) -> list[dict]:
@@ -131,13 +139,66 @@ def _plan(i: int, panos: list[dict], config: SelfTuningConfig) -> _Plan:
         h = min(1.0, area / w)
         occluder = (float(rng.uniform(0, 1 - w)), float(rng.uniform(0, 1 - h)), w, h,
                     tuple(int(c) for c in rng.integers(0, 256, 3)))
-    return _Plan(i, pano, view, condition, stops, gains, occluder)
+    r, a = float(rng.uniform(*config.offset)), float(rng.uniform(0, 2 * math.pi))
+    return _Plan(i, pano, view, condition, stops, gains, occluder,
+                 (r * math.sin(a), r * math.cos(a)))
 
 
-def _photo(panorama: np.ndarray, plan: _Plan, config: SelfTuningConfig) -> np.ndarray:
-    """The tuning photo of one plan: the cut, its light, its occluder (BGR uint8)."""
-    image = CutoutPlan(panorama.shape[1], panorama.shape[0]).cut_image(
-        panorama, float(plan.pano["heading"]), plan.view)
+def _caster(dataset: Path, pano: dict):
+    """The panorama's depth model as a ray caster, or None without one."""
+    from perloc.collect.depth import DepthModel
+    from perloc.collect.synthesis import PlaneCaster
+
+    path = dataset / pano["depth"] if pano.get("depth") else None
+    if path is None or not path.is_file():
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        return PlaneCaster(DepthModel(labels=z["labels"], planes=z["planes"]))
+
+
+def _free_offset(caster, heading: float, wanted: tuple[float, float]) -> tuple[float, float]:
+    """The wanted offset, halved until the panorama sees free space there (twice at most),
+    else the centre."""
+    from perloc.collect.synthesis import in_free_space
+
+    if caster is None:
+        return 0.0, 0.0
+    east, north = wanted
+    for _ in range(3):
+        if in_free_space(caster, heading, (east, north), clearance=1.0):
+            return east, north
+        east, north = east / 2, north / 2
+    return 0.0, 0.0
+
+
+def _view_from(panorama: np.ndarray, caster, heading: float, offset: tuple[float, float],
+               view: View) -> np.ndarray:
+    """What a camera ``offset`` metres from the panorama's centre sees: each pixel's ray cast
+    on the depth model (ground included: a photo has its street) and coloured from the
+    panorama where that point lies; rays that hit no plane (sky) are at infinity."""
+    from perloc.collect.panorama import rays_to_equirect
+    from perloc.collect.synthesis import pano_offset
+
+    if caster is None or offset == (0.0, 0.0):
+        return CutoutPlan(panorama.shape[1], panorama.shape[0]).cut_image(panorama, heading,
+                                                                          view)
+    origin = pano_offset(heading, offset)
+    depth, plane, rays = caster.cast_view(origin, view, (view.yaw - heading) % 360.0)
+    hit = (plane > 0) & np.isfinite(depth)
+    points = np.where(hit[..., None], origin + np.where(hit, depth, 0.0)[..., None] * rays,
+                      rays)
+    points /= np.linalg.norm(points, axis=-1, keepdims=True)
+    h, w = panorama.shape[:2]
+    map_x, map_y = rays_to_equirect(points, w, h)
+    return cv2.remap(panorama, map_x.astype(np.float32),
+                     np.clip(map_y, 0, h - 1).astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_WRAP)
+
+
+def _photo(panorama: np.ndarray, caster, offset: tuple[float, float], plan: _Plan,
+           config: SelfTuningConfig) -> np.ndarray:
+    """The tuning photo of one plan: the view, its light, its occluder (BGR uint8)."""
+    image = _view_from(panorama, caster, float(plan.pano["heading"]), offset, plan.view)
     linear = srgb_to_linear(image.astype(np.float32) / 255.0) * np.float32(plan.gains)
     if plan.condition == "day":
         linear *= np.float32(2.0 ** plan.stops)
@@ -190,18 +251,29 @@ def make_tuning_photos(dataset: str | Path, out: str | Path,
     bar = tqdm(total=len(plans), desc="tuning photos", unit="photo", disable=not progress)
     for pano_id, group in sorted(by_pano.items()):
         panorama = None
+        pano = group[0].pano
+        heading = float(pano["heading"])
+        caster = _caster(dataset, pano) if config.offset != (0.0, 0.0) else None
+        utm = (float(pano["utm_east"]), float(pano["utm_north"]), int(pano["utm_zone"]),
+               pano["utm_letter"] < "N")
         for p in group:
             name = f"photos/tuning_{p.index:05d}.jpg"
+            offset = _free_offset(caster, heading, p.offset)
             if not (out / name).is_file():
                 if panorama is None:
-                    panorama = cv2.imread(str(dataset / p.pano["image"]), cv2.IMREAD_COLOR)
+                    panorama = cv2.imread(str(dataset / pano["image"]), cv2.IMREAD_COLOR)
                     if panorama is None:
-                        raise SelfTuningError(f"{dataset / p.pano['image']}: not a readable "
+                        raise SelfTuningError(f"{dataset / pano['image']}: not a readable "
                                               "panorama image")
-                write_image(out / name, _photo(panorama, p, config), config.jpeg_quality)
+                write_image(out / name, _photo(panorama, caster, offset, p, config),
+                            config.jpeg_quality)
             v = p.view
-            rows.append({"file": name, "lat": p.pano["lat"], "lng": p.pano["lng"],
-                         "pano_id": pano_id, "condition": p.condition, "yaw": f"{v.yaw:.2f}",
+            lat, lng = ((float(pano["lat"]), float(pano["lng"])) if offset == (0.0, 0.0) else
+                        from_utm(utm[0] + offset[0], utm[1] + offset[1], utm[2], utm[3]))
+            rows.append({"file": name, "lat": f"{lat:.8f}", "lng": f"{lng:.8f}",
+                         "pano_id": pano_id, "offset_east": f"{offset[0]:.2f}",
+                         "offset_north": f"{offset[1]:.2f}", "condition": p.condition,
+                         "yaw": f"{v.yaw:.2f}",
                          "pitch": f"{v.pitch:.2f}", "roll": f"{v.roll:.2f}",
                          "fov": f"{v.fov:.2f}", "width": v.width, "height": v.height,
                          "occluded": int(p.occluder is not None), "_i": p.index})

@@ -48,9 +48,21 @@ def test_tuning_photos_are_deterministic_and_kept(city_dataset, tmp_path):
     conditions = {r["condition"] for r in rows}
     assert "day" in conditions and conditions & {"night", "dusk"}
     assert len({r["pano_id"] for r in rows}) > FEW.photos // 2  # spread over the city
-    # the positions are the panoramas'
+    # each photo is taken metres off its panorama (free space on its depth model), at the
+    # position its row gives
+    from perloc.collect.naming import to_utm
+
     panos = {p["pano_id"]: p for p in csv.DictReader(open(city_dataset / "panoramas.csv"))}
-    assert all(r["lat"] == panos[r["pano_id"]]["lat"] for r in rows)
+    moved = 0
+    for r in rows:
+        p = panos[r["pano_id"]]
+        off = np.hypot(float(r["offset_east"]), float(r["offset_north"]))
+        assert off <= FEW.offset[1] + 1e-6
+        here = to_utm(float(r["lat"]), float(r["lng"]))
+        assert abs(here.easting - float(p["utm_east"]) - float(r["offset_east"])) < 0.05
+        assert abs(here.northing - float(p["utm_north"]) - float(r["offset_north"])) < 0.05
+        moved += off >= 1.0
+    assert moved > FEW.photos // 2
     # a rerun keeps the photos on disk (their times do not change)
     first = tmp_path / "a" / rows[0]["file"]
     stamp = first.stat().st_mtime_ns
