@@ -195,8 +195,7 @@ def recognition(dataset: Path, queries_csv: Path) -> tuple[Path, list]:
     from perloc.features.images import list_images
     from perloc.layout import FEATURES, MODELS
     from perloc.learn.negatives import NegativeConfig
-    from perloc.learn.train import TrainConfig, train
-    from perloc.pipeline.demo import _trained_with
+    from perloc.learn.train import TrainConfig, training_step
 
     root, names = list_images(dataset)
     log(f"features: {extract_features(root, names, dataset / FEATURES)}")
@@ -212,10 +211,7 @@ def recognition(dataset: Path, queries_csv: Path) -> tuple[Path, list]:
     if not enc.has_queries:
         log(f"encoding the queries with {method.name}")
         encode_queries(enc, queries_csv.parent / "queries")
-    model = dataset / MODELS / method.name
-    if not _trained_with(model, config):
-        log(f"training {model}")
-        train(enc, model, config)
+    model = training_step(enc, dataset / MODELS / method.name, config)
     log(f"model: {model}")
     results = evaluate_models([model], queries_csv, dataset.parent / "evaluation")
     print(results_markdown(results), end="", flush=True)

@@ -1,4 +1,5 @@
-"""The ``perloc`` command: a thin layer over the library's pipeline steps.
+"""The ``perloc`` command line: each command's parser and its handler, which turns the
+arguments into a library call (the steps in :mod:`perloc.pipeline` and below).
 
 Every user error becomes one line on stderr and exit code 2.
 """
@@ -16,14 +17,13 @@ from perloc.errors import ConfigError, PerlocError
 
 DESCRIPTION = """perloc: visual place recognition for your own city. Given a photo, it says
 where it was taken, which way it faced, and how sure that is (or "unknown")."""
-PATH = """from an area to answers:
-  perloc collect --circle LAT,LNG,RADIUS --history -o city/   # panoramas, depth, views
-  perloc features city/ && perloc encode city/ --method fv128
-  perloc train city/ --encoding fv128 -o city/models/fv128
-  perloc fit-confidence city/models/fv128 tuning.csv           # photos of known position
-  perloc localize city/models/fv128 photo.jpg                  # position, heading, probability
-  perloc serve city/models/fv128                               # a page and a JSON API
+PATH = """from an area to answers, in three commands:
+  perloc collect --check                                        # does the service answer?
+  perloc build --circle LAT,LNG,RADIUS -o city/                 # crawl .. confidence map
+  perloc localize city/dataset/models/NAME photo.jpg            # position, heading, how sure
+  perloc serve city/dataset/models/NAME                         # a page and a JSON API
 
+the steps one by one (what build runs): collect, features, encode, train, fit-confidence.
 try it offline first: make demo (a synthetic city served on loopback), then
   perloc serve demo_output/dataset/models/fv128"""
 
@@ -193,6 +193,26 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         search_radius=args.search_radius, views=_views(args), client=_client_config(args),
     )
     print(crawl(config, args.output))
+    return 0
+
+
+def _cmd_build(args: argparse.Namespace) -> int:
+    from perloc.collect.dataset import ViewConfig
+    from perloc.pipeline.build import DEFAULT_SETTINGS, BuildConfig, run_build, summary_text
+
+    area = _area(args)
+    if area is None:
+        raise UsageError("give the area to build: --circle, --box or --polygon")
+    config = BuildConfig(
+        area=area, seeds=tuple(args.seed or ()), client=_client_config(args),
+        history=not args.no_history, zoom=args.zoom, max_panoramas=args.max_panoramas,
+        views=ViewConfig(yaws=args.yaws, pitches=tuple(args.pitches), size=args.size,
+                         depth=True),
+        encoding=args.encoding, settings=args.settings or DEFAULT_SETTINGS,
+        negative_radius=args.negative_radius, sample_images=args.sample_images,
+        tuning_photos=args.photos, check_photos=args.check_photos, workers=args.workers)
+    record = run_build(config, args.output)
+    print(summary_text(record, Path(args.output)))
     return 0
 
 
@@ -539,22 +559,8 @@ def _parser_cutout(sub) -> None:
     p.set_defaults(func=_cmd_cutout)
 
 
-def _parser_collect(sub) -> None:
-    p = sub.add_parser("collect", help="crawl a street-view area into a dataset")
-    p.add_argument("--seed", action="append", metavar="LAT,LNG|PANO_ID",
-                   help="where to start (repeatable)")
-    p.add_argument("--circle", type=_float_list, metavar="LAT,LNG,RADIUS_M")
-    p.add_argument("--box", type=_float_list, metavar="SOUTH,WEST,NORTH,EAST")
-    p.add_argument("--polygon", metavar="GEOJSON", help="area of interest as a GeoJSON file")
-    p.add_argument("--history", action="store_true", help="follow temporal links too")
-    p.add_argument("--date-from", metavar="YYYY[-MM]")
-    p.add_argument("--date-to", metavar="YYYY[-MM]")
-    p.add_argument("--max-panoramas", type=int)
-    p.add_argument("--zoom", type=int, default=3, help="zoom level to download (default 3)")
-    p.add_argument("--official-only", action="store_true", help="skip third-party panoramas")
-    p.add_argument("--search-radius", type=float, default=50.0,
-                   help="metres a position seed's panorama may be away")
-    p.add_argument("--panoramas-in-flight", type=int, default=8)
+def _client_options(p) -> None:
+    """How perloc talks to the service (collect and build)."""
     p.add_argument("--max-requests", type=int, default=16, help="HTTP requests in flight")
     p.add_argument("--max-rate", type=float,
                    help="requests per second at most (default 5 against a remote service, "
@@ -568,6 +574,72 @@ def _parser_collect(sub) -> None:
     p.add_argument("--retries", type=int, default=8)
     p.add_argument("--base", metavar="URL",
                    help="one base URL for every endpoint (e.g. perloc sim serve)")
+
+
+def _area_options(p) -> None:
+    p.add_argument("--circle", type=_float_list, metavar="LAT,LNG,RADIUS_M")
+    p.add_argument("--box", type=_float_list, metavar="SOUTH,WEST,NORTH,EAST")
+    p.add_argument("--polygon", metavar="GEOJSON", help="area of interest as a GeoJSON file")
+
+
+def _parser_build(sub) -> None:
+    p = sub.add_parser(
+        "build", help="an area to a served model: collect, features, encode, train, "
+                      "confidence map, self-check (resumable; reruns do what is missing)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n"
+               "  perloc sim build --seed 3 --blocks 1x1 -o city   # a synthetic city ...\n"
+               "  perloc sim serve city --port 8765 &              # ... on loopback\n"
+               "  perloc build --circle 50.08726,14.42132,80 --base http://127.0.0.1:8765 "
+               "-o mycity/\n"
+               "  perloc collect --check && perloc build --box 50.086,14.418,50.089,14.424 "
+               "-o prague/")
+    _area_options(p)
+    p.add_argument("--seed", action="append", metavar="LAT,LNG|PANO_ID",
+                   help="where the crawl starts (default: the area's centre; repeatable)")
+    p.add_argument("--no-history", action="store_true",
+                   help="leave out other capture dates of each place (default: follow them)")
+    p.add_argument("--max-panoramas", type=int)
+    p.add_argument("--zoom", type=int, default=3, help="zoom level to download (default 3)")
+    p.add_argument("--yaws", type=_yaws, metavar="N|LIST", default=12,
+                   help="views per panorama: number of yaws or a list (default 12)")
+    p.add_argument("--pitches", type=_float_list, metavar="LIST", default=[4.0, 28.0],
+                   help="default 4,28")
+    p.add_argument("--size", type=_size, default=(1024, 768), metavar="WxH")
+    p.add_argument("--encoding", help="the shortlist's encoding (default: the settings' "
+                                      "localization encoding)")
+    p.add_argument("--settings", metavar="FILE",
+                   help="frozen training settings (a perloc benchmark settings.json; default: "
+                        "the benchmark's, chosen on its tuning city)")
+    p.add_argument("--negative-radius", type=float, metavar="M",
+                   help="hard negatives are images farther than this (default: the settings')")
+    p.add_argument("--sample-images", type=int, default=5000,
+                   help="images whose descriptors train the encoding")
+    p.add_argument("--photos", type=int, default=600,
+                   help="tuning photos cut from the panoramas for the confidence map")
+    p.add_argument("--check-photos", type=int, default=100,
+                   help="other such photos for the self-check")
+    p.add_argument("--workers", type=int, help="local workers (default: cores)")
+    _client_options(p)
+    p.add_argument("-o", "--output", required=True, help="output folder")
+    p.set_defaults(func=_cmd_build)
+
+
+def _parser_collect(sub) -> None:
+    p = sub.add_parser("collect", help="crawl a street-view area into a dataset")
+    p.add_argument("--seed", action="append", metavar="LAT,LNG|PANO_ID",
+                   help="where to start (repeatable)")
+    _area_options(p)
+    p.add_argument("--history", action="store_true", help="follow temporal links too")
+    p.add_argument("--date-from", metavar="YYYY[-MM]")
+    p.add_argument("--date-to", metavar="YYYY[-MM]")
+    p.add_argument("--max-panoramas", type=int)
+    p.add_argument("--zoom", type=int, default=3, help="zoom level to download (default 3)")
+    p.add_argument("--official-only", action="store_true", help="skip third-party panoramas")
+    p.add_argument("--search-radius", type=float, default=50.0,
+                   help="metres a position seed's panorama may be away")
+    p.add_argument("--panoramas-in-flight", type=int, default=8)
+    _client_options(p)
     p.add_argument("--yaws", type=_yaws, metavar="N|LIST",
                    help="number of evenly spaced yaws, or a list of compass yaws (default 12)")
     p.add_argument("--pitches", type=_float_list, metavar="LIST", help="default 4,28")
@@ -891,12 +963,29 @@ def _parser_demo(sub) -> None:
     p.set_defaults(func=_cmd_demo)
 
 
+# each command's reference page (under docs/ in the repository), named at the end of --help
+DOCS = {"build": "README.md", "collect": "collect", "cutout": "collect", "features": "features",
+        "encode": "features", "train": "train", "query": "train", "localize": "localize",
+        "fit-confidence": "localize", "serve": "serve", "sim": "sim", "evaluate": "evaluate",
+        "report": "evaluate", "import-positions": "evaluate", "benchmark": "benchmark",
+        "scale": "scale", "demo": "demo", "synthesize": "night"}
+
+
+def _docs_epilogs(sub) -> None:
+    for name, p in sub.choices.items():
+        page = DOCS[name]
+        page = page if page.endswith(".md") else f"docs/{page}.md"
+        p.formatter_class = argparse.RawDescriptionHelpFormatter
+        p.epilog = ((p.epilog + "\n\n") if p.epilog else "") + f"reference: {page}"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="perloc", description=DESCRIPTION, epilog=PATH,
                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"perloc {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     _parser_cutout(sub)
+    _parser_build(sub)
     _parser_collect(sub)
     _parser_features(sub)
     _parser_encode(sub)
@@ -913,6 +1002,7 @@ def build_parser() -> argparse.ArgumentParser:
     _parser_scale(sub)
     _parser_serve(sub)
     _parser_demo(sub)
+    _docs_epilogs(sub)
     return parser
 
 

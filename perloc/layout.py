@@ -18,6 +18,10 @@
           recipe.json  tuning.csv  photos/   CSV is given (:mod:`perloc.localize.self_tuning`)
         encoding/                 the encoding's essentials, so that a moved model loads
     OUT/                          ``perloc evaluate``: results.md  results.csv  ranks/  cache/
+    BUILD/                        ``perloc build`` (:mod:`perloc.pipeline.build`)
+      dataset/                    the DATASET above, with its encodings and models
+      check/                      the self-check's photos and check.json (its result)
+      build.json  build.html      each step's time, the sizes, the check
 """
 
 from __future__ import annotations
@@ -68,3 +72,10 @@ RESULTS_CSV = "results.csv"
 RESULTS_INTERVALS = "results_intervals.md"  # recall@K with 95% intervals, McNemar vs raw
 RANKS = "ranks"
 CACHE = "cache"
+
+# a build (perloc build)
+DATASET = "dataset"  # also the demo's and the benchmark's cities' dataset folder
+CHECK_FOLDER = "check"
+CHECK_RECORD = "check.json"
+BUILD_RECORD = "build.json"
+BUILD_PAGE = "build.html"

@@ -1,4 +1,5 @@
-"""The README's Library section runs as written, on a crawled city laid out like make demo's."""
+"""The library guide (docs/library.md) runs as written, on a crawled city laid out like make
+demo's; the README's links lead to pages that exist."""
 
 from __future__ import annotations
 
@@ -9,13 +10,25 @@ from pathlib import Path
 from perloc.pipeline.demo import DEMO_TUNING_STREAM
 from perloc.sim.build import load_city, write_queries
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+LIBRARY = ROOT / "docs" / "library.md"
 
 
 def library_examples() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", LIBRARY.read_text(), flags=re.S)
+
+
+def test_readme_is_a_front_page_whose_links_exist():
     text = README.read_text()
-    section = text[text.index("## Library"):text.index("\n## ", text.index("## Library") + 1)]
-    return re.findall(r"```python\n(.*?)```", section, flags=re.S)
+    assert len(text.splitlines()) <= 200
+    for page in [README, *sorted((ROOT / "docs").glob("*.md"))]:
+        for link in re.findall(r"\]\(([^)#]+)\)", page.read_text()):
+            if not link.startswith("http"):
+                assert (page.parent / link).exists(), f"{page.name}: broken link {link}"
+    # every page under docs/ is reachable from the front page
+    linked = {Path(p).name for p in re.findall(r"\]\(docs/([^)]+)\)", text)}
+    assert {p.name for p in (ROOT / "docs").glob("*.md")} - {"fuzzing.md"} <= linked
 
 
 def test_readme_library_section_runs_as_written(city_dataset, tmp_path, monkeypatch, capsys):
@@ -36,7 +49,7 @@ def test_readme_library_section_runs_as_written(city_dataset, tmp_path, monkeypa
                   query_pano_width=2048, progress=False)
     monkeypatch.chdir(tmp_path)
     for code in examples:
-        exec(compile(code, str(README), "exec"), {"__name__": "readme"})
+        exec(compile(code, str(LIBRARY), "exec"), {"__name__": "readme"})
     printed = capsys.readouterr().out
     recalls = re.findall(r"^(none|wnorm|pvalue) \{1: ([\d.]+), 5: ([\d.]+), 20: ([\d.]+)\}",
                          printed, flags=re.M)

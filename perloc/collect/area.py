@@ -28,6 +28,10 @@ def haversine(lat1: float, lng1: float, lat2: float, lng2: float) -> float:
 
 
 class Area:
+    def centre(self) -> tuple[float, float]:
+        """A (lat, lng) inside or at the middle of the area: where a crawl of it starts."""
+        raise NotImplementedError
+
     def contains(self, lat: float, lng: float) -> bool:
         raise NotImplementedError
 
@@ -48,6 +52,9 @@ class Circle(Area):
 
     def contains(self, lat: float, lng: float) -> bool:
         return haversine(self.lat, self.lng, lat, lng) <= self.radius
+
+    def centre(self) -> tuple[float, float]:
+        return self.lat, self.lng
 
     def to_json(self) -> dict:
         return {"type": "circle", "lat": self.lat, "lng": self.lng, "radius": self.radius}
@@ -72,6 +79,9 @@ class Box(Area):
     def contains(self, lat: float, lng: float) -> bool:
         return self.south <= lat <= self.north and self.west <= lng <= self.east
 
+    def centre(self) -> tuple[float, float]:
+        return (self.south + self.north) / 2, (self.west + self.east) / 2
+
     def to_json(self) -> dict:
         return {"type": "box", "south": self.south, "west": self.west, "north": self.north,
                 "east": self.east}
@@ -82,6 +92,12 @@ class Polygon(Area):
     """Polygons with holes, as GeoJSON rings of (lng, lat); a point inside any polygon counts."""
 
     polygons: tuple[tuple[tuple[tuple[float, float], ...], ...], ...]
+
+    def centre(self) -> tuple[float, float]:
+        # the mean of the first polygon's outer ring: inside it for the convex areas people
+        # draw; a crawl from a position seed finds the nearest panorama anyway
+        ring = self.polygons[0][0]
+        return (sum(p[1] for p in ring) / len(ring), sum(p[0] for p in ring) / len(ring))
 
     def contains(self, lat: float, lng: float) -> bool:
         for rings in self.polygons:

@@ -100,10 +100,14 @@ def write_report(results: list[MethodResult], out: str | Path, title: str = "per
                     f"<figcaption>{caption}</figcaption></figure>")
     for summary in localization or []:
         body += _localization_html(summary)
-    page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}"
+    return atomic_write_text(out / "report.html", page_html(title, body))
+
+
+def page_html(title: str, body: list[str]) -> str:
+    """A whole page in the report's style from its body's parts (HTML)."""
+    return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}"
             f"</title><style>{_STYLE}</style></head><body>{''.join(body)}{_CHECK}"
             "</body></html>\n")
-    return atomic_write_text(out / "report.html", page)
 
 
 def _localization_html(summary: dict) -> list[str]:

@@ -412,5 +412,39 @@ def train(encoding: str | Path | Encoding, out: str | Path | None = None,
         return out
 
 
+def trained(model: str | Path, encoding: Encoding, config: TrainConfig) -> bool:
+    """Whether ``model`` holds classifiers of this perloc's format trained on ``encoding``
+    as it is now (its files' checksum) with ``config``."""
+    try:
+        manifest = json.loads((Path(model) / MANIFEST).read_text())
+        done = manifest["parameters"]
+        checksum = manifest["encoding"]["checksum"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    if manifest.get("version") != FORMAT_VERSION or checksum != encoding.checksum():
+        return False
+    wanted = json.loads(json.dumps(asdict(config)))  # tuples as the manifest's lists
+    # the two a model resolves for its encoding's kind are compared as resolved
+    wanted.pop("calibration"), wanted.pop("use_positives")
+    if config.calibration is not None and done.get("calibration") != config.calibration:
+        return False
+    if config.use_positives is not None and done.get("use_positives") != config.use_positives:
+        return False
+    return all(done.get(k) == v for k, v in wanted.items())
+
+
+def training_step(encoding: str | Path | Encoding, out: str | Path | None = None,
+                  config: TrainConfig = TrainConfig(), progress: bool = True,
+                  overwrite: bool = False, **kwargs) -> Path:
+    """A pipeline's step (hloc's idiom): :func:`train` unless ``out`` already holds a model
+    of the same encoding (by checksum) and settings; the model folder."""
+    enc = Encoding.resolve(encoding) if not isinstance(encoding, Encoding) else encoding
+    target = Path(out) if out else enc.dataset / MODELS / enc.name
+    if not overwrite and trained(target, enc, config):
+        return target
+    return train(enc, target, config, progress=progress, **kwargs)
+
+
 __all__ = ["TrainConfig", "TrainError", "build_problems", "fit_calibrations",
-           "fit_classifiers", "mine_positives", "svm_chunk", "train"]
+           "fit_classifiers", "mine_positives", "svm_chunk", "train", "trained",
+           "training_step"]

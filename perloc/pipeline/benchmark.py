@@ -27,8 +27,10 @@ from perloc.collect.dataset import ViewConfig
 from perloc.errors import PerlocError
 from perloc.evaluate.recall import MethodResult, load_results, recall_from_ranks
 from perloc.evaluate.stats import compare, conditions_markdown, intervals_markdown, recall_intervals
+from perloc.features.encoding import Encoding
 from perloc.io import atomic_write_json, atomic_write_text
 from perloc.layout import CONFIDENCE_FILE, FEATURES, MODELS, RANKS
+from perloc.learn.train import training_step
 from perloc.locks import writing
 
 SETTINGS_FILE = "settings.json"
@@ -135,7 +137,7 @@ class FrozenSettings:
                    d.get("localize_encoding"))
 
 
-def _train_config(fields: dict):
+def train_config(fields: dict):
     from perloc.learn import NegativeConfig, TrainConfig
     from perloc.learn.positives import PositiveConfig
 
@@ -170,7 +172,6 @@ def choose_settings(dataset: Path, queries_csv: Path, config: BenchmarkConfig,
                     progress: bool = True) -> FrozenSettings:
     """The training settings with the best recall@1 on the tuning queries, per encoding
     (see :func:`choose_training`)."""
-    from perloc.features.encoding import Encoding
     from perloc.learn import load_database
     from perloc.parallel import Runner
 
@@ -288,7 +289,6 @@ def results_with_conditions(eval_dir: Path, queries_csv: Path
 def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = True) -> dict:
     """The whole benchmark into ``out``; the summary (tables as text, settings)."""
     from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
-    from perloc.learn.train import train
 
     config = config.validate()
     out = Path(out)
@@ -331,11 +331,9 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
             dataset, queries = prepare_city(city_dir, seed, config, config.queries, progress)
             models = {}
             for name in config.encodings:
-                model = dataset / MODELS / name
-                train_config = _train_config(frozen.per_encoding[name])
-                if not (model / "manifest.json").is_file():
-                    train(dataset / "encodings" / name, model, train_config, progress=progress)
-                models[name] = model
+                models[name] = training_step(Encoding.of(dataset, name), dataset / MODELS / name,
+                                             train_config(frozen.per_encoding[name]),
+                                             progress=progress)
             eval_dir = city_dir / "evaluation"
             if not (eval_dir / "results.csv").is_file():
                 evaluate_models(list(models.values()), queries, eval_dir,
@@ -356,7 +354,6 @@ def frozen_confidence(out: Path, config: BenchmarkConfig, frozen: FrozenSettings
     """The localization's confidence map, fitted on the tuning city's queries with its model
     of the frozen settings, stored in ``OUT/confidence.json``: later used unchanged on the
     test cities."""
-    from perloc.learn.train import train
     from perloc.localize import ConfidenceMap, Localizer, fit_confidence
 
     path = out / CONFIDENCE_FILE
@@ -367,10 +364,8 @@ def frozen_confidence(out: Path, config: BenchmarkConfig, frozen: FrozenSettings
     dataset, queries = prepare_city(out / f"tuning{config.tuning_seed}", config.tuning_seed,
                                     replace(config, encodings=(name,)),
                                     config.tuning_queries, progress)
-    model = dataset / MODELS / name
-    if not (model / "manifest.json").is_file():
-        train(dataset / "encodings" / name, model, _train_config(frozen.per_encoding[name]),
-              progress=progress)
+    model = training_step(Encoding.of(dataset, name), dataset / MODELS / name,
+                          train_config(frozen.per_encoding[name]), progress=progress)
     fitted = fit_confidence(Localizer(model), queries, n_workers=None, progress=progress,
                             save=False)
     fitted.fitted_on["tuning_seed"] = config.tuning_seed
@@ -434,7 +429,6 @@ def run_world(world, frozen: FrozenSettings, progress: bool = True) -> list[Meth
     from perloc.features.sift import SiftConfig
     from perloc.learn.database import load_database
     from perloc.learn.negatives import fitting_radius
-    from perloc.learn.train import train
 
     db = world.database
     root, names = list_images(db)
@@ -448,18 +442,15 @@ def run_world(world, frozen: FrozenSettings, progress: bool = True) -> list[Meth
         enc = encoding_step(db, name, world.folder / "queries",
                             sample_images=world.sample_images, per_image=world.per_image,
                             progress=progress)
-        cfg = _train_config(frozen.per_encoding[name])
+        cfg = train_config(frozen.per_encoding[name])
         # the world's radius, narrowed where a small world (a short Nordland excerpt)
         # would leave an image fewer far images than the negatives asked for
         positions = load_database(enc, world.folder / "database.csv").positions
         radius = fitting_radius(positions, world.negative_radius, cfg.negatives.count)
         cfg = replace(cfg, negatives=replace(cfg.negatives, radius=radius),
                       use_positives=False)
-        model = db / MODELS / name
-        if not (model / "manifest.json").is_file():
-            train(enc.folder, model, cfg, positions_csv=world.folder / "database.csv",
-                  progress=progress)
-        models.append(model)
+        models.append(training_step(enc, db / MODELS / name, cfg, progress=progress,
+                                    positions_csv=world.folder / "database.csv"))
     eval_dir = world.folder / "evaluation"
     if not (eval_dir / "results.csv").is_file():
         evaluate_models(models, world.queries_csv, eval_dir,

@@ -74,25 +74,6 @@ def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = 2,
         return dataset
 
 
-def _trained_with(model: Path, config) -> bool:
-    """Whether ``model`` holds classifiers trained with ``config``'s SVM and negatives."""
-    import json
-    from dataclasses import asdict
-
-    from perloc.learn.model import FORMAT_VERSION
-
-    try:
-        manifest = json.loads((model / "manifest.json").read_text())
-        done = manifest["parameters"]
-    except (OSError, ValueError, KeyError):
-        return False
-    if manifest.get("version") != FORMAT_VERSION:
-        return False  # a model of an older perloc: retrain
-    wanted = asdict(config)
-    return all(done.get(k) == wanted[k] for k in ("C1", "C2", "loss", "negatives", "pvalue_k",
-                                                  "use_positives"))
-
-
 def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
                     negative_radius: float = 40.0) -> Path:
     """Features, encodings, classifiers, evaluation and report; return the report path."""
@@ -104,7 +85,7 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
     from perloc.features.images import list_images
     from perloc.layout import FEATURES, MODELS
     from perloc.learn.negatives import NegativeConfig
-    from perloc.learn.train import TrainConfig, train
+    from perloc.learn.train import TrainConfig, training_step
 
     root, names = list_images(dataset)
     summary = extract_features(root, names, dataset / FEATURES)
@@ -116,15 +97,13 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
     # positives hurt here (BOW p-value recall@1 23.3 / 20.0 on the two query halves with
     # them, 31.7 / 26.7 without, on an earlier build of the city): half are other views of
     # the same panorama, the rest the same place in the other captures.
-    # experiments/demo_study.py measures all of this (README, "perloc demo").
+    # experiments/demo_study.py measures all of this (docs/demo.md).
     config = TrainConfig(negatives=NegativeConfig(radius=negative_radius, count=50),
                          pvalue_k=300, use_positives=False)
     for name in encodings:
         enc = encoding_step(dataset, name, queries_csv.parent / "queries", sample_images=600,
                             per_image=150, progress=True)
-        model = dataset / MODELS / enc.name
-        if not _trained_with(model, config):
-            train(enc, model, config)
+        model = training_step(enc, dataset / MODELS / enc.name, config)
         models.append(model)
         print(f"model:   {model}")
     out = dataset.parent / "evaluation"

@@ -25,7 +25,7 @@ The model, per photo (all of it seeded by the photo's name, so a photo is determ
    bled into a narrow halo (bloom around lamps and lit windows).
 6. sRGB encoding and a JPEG round trip at ``jpeg_quality``.
 
-The parameters and their sources are in the README's "A phone camera's night" section;
+The parameters and their sources are in docs/sim.md, "A phone camera's night";
 they were fixed before any dense method was measured on the new night, and the world is not
 tuned afterwards to favour a method.
 """

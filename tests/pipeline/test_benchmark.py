@@ -26,7 +26,7 @@ def test_settings_chosen_on_a_test_city_are_refused(tmp_path):
 def test_settings_of_an_earlier_run_are_used_or_refused_with_one_line(tmp_path, capsys):
     from pathlib import Path
 
-    shipped = Path(__file__).parents[2] / "benchmarks" / "settings" / "tuning100.json"
+    shipped = Path(__file__).parents[2] / "perloc" / "pipeline" / "tuning100.json"
     frozen = FrozenSettings.load(shipped)  # the file the README's test cities ran with
     assert frozen.tuning_seed == 100 and frozen.localize_encoding in frozen.per_encoding
     assert set(frozen.per_encoding) == set(BenchmarkConfig().encodings)
