@@ -8,8 +8,8 @@ target precision, as ``perloc localize`` decides. Reported per map: AUC-PR of th
 probability (with a bootstrap interval), ECE, the precision and share of answered queries
 at the threshold (Wilson interval of the precision), unknown places rejected.
 
-    python experiments/self_confidence.py MODEL QUERIES.csv --tuning TUNING.csv \\
-        [--unknown UNKNOWN.csv] [--photos 600 1000] [--workers 2] -o OUT
+    python experiments/self_confidence.py MODEL QUERIES.csv (--tuning TUNING.csv | --map
+        CONFIDENCE.json) [--unknown UNKNOWN.csv] [--photos 600 1000] [--workers 2] -o OUT
 """
 
 from __future__ import annotations
@@ -46,6 +46,26 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return c - h, c + h
 
 
+def radius_check(m, answers, errors: np.ndarray, right: np.ndarray) -> dict:
+    """Each answer's error radius under map ``m`` (its sigma times the map's scale for its
+    kind of answer): the share of right answers whose truth lies within it, and Spearman's
+    rank correlation of radius and error over all verified answers."""
+    from scipy.stats import spearmanr
+
+    from perloc.localize.localizer import GAUSSIAN_90
+
+    sigma = np.array([a.evidence.get("position_sigma", np.nan) for a in answers], float)
+    scale = np.array([(m.radius_scale.get(a.position_source) or GAUSSIAN_90)
+                      if a.position_source else np.nan for a in answers], float)
+    radius = sigma * scale
+    ok = np.isfinite(radius) & np.isfinite(errors)
+    good = ok & right
+    rho = spearmanr(radius[ok], errors[ok]).statistic if ok.sum() > 2 else float("nan")
+    return {"within_radius": float(np.mean(errors[good] <= radius[good])) if good.any()
+            else None, "right_with_radius": int(good.sum()), "radius_error_spearman": float(rho),
+            "median_radius_right": float(np.median(radius[good])) if good.any() else None}
+
+
 def scored(m, answers, right, precision: float) -> dict:
     X = np.array([evidence_vector(a.evidence) for a in answers])  # noqa: N806
     p = m.predict_proba(X)
@@ -60,11 +80,17 @@ def scored(m, answers, right, precision: float) -> dict:
             "right_answered": k / len(answers)}
 
 
+def _share(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f}%"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("model")
     ap.add_argument("queries")
-    ap.add_argument("--tuning", required=True, help="real tuning photos (CSV)")
+    ap.add_argument("--tuning", help="real tuning photos (CSV)")
+    ap.add_argument("--map", help="a map fitted on real tuning photos already (e.g. perloc "
+                                  "benchmark's confidence.json, fitted on its tuning city)")
     ap.add_argument("--unknown", help="photos of places not in the database (CSV)")
     ap.add_argument("--photos", type=int, nargs="+", default=[600])
     ap.add_argument("--seed", type=int, default=0)
@@ -72,6 +98,8 @@ def main() -> None:
     ap.add_argument("--precision", type=float, default=0.95)
     ap.add_argument("-o", "--output", required=True)
     args = ap.parse_args()
+    if not (args.tuning or args.map):
+        ap.error("give --tuning CSV or --map FILE (the map fitted on real tuning photos)")
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     loc = Localizer(args.model, LocalizeConfig(precision=args.precision), confidence=False)
@@ -79,7 +107,8 @@ def main() -> None:
     t = time.perf_counter()
     answers = localize_photos(loc, [r["path"] for r in rows], n_workers=args.workers,
                               progress=True)
-    right = position_errors(answers, rows) <= loc.config.correct_radius
+    errors = position_errors(answers, rows)
+    right = errors <= loc.config.correct_radius
     unknown = []
     if args.unknown:
         urows = read_query_table(args.unknown, positions=False)
@@ -90,9 +119,14 @@ def main() -> None:
               "localize_seconds": time.perf_counter() - t, "maps": {}}
     maps = {}
     t = time.perf_counter()
-    maps["real tuning photos"] = (fit_confidence(loc, args.tuning, n_workers=args.workers,
-                                                 progress=True, save=False),
-                                  time.perf_counter() - t)
+    if args.map:
+        from perloc.localize.confidence import ConfidenceMap
+
+        maps["real tuning photos (given map)"] = (ConfidenceMap.load(args.map), 0.0)
+    else:
+        maps["real tuning photos"] = (fit_confidence(loc, args.tuning, n_workers=args.workers,
+                                                     progress=True, save=False),
+                                      time.perf_counter() - t)
     for n in args.photos:
         t = time.perf_counter()
         folder = out / f"self_tuning_{n}"
@@ -105,6 +139,7 @@ def main() -> None:
     for label, (m, seconds) in maps.items():
         r = scored(m, answers, right, args.precision)
         r["fit_seconds"] = seconds
+        r["radius"] = radius_check(m, answers, errors, right)
         r["tuning_photos"] = m.fitted_on["count"]
         r["tuning_right"] = m.fitted_on["right"]
         if unknown:
@@ -117,8 +152,9 @@ def main() -> None:
              f"within {loc.config.correct_radius:g} m after verification; target precision "
              f"{args.precision:g}", "",
              "| map fitted on | tuning photos (right) | AUC-PR [95% CI] | ECE | answered | "
-             "precision [95% CI] | unknown rejected | fit time |",
-             "|---|---|---|---|---|---|---|---|"]
+             "precision [95% CI] | unknown rejected | right within radius | radius-error "
+             "rank corr. | fit time |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for label, r in result["maps"].items():
         prec = "-" if r["precision"] is None else (
             f"{100 * r['precision']:.1f} [{100 * r['precision_interval'][0]:.1f}, "
@@ -128,6 +164,9 @@ def main() -> None:
                      f"{r['auc_pr']:.3f} [{r['auc_pr_interval'][0]:.3f}, "
                      f"{r['auc_pr_interval'][1]:.3f}] | {r['ece']:.3f} | "
                      f"{100 * r['answered']:.1f}% | {prec} | {rej} | "
+                     f"{_share(r['radius']['within_radius'])} "
+                     f"({r['radius']['right_with_radius']}) | "
+                     f"{r['radius']['radius_error_spearman']:.2f} | "
                      f"{r['fit_seconds'] / 60:.1f} min |")
     atomic_write_text(out / "self_confidence.md", "\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -79,3 +79,15 @@ CHECK_FOLDER = "check"
 CHECK_RECORD = "check.json"
 BUILD_RECORD = "build.json"
 BUILD_PAGE = "build.html"
+
+# an export for VPR-methods-evaluation (perloc export --format vme)
+VME_DATABASE = "database"  # also VME's database_images_paths.txt beside it
+VME_QUERIES = "queries"  # ... and queries_images_paths.txt
+VME_DATABASE_NAMES = "perloc_database_names.txt"  # perloc's names in VME's order
+VME_QUERIES_NAMES = "perloc_queries_names.txt"
+VME_MANIFEST = "perloc_export.json"
+
+# an export for hloc (perloc export --format hloc)
+HLOC_FEATURES = "features.h5"
+HLOC_PAIRS = "pairs.txt"
+HLOC_IMAGES = "images"

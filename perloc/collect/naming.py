@@ -67,9 +67,10 @@ def _coord(value: float, left: int, right: int) -> str:
     return f"{float(value):0={left + right + 1}.{right}f}"
 
 
-def view_file_name(lat: float, lng: float, pano_id: str, tile_num: int, heading: float,
-                   pitch: float, roll: float | None = None, height: float | None = None,
-                   timestamp: str = "", note: str = "", extension: str = ".jpg") -> str:
+def view_file_name(lat: float, lng: float, pano_id: str, tile_num: int,
+                   heading: float | None, pitch: float | None, roll: float | None = None,
+                   height: float | None = None, timestamp: str = "", note: str = "",
+                   extension: str = ".jpg") -> str:
     utm = to_utm(lat, lng)
 
     def deg(v: float | None) -> str:
@@ -77,7 +78,7 @@ def view_file_name(lat: float, lng: float, pano_id: str, tile_num: int, heading:
 
     return (f"@{_coord(utm.easting, 7, 2)}@{_coord(utm.northing, 7, 2)}@{utm.zone:02d}"
             f"@{utm.letter}@{_coord(lat, 3, 5)}@{_coord(lng, 4, 5)}@{pano_id}@{tile_num:02d}"
-            f"@{deg(heading % 360.0)}@{deg(pitch)}@{deg(roll)}"
+            f"@{deg(None if heading is None else heading % 360.0)}@{deg(pitch)}@{deg(roll)}"
             f"@{'' if height is None else f'{height:.2f}'}@{timestamp}@{note}@{extension}")
 
 

@@ -164,19 +164,19 @@ def run_build(config: BuildConfig, out: str | Path, progress: bool = True) -> di
     name, training = _training(config)  # a wrong settings file is said before any crawl
     dataset = out / DATASET
     record: dict = {"format": "perloc-build", "version": 1, "encoding": name,
-                    "dataset": DATASET, "steps": {}}
+                    "dataset": DATASET, "steps": []}
 
     def step(label: str, what):
         t0 = time.perf_counter()
         if progress:
             print(f"[{STEPS.index(label) + 1}/{len(STEPS)}] {label}", flush=True)
         result = what()
-        record["steps"][label] = {"seconds": round(time.perf_counter() - t0, 1)}
+        record["steps"].append({"step": label, "seconds": round(time.perf_counter() - t0, 1)})
         return result
 
     with writing(out, "perloc build"):
         summary = step("collect", lambda: collect_step(config, dataset))
-        record["steps"]["collect"]["summary"] = str(summary)
+        record["steps"][0]["summary"] = str(summary)
         if not (dataset / VIEWS_TABLE).is_file():
             raise BuildError(f"{out}: the crawl found no panoramas in the area ({summary})")
 
@@ -218,7 +218,7 @@ def summary_text(record: dict, out: Path) -> str:
     """The lines ``perloc build`` prints at the end."""
     c = record["check"]
     precision = "-" if c["precision"] is None else f"{100 * c['precision']:.1f}%"
-    times = ", ".join(f"{k} {v['seconds']:.0f} s" for k, v in record["steps"].items())
+    times = ", ".join(f"{s['step']} {s['seconds']:.0f} s" for s in record["steps"])
     sizes = record["sizes"]
     return "\n".join([
         f"built:   {out / record['model']}  ({record['encoding']}; dataset "
@@ -240,8 +240,8 @@ def build_html(record: dict) -> str:
     from perloc.evaluate.report import page_html
 
     c = record["check"]
-    rows = "".join(f"<tr><td>{escape(k)}</td><td>{v['seconds']:.1f}</td></tr>"
-                   for k, v in record["steps"].items())
+    rows = "".join(f"<tr><td>{escape(s['step'])}</td><td>{s['seconds']:.1f}</td></tr>"
+                   for s in record["steps"])
     sizes = "".join(f"<tr><td>{escape(k)}</td><td>{_mb(v)}</td></tr>"
                     for k, v in record["sizes"].items())
     precision = "-" if c["precision"] is None else f"{100 * c['precision']:.1f}%"

@@ -63,8 +63,8 @@ def test_build_killed_in_every_step_resumes_to_the_same_model(tiny_server, tmp_p
     assert main(args) == 0
     printed = capsys.readouterr().out
     record = json.loads((out / BUILD_RECORD).read_text())
-    assert list(record["steps"]) == ["collect", "features", "encode", "train", "confidence",
-                                     "check"]
+    assert [s["step"] for s in record["steps"]] == ["collect", "features", "encode", "train",
+                                                    "confidence", "check"]
     assert f"perloc serve {out / record['model']}" in printed
     check = record["check"]
     assert check["photos"] == 12 and 0 <= check["right"] <= 1 and 0 <= check["ece"] <= 1
@@ -76,7 +76,7 @@ def test_build_killed_in_every_step_resumes_to_the_same_model(tiny_server, tmp_p
     steps = [exists(data / "crawl_state.sqlite"), glob(data, "features.h5*"),
              exists(data / "encodings"), exists(data / "models" / "fv128"),
              exists(data / "models" / "fv128" / "self_tuning"), exists(out / "check")]
-    seconds = [max(record["steps"][s]["seconds"], 1.0) for s in record["steps"]]
+    seconds = [max(s["seconds"], 1.0) for s in record["steps"]]
     codes = interrupt(args, [(signal.SIGKILL if i % 2 == 0 else signal.SIGINT, ready, 0.8 * s)
                              for i, (ready, s) in enumerate(zip(steps, seconds, strict=True))],
                       random.Random(25), timeout=900)

@@ -1,0 +1,170 @@
+"""What the commands share: argument types, option groups, the one-line usage error."""
+
+from __future__ import annotations
+
+import argparse
+
+from perloc.errors import PerlocError
+
+
+class UsageError(PerlocError):
+    """Bad command-line arguments."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse, but errors are one line (no usage dump) with exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def parse_floats(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.replace(" ", "").split(",") if x]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"not a comma-separated list of numbers: {text!r}"
+        ) from None
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"size must be WIDTHxHEIGHT, e.g. 1024x768: {text!r}"
+        ) from None
+    if w <= 0 or h <= 0 or w > 16384 or h > 16384:
+        raise argparse.ArgumentTypeError(f"size {text!r}: sides must be in 1..16384")
+    return w, h
+
+
+def parse_yaws(text: str) -> int | tuple[float, ...]:
+    if "," not in text and text.strip().isdigit():
+        if int(text) < 1:
+            raise argparse.ArgumentTypeError(f"{text!r}: need at least one yaw")
+        return int(text)
+    return tuple(parse_floats(text))
+
+
+def parse_blocks(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"blocks must be WxH, e.g. 3x3: {text!r}") from None
+    if not (1 <= w <= 50 and 1 <= h <= 50):
+        raise argparse.ArgumentTypeError(f"blocks {text!r}: each side must be in 1..50")
+    return w, h
+
+
+def area_of(args: argparse.Namespace):
+    from perloc.collect.area import Box, Circle, Polygon
+
+    given = [a for a in (args.circle, args.box, args.polygon) if a is not None]
+    if len(given) > 1:
+        raise UsageError("give one area of interest: --circle, --box or --polygon")
+    if args.circle is not None:
+        if len(args.circle) != 3:
+            raise UsageError(f"--circle {args.circle}: expected LAT,LNG,RADIUS_M")
+        return Circle(*args.circle)
+    if args.box is not None:
+        if len(args.box) != 4:
+            raise UsageError(f"--box {args.box}: expected SOUTH,WEST,NORTH,EAST")
+        return Box(*args.box)
+    if args.polygon is not None:
+        return Polygon.from_geojson(args.polygon)
+    return None
+
+
+def add_area_options(p) -> None:
+    p.add_argument("--circle", type=parse_floats, metavar="LAT,LNG,RADIUS_M")
+    p.add_argument("--box", type=parse_floats, metavar="SOUTH,WEST,NORTH,EAST")
+    p.add_argument("--polygon", metavar="GEOJSON", help="area of interest as a GeoJSON file")
+
+
+def client_config_of(args: argparse.Namespace):
+    from perloc.collect.client import ClientConfig
+
+    kw = {"max_requests": args.max_requests, "timeout": args.timeout, "retries": args.retries,
+          "max_pause": args.max_pause}
+    if args.max_rate is not None:
+        kw["max_rate"] = args.max_rate or None  # 0: no cap
+    if args.user_agent:
+        kw["user_agent"] = args.user_agent
+    return ClientConfig.for_base(args.base, **kw) if args.base else ClientConfig(**kw)
+
+
+def add_client_options(p) -> None:
+    """How perloc talks to the service (collect and build)."""
+    p.add_argument("--max-requests", type=int, default=16, help="HTTP requests in flight")
+    p.add_argument("--max-rate", type=float,
+                   help="requests per second at most (default 5 against a remote service, "
+                        "no cap on loopback; 0: no cap; raise it at your own risk)")
+    p.add_argument("--max-pause", type=float, default=600.0,
+                   help="seconds a block (403, captcha, consent page) may last before the "
+                        "crawl stops with its queue kept (default 600)")
+    p.add_argument("--user-agent", help="the User-Agent header (default: perloc's own, in "
+                                        "the 'compatible' form)")
+    p.add_argument("--timeout", type=float, default=20.0)
+    p.add_argument("--retries", type=int, default=8)
+    p.add_argument("--base", metavar="URL",
+                   help="one base URL for every endpoint (e.g. perloc sim serve)")
+
+
+def views_of(args: argparse.Namespace):
+    from perloc.collect.dataset import ViewConfig
+
+    yaws = args.yaws if args.yaws is not None else 12
+    if not 0 < args.fov < 180:
+        raise UsageError(f"--fov {args.fov}: must be in (0, 180)")
+    return ViewConfig(yaws=yaws, pitches=tuple(args.pitches or (4.0, 28.0)), fov=args.fov,
+                      size=args.size, depth=args.depth, depth_dtype=args.depth_dtype,
+                      enabled=not args.no_views)
+
+
+def localizer_of(args: argparse.Namespace, confidence: bool | None = None):
+    from perloc.features.matching import MatchConfig
+    from perloc.localize.localizer import LocalizeConfig, Localizer
+    from perloc.localize.pose import PoseConfig
+
+    config = LocalizeConfig(shortlist=args.shortlist, calibration=args.calibration,
+                            precision=getattr(args, "precision", 0.95),
+                            match=MatchConfig(ratio=args.ratio),
+                            dense_candidates=getattr(args, "dense_candidates", 0),
+                            pose=PoseConfig(fov=args.fov)).validate()
+    return Localizer(args.model, config, dataset=args.dataset, confidence=confidence)
+
+
+def add_localize_options(p) -> None:
+    p.add_argument("--shortlist", type=int, default=50, metavar="K",
+                   help="database views verified (default 50)")
+    p.add_argument("--calibration", choices=calibration_names(),
+                   help="the shortlist's calibration (default: the model's)")
+    p.add_argument("--fov", type=float, metavar="DEG",
+                   help="the photos' horizontal field of view (default: estimated)")
+    p.add_argument("--ratio", type=float, default=0.85, help="Lowe's ratio test (default 0.85)")
+    p.add_argument("--dense-candidates", type=int, default=0, metavar="N",
+                   help="also verify the first N shortlisted views with dense grid matches "
+                        "(default 0; measured no better on the synthetic city)")
+    p.add_argument("--dataset", help="the dataset with the features and depth (default: the "
+                                     "model's own)")
+    p.add_argument("--workers", type=int, default=0,
+                   help="Dask worker processes (default 0: in this process)")
+
+
+def calibration_names() -> list[str]:
+    from perloc.learn.calibration import CALIBRATIONS
+
+    return list(CALIBRATIONS)
+
+
+def loss_names() -> list[str]:
+    from perloc.learn.svm import LOSSES
+
+    return list(LOSSES)
+
+
+def encoder_names() -> list[str]:
+    from perloc.features.encoders import ENCODERS
+
+    return list(ENCODERS)

@@ -1,0 +1,102 @@
+"""`perloc features` and `perloc encode`."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from perloc.cli.common import (
+    UsageError,
+    encoder_names,
+)
+
+
+def add_features(sub) -> None:
+    p = sub.add_parser("features", help="extract rootSIFT features of a dataset's images")
+    p.add_argument("dataset", help="a perloc dataset, or a folder of images")
+    p.add_argument("--csv", help="list of images (column 'file') instead of all in the folder")
+    p.add_argument("-o", "--output", help="HDF5 file (default DATASET/features.h5)")
+    p.add_argument("--max-side", type=int, default=1024)
+    p.add_argument("--max-keypoints", type=int, default=3000)
+    p.add_argument("--dense", action="store_true", help="dense SIFT on a grid")
+    p.add_argument("--dense-step", type=int, default=4)
+    p.add_argument("--upscale-small", type=int, default=0,
+                   help="upscale images whose longer side is below this")
+    p.add_argument("--raw", action="store_true", help="plain SIFT instead of rootSIFT")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler")
+    p.add_argument("--workers", type=int, help="local Dask workers (default: cores)")
+    p.set_defaults(func=_cmd_features)
+
+
+def _cmd_features(args: argparse.Namespace) -> int:
+    from perloc.features.extract import extract_features
+    from perloc.features.images import list_images
+    from perloc.features.sift import SiftConfig
+    from perloc.layout import FEATURES
+
+    root, names = list_images(args.dataset, args.csv)
+    config = SiftConfig(root=not args.raw, max_side=args.max_side,
+                        max_keypoints=args.max_keypoints, dense=args.dense,
+                        dense_step=args.dense_step, upscale_small=args.upscale_small)
+    out = Path(args.output) if args.output else Path(args.dataset) / FEATURES
+    print(extract_features(root, names, out, config, scheduler=args.scheduler,
+                           n_workers=args.workers))
+    return 0
+
+
+def add_encode(sub) -> None:
+    p = sub.add_parser("encode", help="fit BOW, Fisher vectors or DenseVLAD and encode images")
+    p.add_argument("dataset")
+    p.add_argument("--method", default="bow",
+                   help=f"one of {', '.join(k for k in encoder_names() if k != 'import')}, or a "
+                        "preset: bow100k, fv128, ...")
+    p.add_argument("--words", type=int, help="vocabulary size for bow")
+    p.add_argument("--dim", type=int, help="final dimension for fv, densevlad, densefv")
+    p.add_argument("--sample-images", type=int, default=5000,
+                   help="database images whose descriptors train the models")
+    p.add_argument("--queries", metavar="FOLDER",
+                   help="encode query images with the model (with --import: the query "
+                        "images FILE describes)")
+    p.add_argument("--import", dest="import_file", metavar="FILE",
+                   help="global descriptors from elsewhere (.npy with --names, or .h5)")
+    p.add_argument("--names", metavar="FILE", help="image names of an imported .npy")
+    p.add_argument("--name", help="name of the imported encoding")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="an existing Dask scheduler (densevlad, densefv: they read pixels)")
+    p.add_argument("--workers", type=int,
+                   help="local Dask workers of densevlad, densefv (default: cores; 0: none)")
+    p.set_defaults(func=_cmd_encode)
+
+
+def _cmd_encode(args: argparse.Namespace) -> int:
+    from perloc.features.encode import (
+        encode_dataset,
+        encode_queries,
+        import_descriptors,
+        import_query_descriptors,
+    )
+    from perloc.features.encoders import parse_method
+    from perloc.features.encoding import Encoding
+
+    if args.import_file and args.queries:
+        encoding = Encoding.of(args.dataset, args.name or "imported")
+        out = import_query_descriptors(encoding, args.queries, args.import_file, args.names)
+        print(f"imported query descriptors -> {out}")
+        return 0
+    if args.import_file:
+        out = import_descriptors(args.dataset, args.import_file, args.names,
+                                 name=args.name or "imported")
+        print(f"imported descriptors -> {out}")
+        return 0
+    method = parse_method(args.method, args.words, args.dim)
+    encoding = Encoding.of(args.dataset, method.name)
+    if args.queries:
+        if not encoding.exists:
+            raise UsageError(f"{encoding.folder}: no fitted {method.name}; encode the dataset "
+                             "first")
+        print(f"queries -> {encode_queries(encoding, args.queries)}")
+        return 0
+    out = encode_dataset(args.dataset, method, sample_images=args.sample_images,
+                         scheduler=args.scheduler, n_workers=args.workers)
+    print(f"{method.name} -> {out}")
+    return 0

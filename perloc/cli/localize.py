@@ -1,0 +1,86 @@
+"""`perloc localize` and `perloc fit-confidence`."""
+
+from __future__ import annotations
+
+import argparse
+
+from perloc.cli.common import (
+    add_localize_options,
+    localizer_of,
+)
+
+
+def add_localize(sub) -> None:
+    p = sub.add_parser("localize", help="where photos were taken, their heading, and how sure")
+    p.add_argument("model", help="a model folder from 'perloc train'")
+    p.add_argument("photos", nargs="+", metavar="PHOTO")
+    p.add_argument("--precision", type=float, default=0.95,
+                   help="answers below the probability threshold of this precision are "
+                        "'unknown' (default 0.95)")
+    p.add_argument("--json", action="store_true", help="the full evidence as JSON")
+    p.add_argument("--near", metavar="LAT,LNG,RADIUS_M",
+                   help="a position prior (e.g. the phone's GPS fix and its accuracy): only "
+                        "database views within it are shortlisted, and an answer outside it "
+                        "is 'unknown'")
+    add_localize_options(p)
+    p.set_defaults(func=_cmd_localize)
+
+
+def _cmd_localize(args: argparse.Namespace) -> int:
+    import json
+
+    from perloc.localize.batch import localize_photos, read_photo
+
+    for photo in args.photos:  # every photo readable before the model is loaded
+        read_photo(photo)
+    from perloc.localize.localizer import Prior
+
+    near = Prior.parse(args.near) if args.near else None
+    answers = localize_photos(localizer_of(args), args.photos, n_workers=args.workers,
+                              progress=len(args.photos) > 1 and not args.json, near=near)
+    if args.json:
+        print(json.dumps([a.to_json() for a in answers], indent=1))
+    else:
+        for a in answers:
+            print(a.line())
+    return 0
+
+
+def add_fit_confidence(sub) -> None:
+    p = sub.add_parser("fit-confidence",
+                       help="fit the localization probability on tuning photos: cut from the "
+                            "dataset's own panoramas, or given as a CSV",
+                       epilog="examples:\n  perloc fit-confidence demo_output/dataset/models/"
+                              "fv128\n  perloc fit-confidence MODEL tuning.csv --workers 2",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("model", help="a model folder from 'perloc train'")
+    p.add_argument("queries", nargs="?",
+                   help="tuning photos of known position: CSV with file, lat, lng (default: "
+                        "photos cut from the model's dataset, each localized without its own "
+                        "panorama's views)")
+    p.add_argument("--photos", type=int, default=600,
+                   help="how many tuning photos to cut when no CSV is given (default 600)")
+    p.add_argument("--seed", type=int, default=0, help="their random seed (default 0)")
+    add_localize_options(p)
+    p.set_defaults(func=_cmd_fit_confidence)
+
+
+def _cmd_fit_confidence(args: argparse.Namespace) -> int:
+    from perloc.localize.batch import fit_confidence
+    from perloc.localize.confidence import CONFIDENCE_FILE
+
+    loc = localizer_of(args, confidence=False)  # the stored map is what this replaces
+    if args.queries is None:
+        from perloc.localize.self_tuning import SelfTuningConfig, fit_self_confidence
+
+        m = fit_self_confidence(loc, SelfTuningConfig(photos=args.photos, seed=args.seed),
+                                n_workers=args.workers, progress=True)
+        what = "tuning photos cut from the dataset's own panoramas"
+    else:
+        m = fit_confidence(loc, args.queries, n_workers=args.workers, progress=True)
+        what = "queries"
+    t = m.threshold(0.95)
+    print(f"confidence map fitted on {m.fitted_on['count']} {what} "
+          f"({m.fitted_on['right']} answered within {m.fitted_on['correct_radius']:g} m); "
+          f"threshold for precision 0.95: {t:.3f} -> {loc.model.folder / CONFIDENCE_FILE}")
+    return 0
