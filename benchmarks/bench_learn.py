@@ -204,7 +204,7 @@ def bench_train(sizes: list[int], rng) -> None:
         total = time.perf_counter() - t0
         import json
 
-        t = json.loads((out / "manifest.json").read_text())["timings_s"]
+        t = json.loads((out / "timings.json").read_text())["timings_s"]
         print(f"train FV128 N={n}, 2 workers: total {total:.1f} s (bar 300 s at 25k): negatives "
               f"{t['negatives']:.1f} s, SVMs {t['svm']:.1f} s, p-value {t['pvalue']:.1f} s")
         if n == max(sizes):

@@ -11,7 +11,7 @@
         pixels.parts/             a dense encoding's raw vectors while it runs (then deleted)
         queries/                  the same matrix, names and manifest for query photos
       models/<name>/              ``perloc train`` (:mod:`perloc.learn.model`)
-        manifest.json  biases.npy  norms.npy  classifiers.npy | coefficients.npz
+        manifest.json  timings.json  biases.npy  norms.npy  classifiers.npy | coefficients.npz
         pvalue.npz  negatives.npy  positives.npz  positions.npy  latlng.npy
         confidence.json           ``perloc fit-confidence`` (:mod:`perloc.localize.confidence`)
         self_tuning/              its tuning photos cut from the dataset's panoramas when no
@@ -62,6 +62,7 @@ POSITIVES = "positives.npz"
 MODEL_ENCODING = "encoding"  # the encoding's essentials inside a model folder
 POSITIONS = "positions.npy"  # metric positions of the database images
 LATLNG = "latlng.npy"  # their lat/lng where known (NaN elsewhere)
+TRAIN_TIMINGS = "timings.json"  # each training stage's wall time (not in the manifest)
 SELF_TUNING = "self_tuning"  # fit-confidence's own tuning photos
 CONFIDENCE_FILE = "confidence.json"  # a model's confidence map; the benchmark's, fitted on
 #                                      its tuning city, in its output folder

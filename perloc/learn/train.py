@@ -45,6 +45,7 @@ from perloc.layout import (
     NEGATIVES,
     NORMS,
     POSITIVES,
+    TRAIN_TIMINGS,
 )
 from perloc.learn.calibration import CALIBRATIONS
 from perloc.learn.database import Database, load_database
@@ -402,12 +403,15 @@ def train(encoding: str | Path | Encoding, out: str | Path | None = None,
             "encoding": {"path": relative_path(db.encoding.folder, out), "checksum": db.checksum,
                          "kind": db.kind, "images": len(db),
                          "dimension": int(db.matrix.shape[1])},
-            "files": checksums(out, files), "timings_s": timings,
+            "files": checksums(out, files),
             "bytes_per_image": storage / max(len(db), 1),
             "negatives": {"fewest": int((negatives >= 0).sum(axis=1).min()),
                           "images_with_fewer": int((negatives[:, -1] < 0).sum())},
             "positives": graph, "tuning": tuning,
         }
+        # wall times apart from the manifest, whose digest is the model's identity (a
+        # confidence map records it): the same training gives the same manifest bytes
+        atomic_write_json(out / TRAIN_TIMINGS, {"timings_s": timings})
         atomic_write_json(out / MANIFEST, manifest)
         return out
 

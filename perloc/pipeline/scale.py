@@ -33,7 +33,7 @@ import numpy as np
 from perloc.collect.dataset import ViewConfig
 from perloc.errors import PerlocError
 from perloc.io import atomic_write_json, atomic_write_text
-from perloc.layout import FEATURES, MODELS
+from perloc.layout import FEATURES, MANIFEST, MODELS, TRAIN_TIMINGS
 from perloc.locks import writing
 
 STAGES_FILE = "stages.json"
@@ -254,8 +254,9 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
                 model = train(dataset / "encodings" / name, dataset / MODELS / name, cfg,
                               scheduler=config.scheduler, n_workers=config.workers,
                               progress=progress)
-                manifest = json.loads((model / "manifest.json").read_text())
-                return {"timings": manifest.get("timings_s", {}),
+                manifest = json.loads((model / MANIFEST).read_text())
+                timings = json.loads((model / TRAIN_TIMINGS).read_text())["timings_s"]
+                return {"timings": timings,
                         "negative_radius": cfg.negatives.radius,
                         "negatives": manifest.get("negatives")}
             return work

@@ -16,7 +16,8 @@ from tests.learn.conftest import SMALL_TRAIN
 
 def _manifest(model):
     manifest = json.loads((model / "manifest.json").read_text())
-    manifest.pop("timings_s")  # wall times: the one thing that differs between runs
+    assert "timings_s" not in manifest  # wall times, the one thing that differs between runs,
+    #                                     are in timings.json
     return manifest
 
 
@@ -39,7 +40,7 @@ def test_train_killed_in_every_step_resumes_to_the_same_model(city_dataset, tmp_
     codes = interrupt([*args, "-o", str(model)], kills, random.Random(13))
     assert codes.count(0) <= 1, codes
     assert main([*args, "-o", str(model)]) == 0
-    skip = ["manifest.json"]
+    skip = ["timings.json"]  # the wall times; the manifest is compared byte for byte
     assert digest(model, skip) == digest(reference, skip)
     assert _manifest(model) == _manifest(reference)
     assert not leftovers(model)

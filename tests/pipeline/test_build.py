@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from perloc.cli import main
-from perloc.layout import BUILD_PAGE, BUILD_RECORD, FEATURES
+from perloc.layout import BUILD_PAGE, BUILD_RECORD, FEATURES, TRAIN_TIMINGS
 from perloc.sim.build import build_city
 from perloc.sim.city import CityConfig
 from perloc.sim.server import StreetViewServer
@@ -24,7 +24,7 @@ from tests.interrupt import ENV, digest, exists, glob, interrupt, leftovers
 
 # what differs between two builds by design: timings, the crawl's own state (timestamps)
 # and the HDF5 container's layout (its contents are compared instead)
-TIMED = [BUILD_RECORD, BUILD_PAGE, "crawl_state.sqlite", FEATURES]
+TIMED = [BUILD_RECORD, BUILD_PAGE, TRAIN_TIMINGS, "crawl_state.sqlite", FEATURES]
 
 
 def _same_features(a, b) -> bool:
