@@ -147,6 +147,18 @@ class Support:
     lng: float
 
 
+@dataclass(frozen=True)
+class _Fix:
+    """An answer's position (UTM metres), direction and where they came from."""
+
+    east: float
+    north: float
+    heading: float
+    pitch: float
+    focal: float | None
+    source: str  # "pose" or "view"
+
+
 @dataclass
 class Localization:
     """The answer for one photo: a position and heading with a probability, or unknown."""
@@ -459,90 +471,109 @@ class Localizer:
 
     def _answer(self, photo: str, cands: list[_Candidate], scores: np.ndarray,
                 origin: tuple[float, float, float], size: tuple[int, int]) -> Localization:
-        cfg = self.config
-        order = sorted(cands, key=lambda c: (-c.n_inliers, c.rank))
-        verified = [c for c in order if c.n_inliers >= cfg.pose.min_inliers]
+        """The answer from the verified shortlist, in steps: the verified views grouped
+        into places, the best place by its pooled pose, its position and heading, the
+        evidence, then the decision."""
+        min_inliers = self.config.pose.min_inliers
+        verified = sorted((c for c in cands if c.n_inliers >= min_inliers),
+                          key=lambda c: (-c.n_inliers, c.rank))
         # the verified views by support, then the others in the shortlist's order (a few
         # inliers below the threshold are noise, not evidence to re-rank by)
-        unverified = [c.index for c in cands if c.n_inliers < cfg.pose.min_inliers]
-        ranking = [c.index for c in verified] + unverified
-        pos = self.positions
+        unverified = [c.index for c in cands if c.n_inliers < min_inliers]
         evidence = dict.fromkeys(("pose_inliers", "best_inliers", "other_place_inliers",
                                   "supporting_views", "best_score"), 0.0)
         evidence["top_score"] = float(scores[0])
         evidence["second_score"] = float(scores[1]) if len(scores) > 1 else float("nan")
         shortlist = [c.index for c in cands]
         if not verified:
-            answer = Localization(photo, UNKNOWN, "no shortlisted view verified "
-                                  f"(at least {cfg.pose.min_inliers} inliers)",
-                                  ranking=ranking, shortlist=shortlist)
-            centre = pos[cands[0].index]
-            evidence.update(self._spread(cands, centre))
-            answer.evidence = evidence
-            return self._decide(answer)
-        # places: verified views grouped around the best-verified view not yet grouped
+            evidence.update(self._spread(cands, self.positions[cands[0].index]))
+            return self._decide(Localization(
+                photo, UNKNOWN, f"no shortlisted view verified (at least {min_inliers} "
+                "inliers)", ranking=[c.index for c in verified] + unverified,
+                shortlist=shortlist, evidence=evidence))
+        place, pose, second_place = self._best_place(self._places(verified), size)
+        best = place[0]
+        others = [c for c in verified if c not in place]
+        fix = self._position(best, pose, origin)
+        group = place[: self.config.pooled_views]
+        far = max((c.n_inliers for c in others), default=0)
+        evidence.update({
+            "pose_inliers": float(pose.n_inliers if pose is not None else 0),
+            "best_inliers": float(best.n_inliers),
+            "other_place_inliers": float(max(second_place, far)),
+            "supporting_views": float(len(place)),
+            "best_score": float(best.score),
+        })
+        centre = np.array([fix.east, fix.north])
+        evidence.update(self._spread(cands, centre))
+        sigma = self._position_sigma(fix.source, pose, group, centre)
+        evidence["position_sigma"] = sigma
+        scale = self.confidence.radius_scale.get(fix.source) if self.confidence is not None \
+            else None
+        lat, lng = self._latlng_of(fix.east, fix.north)
+        reason = (f"pose from {int(evidence['pose_inliers'])} inliers of {len(group)} views"
+                  if fix.source == "pose" else
+                  "position of the best-verified view" + ("" if self.has_depth else
+                                                          " (the dataset has no depth)"))
+        answer = Localization(
+            photo=photo, verdict=KNOWN, reason=reason, lat=lat, lng=lng,
+            heading=float(fix.heading), pitch=float(fix.pitch),
+            error_radius=float((scale or GAUSSIAN_90) * sigma), position_source=fix.source,
+            best_view=best.name, focal=fix.focal, east=fix.east, north=fix.north,
+            evidence=evidence,
+            supports=[Support(c.name, c.rank, c.score, c.matches, c.n_inliers,
+                              float(self.latlng[c.index, 0]), float(self.latlng[c.index, 1]))
+                      for c in verified],
+            ranking=[c.index for c in place] + [c.index for c in others] + unverified,
+            shortlist=shortlist,
+            inlier_query_xy=best.query_xy[best.inliers].tolist(),
+            inlier_database_xy=best.database_xy[best.inliers].tolist())
+        return self._decide(answer)
+
+    def _places(self, verified: list[_Candidate]) -> list[list[_Candidate]]:
+        """The verified views grouped around the best-verified view not yet grouped."""
+        pos = self.positions
         places: list[list[_Candidate]] = []
         for c in verified:
             for place in places:
-                if np.hypot(*(pos[c.index] - pos[place[0].index])) <= cfg.place_radius:
+                if np.hypot(*(pos[c.index] - pos[place[0].index])) <= self.config.place_radius:
                     place.append(c)
                     break
             else:
                 places.append([c])
-        # the best few places each get a pooled pose; the one with most pose inliers wins
+        return places
+
+    def _best_place(self, places: list[list[_Candidate]], size: tuple[int, int]
+                    ) -> tuple[list[_Candidate], Pose | None, int]:
+        """The best few places each get a pooled pose; the one with most pose inliers wins
+        (then most view inliers). That place, its pose, and the runner-up's pose inliers."""
         scored = []
-        for place in places[: cfg.places]:
-            pose = self._place_pose(place[: cfg.pooled_views], size)
+        for place in places[: self.config.places]:
+            pose = self._place_pose(place[: self.config.pooled_views], size)
             support = pose.n_inliers if pose is not None else 0
             scored.append((support, sum(c.n_inliers for c in place), place, pose))
         scored.sort(key=lambda t: (-t[0], -t[1]))
         _, _, place, pose = scored[0]
-        best = place[0]
-        others = [c for c in verified if c not in place]
-        ranking = ([c.index for c in place] + [c.index for c in verified if c not in place]
-                   + unverified)
-        east, north = (float(v) for v in pos[best.index])
+        return place, pose, (scored[1][0] if len(scored) > 1 else 0)
+
+    def _position(self, best: _Candidate, pose: Pose | None,
+                  origin: tuple[float, float, float]) -> _Fix:
+        """Where the photo was taken and which way it faced: the pose, unless there is none
+        or it lies far from the views that support it (a wrong solution); else the best
+        view's own position and direction."""
+        east, north = (float(v) for v in self.positions[best.index])
         placement = self.geometry.placement(best.name) if self.geometry is not None else None
-        heading = placement.view.yaw if placement is not None else float("nan")
-        pitch = placement.view.pitch if placement is not None else float("nan")
-        source, focal = "view", None
-        if pose is not None:
-            c = pose.centre
-            # a pose far from the views that support it is a wrong solution: keep the view
-            if np.hypot(c[0] + origin[0] - east, c[1] + origin[1] - north) <= 2 * cfg.place_radius:
-                east, north = float(c[0] + origin[0]), float(c[1] + origin[1])
-                heading, pitch, focal, source = pose.heading, pose.pitch, pose.focal, "pose"
-        group = place[: cfg.pooled_views]
-        near = place
-        far = [max(others, key=lambda c: c.n_inliers)] if others else []
-        second_place = scored[1][0] if len(scored) > 1 else 0
-        lat, lng = self._latlng_of(east, north)
-        evidence.update({
-            "pose_inliers": float(pose.n_inliers if pose is not None else 0),
-            "best_inliers": float(best.n_inliers),
-            "other_place_inliers": float(max(second_place, far[0].n_inliers if far else 0)),
-            "supporting_views": float(len(near)),
-            "best_score": float(best.score),
-        })
-        evidence.update(self._spread(cands, np.array([east, north])))
-        supports = [Support(c.name, c.rank, c.score, c.matches, c.n_inliers,
-                            float(self.latlng[c.index, 0]), float(self.latlng[c.index, 1]))
-                    for c in verified]
-        reason = (f"pose from {int(evidence['pose_inliers'])} inliers of {len(group)} views"
-                  if source == "pose" else
-                  "position of the best-verified view" + ("" if self.has_depth else
-                                                          " (the dataset has no depth)"))
-        sigma = self._position_sigma(source, pose, group, np.array([east, north]))
-        evidence["position_sigma"] = sigma
-        scale = self.confidence.radius_scale.get(source) if self.confidence is not None \
-            else None
-        radius = (scale or GAUSSIAN_90) * sigma
-        answer = Localization(photo, KNOWN, reason, lat, lng, float(heading), float(pitch),
-                              float(radius), None, source, best.name, focal, east, north,
-                              evidence, supports, ranking, shortlist,
-                              inlier_query_xy=best.query_xy[best.inliers].tolist(),
-                              inlier_database_xy=best.database_xy[best.inliers].tolist())
-        return self._decide(answer)
+        view = _Fix(east, north, placement.view.yaw if placement is not None else float("nan"),
+                    placement.view.pitch if placement is not None else float("nan"), None,
+                    "view")
+        if pose is None:
+            return view
+        c = pose.centre
+        if np.hypot(c[0] + origin[0] - east, c[1] + origin[1] - north) > \
+                2 * self.config.place_radius:
+            return view
+        return _Fix(float(c[0] + origin[0]), float(c[1] + origin[1]), pose.heading, pose.pitch,
+                    pose.focal, "pose")
 
     def _place_pose(self, group: list[_Candidate], size: tuple[int, int]) -> Pose | None:
         """One pose from the verified matches of a place's views (None without depth)."""
