@@ -21,11 +21,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from perloc.collect.naming import to_utm
 from perloc.features.dense import DenseConfig, dense_sift
 from perloc.features.matching import MatchConfig, fundamental_inliers, match_descriptors
 from perloc.features.sift import SiftConfig, extract
 from perloc.features.store import FeatureStore
+from perloc.geo.naming import to_utm
 
 
 def pair_views(dataset: Path, queries: Path, radius: float = 15.0, max_yaw: float = 30.0):

@@ -21,11 +21,11 @@ import numpy as np
 import scipy.sparse as sp
 from tqdm import tqdm
 
-from perloc.collect.naming import to_utm
-from perloc.collect.positions import image_positions
 from perloc.evaluate.stats import compare, recall_intervals
 from perloc.features.encoding import Encoding
 from perloc.features.images import list_images
+from perloc.geo.naming import to_utm
+from perloc.geo.positions import image_positions
 
 
 def scores_of(folder: Path, images: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

@@ -9,7 +9,7 @@
       panoramas/<id>.jpg      stitched equirectangular image
       panoramas/<id>_depth.npz  decoded depth model: labels (uint8 HxW), planes (float32 Nx4)
       views/@...@.jpg         perspective cut-outs, named by the @UTM@ convention
-                              (perloc.collect.naming); with depth, @...@depth@.npy
+                              (perloc.geo.naming); with depth, @...@depth@.npy
       crawl_state.sqlite      the crawler's state (not part of the dataset)
 
 Tables are sorted by pano id (and view index), so two crawls of the same
@@ -29,8 +29,9 @@ import numpy as np
 from perloc import __version__
 from perloc.collect.cutouts import CutoutPlan, View, default_views
 from perloc.collect.depth import DepthModel
-from perloc.collect.naming import to_utm, view_file_name
 from perloc.collect.streetview import PanoMetadata
+from perloc.geo.naming import to_utm, view_file_name
+from perloc.geo.views import PANO_FIELDS, VIEW_FIELDS
 from perloc.io import atomic_write_bytes, atomic_write_json, atomic_write_text, write_image
 from perloc.layout import (
     DATASET_MANIFEST,
@@ -121,13 +122,6 @@ def _csv(rows: list[dict], fields: list[str]) -> str:
     return buf.getvalue()
 
 
-PANO_FIELDS = ["pano_id", "lat", "lng", "utm_east", "utm_north", "utm_zone", "utm_letter",
-               "elevation", "heading", "tilt", "roll", "date", "links", "history", "zoom",
-               "width", "height", "third_party", "copyright", "image", "depth"]
-VIEW_FIELDS = ["file", "pano_id", "index", "lat", "lng", "utm_east", "utm_north", "yaw",
-               "pitch", "fov", "width", "height", "date", "depth_file"]
-
-
 def write_tables(out: Path, panoramas: list[tuple[str, dict, list[str]]], params: dict,
                  counts: dict) -> None:
     """panoramas.csv, views.csv, panoramas.geojson and the manifest, from the crawl records."""
@@ -166,18 +160,3 @@ def write_tables(out: Path, panoramas: list[tuple[str, dict, list[str]]], params
     atomic_write_json(out / DATASET_MANIFEST, {"format": "perloc-dataset", "version": 1,
                                        "perloc_version": __version__, "parameters": params,
                                        "counts": {**counts, "views": len(vrows)}})
-
-
-def is_dataset(root: str | Path) -> bool:
-    """Whether ``root`` is a folder written by ``perloc collect`` (manifest and views table)."""
-    return (Path(root) / VIEWS_TABLE).is_file() and (Path(root) / DATASET_MANIFEST).is_file()
-
-
-def read_views(root: str | Path) -> list[dict[str, str]] | None:
-    """The rows of a dataset's ``views.csv`` (columns :data:`VIEW_FIELDS`), or None without
-    one: the one reader of that table."""
-    path = Path(root) / VIEWS_TABLE
-    if not path.is_file():
-        return None
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))

@@ -44,9 +44,7 @@ from tqdm import tqdm
 
 from perloc import __version__
 from perloc.collect.cutouts import View
-from perloc.collect.dataset import VIEW_FIELDS, is_dataset, read_views
 from perloc.collect.depth import DepthModel
-from perloc.collect.naming import from_utm, view_file_name
 from perloc.collect.synthesis import (
     PlaneCaster,
     SynthesisConfig,
@@ -55,6 +53,8 @@ from perloc.collect.synthesis import (
     synthesize_view,
     virtual_positions,
 )
+from perloc.geo.naming import from_utm, view_file_name
+from perloc.geo.views import VIEW_FIELDS, is_dataset, read_views
 from perloc.io import atomic_write_bytes, write_image, write_npy
 from perloc.layout import (
     DATASET_MANIFEST,

@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from perloc.collect.naming import parse_file_name
 from perloc.errors import PerlocError
 from perloc.features.images import list_images
+from perloc.geo.naming import parse_file_name
 from perloc.io import atomic_write_text
 
 Rows = list[tuple[str, float, float]]

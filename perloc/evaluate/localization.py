@@ -53,7 +53,7 @@ def first_ranks(answers: list[Localization], rows: list[dict], localizer: Locali
                 radius: float, verified: bool) -> np.ndarray:
     """1-based rank of the first database view within ``radius`` of each query, in the
     shortlist (``verified`` False) or after verification; 0 when none."""
-    from perloc.collect.naming import to_utm
+    from perloc.geo.naming import to_utm
 
     depth = max([len(a.shortlist) for a in answers] + [1])
     ranked = np.full((len(answers), depth), -1, np.int64)

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from perloc.collect.naming import to_utm
 from perloc.errors import PerlocError
+from perloc.geo.naming import to_utm
 
 STREETS_FILE = "streets.geojson"
 

@@ -17,9 +17,9 @@ import os
 import shutil
 from pathlib import Path
 
-from perloc.collect.dataset import read_views
-from perloc.collect.naming import parse_file_name, view_file_name
 from perloc.errors import PerlocError
+from perloc.geo.naming import parse_file_name, view_file_name
+from perloc.geo.views import read_views
 from perloc.io import atomic_write_json, atomic_write_text
 from perloc.layout import (
     VME_DATABASE,

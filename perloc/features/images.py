@@ -9,8 +9,8 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-from perloc.collect.dataset import is_dataset, read_views
 from perloc.errors import PerlocError
+from perloc.geo.views import is_dataset, read_views
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 

@@ -2,7 +2,7 @@
 
 The database matrix and image names come from an encoding
 (:class:`perloc.features.encoding.Encoding`); the positions from
-:func:`perloc.collect.positions.image_positions` (a CSV of positions, the
+:func:`perloc.geo.positions.image_positions` (a CSV of positions, the
 dataset's ``views.csv`` or ``@UTM@`` file names), in metres.
 """
 
@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from perloc.collect.positions import image_latlng, image_positions
 from perloc.features.encoding import Encoding, read_rows
+from perloc.geo.positions import image_latlng, image_positions
 
 
 @dataclass

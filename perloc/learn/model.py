@@ -219,7 +219,7 @@ def carry_encoding(database: Database, folder: Path) -> list[str]:
 def load_model(folder: str | Path, positions_csv: str | Path | None = None,
                verify: bool = True) -> Model:
     """A trained model folder; ``verify`` checks every file against its checksum."""
-    from perloc.collect.positions import image_positions
+    from perloc.geo.positions import image_positions
 
     folder = Path(folder)
     path = folder / MANIFEST

@@ -11,8 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from perloc.collect.dataset import read_views
-from perloc.collect.naming import to_utm
+from perloc.geo.naming import to_utm
+from perloc.geo.views import read_views
 from perloc.io import file_digest
 from perloc.localize.confidence import (
     CONFIDENCE_FILE,

@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from perloc.collect.cutouts import View, pixel_rays
-from perloc.collect.dataset import read_views
 from perloc.collect.depth import DepthModel
 from perloc.errors import PerlocError
+from perloc.geo.views import read_views
 from perloc.layout import PANORAMAS_TABLE
 
 

@@ -31,12 +31,12 @@ import faiss
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from perloc.collect.naming import from_utm, to_utm, utm_zone
 from perloc.errors import PerlocError
 from perloc.features.dense import DenseConfig, dense_sift
 from perloc.features.matching import MatchConfig, match_descriptors
 from perloc.features.sift import SiftConfig, extract
 from perloc.features.store import FeatureStore, FeatureStoreError
+from perloc.geo.naming import from_utm, to_utm, utm_zone
 from perloc.io import file_digest
 from perloc.layout import FEATURES, MANIFEST
 from perloc.learn.model import Model, load_model

@@ -35,8 +35,8 @@ import cv2
 import numpy as np
 
 from perloc.collect.cutouts import CutoutPlan, View
-from perloc.collect.naming import from_utm
 from perloc.errors import ConfigError, PerlocError
+from perloc.geo.naming import from_utm
 from perloc.io import atomic_write_json, atomic_write_text, write_image
 from perloc.layout import PANORAMAS_TABLE, SELF_TUNING
 from perloc.sim.camera import expose, linear_to_srgb, srgb_to_linear

@@ -21,7 +21,7 @@ from perloc.collect.area import Circle
 from perloc.collect.client import ClientConfig
 from perloc.collect.crawler import CrawlConfig, crawl
 from perloc.collect.dataset import ViewConfig
-from perloc.collect.naming import parse_file_name
+from perloc.geo.naming import parse_file_name
 from perloc.layout import LOCK_FILE
 from tests.collect.conftest import area_of, reachable_inside
 

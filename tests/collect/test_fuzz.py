@@ -30,9 +30,9 @@ from perloc.collect.depth import (
     parse_depth_blob,
 )
 from perloc.collect.local import LocalError, read_position, read_positions_csv
-from perloc.collect.naming import parse_file_name, to_utm, view_file_name
 from perloc.collect.panorama import PanoramaError, decode_tile
-from perloc.collect.positions import PositionsError, positions_from_csv
+from perloc.geo.naming import parse_file_name, to_utm, view_file_name
+from perloc.geo.positions import PositionsError, positions_from_csv
 from tests import fuzzing as fz
 
 pytestmark = pytest.mark.fuzz

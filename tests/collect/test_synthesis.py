@@ -14,9 +14,7 @@ import pytest
 
 from perloc.cli import main as cli
 from perloc.collect.cutouts import CutoutPlan, View, view_rays
-from perloc.collect.dataset import is_dataset, read_views
 from perloc.collect.depth import DepthModel
-from perloc.collect.naming import parse_file_name
 from perloc.collect.synthesis import (
     PlaneCaster,
     SynthesisConfig,
@@ -26,6 +24,8 @@ from perloc.collect.synthesis import (
     virtual_positions,
 )
 from perloc.collect.synthesize import main as synthesize
+from perloc.geo.naming import parse_file_name
+from perloc.geo.views import is_dataset, read_views
 from perloc.layout import LOCK_FILE, SYNTHESIS_MANIFEST
 from perloc.sim.city import CAMERA_HEIGHT, DEFAULT_CAPTURES, City, CityConfig
 
@@ -272,9 +272,9 @@ def _mtimes(folder: Path) -> dict[str, int]:
 
 
 def test_the_step_writes_a_dataset(tiny_dataset, tmp_path):
-    from perloc.collect.positions import image_positions
     from perloc.evaluate.recall import panorama_ids
     from perloc.features.images import list_images
+    from perloc.geo.positions import image_positions
 
     out = tmp_path / "synth"
     summary = synthesize(TINY, tiny_dataset, out, progress=False)

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from perloc.cli import main
-from perloc.collect.naming import parse_file_name
 from perloc.features.encode import encode_queries
 from perloc.features.encoding import Encoding
+from perloc.geo.naming import parse_file_name
 from perloc.layout import LOCK_FILE
 
 
@@ -56,7 +56,7 @@ def test_vme_round_trip_ranks_as_perloc(dataset, queries_csv, tmp_path, capsys):
         rows = {r["file"]: r for r in csv.DictReader(f)}
     assert len(q_files) == len(rows)
     # what VME reads from a name: UTM east and north, here those of the true position
-    from perloc.collect.naming import to_utm
+    from perloc.geo.naming import to_utm
 
     q_names = (out / "perloc_queries_names.txt").read_text().split()
     for vme, name in zip(q_files, q_names, strict=True):

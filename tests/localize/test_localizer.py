@@ -13,7 +13,7 @@ import pytest
 
 from perloc.cli import main
 from perloc.collect.cutouts import CutoutPlan, View
-from perloc.collect.naming import to_utm
+from perloc.geo.naming import to_utm
 from perloc.learn.train import train
 from perloc.localize import ConfidenceMap, LocalizeConfig, LocalizeError, Localizer
 from perloc.localize.batch import fit_confidence, localize_photos, position_errors

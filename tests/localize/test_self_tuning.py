@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from perloc.cli import main
-from perloc.collect.dataset import read_views
+from perloc.geo.views import read_views
 from perloc.learn.train import train
 from perloc.localize import ConfidenceMap, LocalizeError, Localizer
 from perloc.localize.batch import localize_photos, panorama_exclusions, read_query_table
@@ -50,7 +50,7 @@ def test_tuning_photos_are_deterministic_and_kept(city_dataset, tmp_path):
     assert len({r["pano_id"] for r in rows}) > FEW.photos // 2  # spread over the city
     # each photo is taken metres off its panorama (free space on its depth model), at the
     # position its row gives
-    from perloc.collect.naming import to_utm
+    from perloc.geo.naming import to_utm
 
     panos = {p["pano_id"]: p for p in csv.DictReader(open(city_dataset / "panoramas.csv"))}
     moved = 0
@@ -131,7 +131,7 @@ def test_self_fitted_map_is_stored_loaded_and_refused_after_retraining(model, tm
 
 def test_a_position_prior_restricts_the_shortlist_and_the_answer(model, city_dataset,
                                                                   tmp_path, capsys):
-    from perloc.collect.naming import from_utm, to_utm
+    from perloc.geo.naming import from_utm, to_utm
     from perloc.localize.localizer import Prior
 
     table = make_tuning_photos(city_dataset, tmp_path / "t", replace(FEW, photos=10, night=0,

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from perloc.collect.dataset import read_views
-from perloc.collect.naming import parse_file_name, to_utm
 from perloc.errors import PerlocError
+from perloc.geo.naming import parse_file_name, to_utm
+from perloc.geo.views import read_views
 from perloc.layout import VIEWS_TABLE
 
 
