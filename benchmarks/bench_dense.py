@@ -33,7 +33,7 @@ from common import SHARED, median_time  # noqa: E402
 
 from perloc.collect.cutouts import CutoutPlan, default_views  # noqa: E402
 from perloc.features.dense import DenseConfig, dense_sift, dense_sift_scales, grid  # noqa: E402
-from perloc.features.encoders import DenseVladImageEncoder  # noqa: E402
+from perloc.features.methods import DenseVladImageEncoder  # noqa: E402
 from perloc.features.sift import root_sift  # noqa: E402
 from perloc.features.vlad import VladEncoder  # noqa: E402
 

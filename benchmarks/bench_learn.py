@@ -38,7 +38,7 @@ from threadpoolctl import threadpool_limits  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import median_time  # noqa: E402
 
-from perloc.features.encoding import Encoding  # noqa: E402
+from perloc.features.encoding_folder import Encoding  # noqa: E402
 from perloc.learn.calibration import PValueCalibration, pvalue_chunk  # noqa: E402
 from perloc.learn.database import Database  # noqa: E402
 from perloc.learn.model import Model  # noqa: E402
@@ -100,8 +100,8 @@ def pvalue_table(matrix, xt, weights, norms, biases, pos) -> PValueCalibration:
             rows = slice(s, min(s + 2048, n))
             block = weights[:, rows] if sp.issparse(weights) else weights[rows]
             parts.append(pvalue_chunk(matrix, xt, block, norms, biases, pos, rows, 1000, 200.0))
-    return PValueCalibration(1000).fit(np.concatenate([p["table"] for p in parts]),
-                                       np.concatenate([p["counts"] for p in parts]))
+    return PValueCalibration.from_tables(np.concatenate([p["table"] for p in parts]),
+                                        np.concatenate([p["counts"] for p in parts]), 1000)
 
 
 def _database(matrix, positions: np.ndarray) -> Database:

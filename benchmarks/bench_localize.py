@@ -70,10 +70,10 @@ RATIO = 0.85
 def build(out: Path) -> Path:
     """The small demo city crawled, featured, encoded and trained in ``out``; resumable."""
     from perloc.features.encode import encode_dataset
-    from perloc.features.encoders import parse_method
-    from perloc.features.encoding import Encoding
+    from perloc.features.encoding_folder import Encoding
     from perloc.features.extract import extract_features
     from perloc.features.images import list_images
+    from perloc.features.methods import parse_method
     from perloc.learn.negatives import NegativeConfig
     from perloc.learn.train import TrainConfig, train
     from perloc.pipeline.demo import DEMO_VIEWS, run_demo

@@ -25,7 +25,7 @@ import numpy as np
 def main() -> None:
     from perloc.evaluate.baselines import raw_similarities
     from perloc.evaluate.recall import recall_at_k
-    from perloc.features.encoding import Encoding
+    from perloc.features.encoding_folder import Encoding
     from perloc.learn.calibration import PValueCalibration, rank
     from perloc.learn.database import load_database
     from perloc.learn.model import Model
@@ -92,8 +92,8 @@ def main() -> None:
             cfg = replace(base, C1=c1, C2=c2)
             classifiers = fit_classifiers(db, problems, cfg, runner, progress=True)
             for name, all_images in (("p-value", False), ("p-value all", True)):
-                pv = PValueCalibration().train(classifiers, db,
-                                               replace(cfg, pvalue_all=all_images), runner)
+                pv = PValueCalibration().fit(classifiers, db,
+                                             replace(cfg, pvalue_all=all_images), runner)
                 model = Model.from_parts(db, classifiers, {"pvalue": pv})
                 rows.append((name, positives, c1, c2,
                              recalls(*model.scores(queries.matrix, "pvalue"))))

@@ -145,7 +145,7 @@ def ensure_queries(run_dir: Path, city_config, n: int) -> None:
 
 def ensure_consistent(run_dir: Path, n: int) -> None:
     """Drop derived files that do not match ``n`` queries (an interrupted earlier run)."""
-    from perloc.features.encoding import Encoding
+    from perloc.features.encoding_folder import Encoding
     from perloc.io import file_digest
     from perloc.layout import MODELS
     from perloc.localize.confidence import ConfidenceMap
@@ -189,10 +189,10 @@ def recognition(dataset: Path, queries_csv: Path) -> tuple[Path, list]:
     from perloc.evaluate.evaluate import evaluate_models
     from perloc.evaluate.recall import results_markdown
     from perloc.features.encode import encode_dataset, encode_queries
-    from perloc.features.encoders import parse_method
-    from perloc.features.encoding import Encoding
+    from perloc.features.encoding_folder import Encoding
     from perloc.features.extract import extract_features
     from perloc.features.images import list_images
+    from perloc.features.methods import parse_method
     from perloc.layout import FEATURES, MODELS
     from perloc.learn.negatives import NegativeConfig
     from perloc.learn.train import TrainConfig, training_step

@@ -25,9 +25,9 @@ def main() -> None:
     from perloc.evaluate.recall import results_markdown
     from perloc.evaluate.worlds import prepare_nordland
     from perloc.features.encode import encode_dataset, encode_queries
-    from perloc.features.encoders import parse_method
     from perloc.features.extract import extract_features
     from perloc.features.images import list_images
+    from perloc.features.methods import parse_method
     from perloc.features.sift import SiftConfig
     from perloc.layout import FEATURES
     from perloc.learn.negatives import NegativeConfig

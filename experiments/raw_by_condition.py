@@ -22,7 +22,7 @@ import scipy.sparse as sp
 from tqdm import tqdm
 
 from perloc.evaluate.stats import compare, recall_intervals
-from perloc.features.encoding import Encoding
+from perloc.features.encoding_folder import Encoding
 from perloc.features.images import list_images
 from perloc.geo.naming import to_utm
 from perloc.geo.positions import image_positions

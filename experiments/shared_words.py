@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from perloc.features.dense import DenseConfig, dense_sift
-from perloc.features.encoding import Encoding
+from perloc.features.encoding_folder import Encoding
 from perloc.features.store import FeatureStore
 from perloc.features.vocabulary import Vocabulary
 from perloc.layout import FEATURES

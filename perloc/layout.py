@@ -6,7 +6,7 @@
       synthesis.json              ``perloc synthesize``'s state in the dataset it writes
                                   (:mod:`perloc.collect.synthesize`)
       features.h5                 ``perloc features`` (:mod:`perloc.features.store`)
-      encodings/<name>/           ``perloc encode`` (:class:`perloc.features.encoding.Encoding`)
+      encodings/<name>/           ``perloc encode`` (:mod:`perloc.features.encoding_folder`)
         manifest.json  names.txt  database.npy | database.npz  encoder.json  encoder.npz
         pixels.parts/             a dense encoding's raw vectors while it runs (then deleted)
         queries/                  the same matrix, names and manifest for query photos

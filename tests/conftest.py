@@ -97,9 +97,9 @@ def city_dataset(tmp_path_factory) -> Path:
     and encoded query photos: the input of ``perloc train``."""
     from perloc.collect.dataset import ViewConfig
     from perloc.features.encode import encode_dataset, encode_queries
-    from perloc.features.encoders import parse_method
     from perloc.features.extract import extract_features
     from perloc.features.images import list_images
+    from perloc.features.methods import parse_method
     from perloc.features.sift import SiftConfig
     from perloc.layout import FEATURES
     from perloc.pipeline.demo import run_demo

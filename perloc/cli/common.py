@@ -165,6 +165,6 @@ def loss_names() -> list[str]:
 
 
 def encoder_names() -> list[str]:
-    from perloc.features.encoders import ENCODERS
+    from perloc.features.methods import ENCODERS
 
     return list(ENCODERS)

@@ -75,8 +75,8 @@ def _cmd_encode(args: argparse.Namespace) -> int:
         import_descriptors,
         import_query_descriptors,
     )
-    from perloc.features.encoders import parse_method
-    from perloc.features.encoding import Encoding
+    from perloc.features.encoding_folder import Encoding
+    from perloc.features.methods import parse_method
 
     if args.import_file and args.queries:
         encoding = Encoding.of(args.dataset, args.name or "imported")

@@ -48,7 +48,7 @@ def add_train(sub) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from perloc.features.encoding import Encoding
+    from perloc.features.encoding_folder import Encoding
     from perloc.learn.negatives import NegativeConfig
     from perloc.learn.positives import PositiveConfig
     from perloc.learn.train import TrainConfig, train

@@ -37,7 +37,7 @@ from perloc.evaluate.recall import (
     write_ranks,
 )
 from perloc.evaluate.stats import intervals_markdown
-from perloc.features.encoding import QuerySet
+from perloc.features.encoding_folder import QuerySet
 from perloc.io import atomic_write_json, atomic_write_text, write_sparse
 from perloc.layout import CACHE, FEATURES, RANKS, RESULTS_CSV, RESULTS_INTERVALS, RESULTS_TABLE
 from perloc.learn.calibration import CALIBRATIONS, rank
@@ -162,7 +162,7 @@ def _confuser_suppression(model, cache: Path) -> sp.csr_matrix | None:
     """The model's database after Knopp et al.'s suppression, "far" as in its negatives;
     None without the local features or a BOW encoder. Kept in ``cache`` for the next run."""
     from perloc.evaluate.confusers import ConfuserSuppression
-    from perloc.features.encoders import BowImageEncoder
+    from perloc.features.methods import BowImageEncoder
     from perloc.features.store import FeatureStore
 
     db = model.database

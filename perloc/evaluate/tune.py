@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 from perloc.evaluate.recall import recall_at_k
-from perloc.features.encoding import QuerySet
+from perloc.features.encoding_folder import QuerySet
 from perloc.learn.calibration import CALIBRATIONS, rank
 from perloc.learn.database import Database
 from perloc.learn.model import Model
@@ -59,7 +59,7 @@ def held_out_recall(db: Database, classifiers: Classifiers, config: TrainConfig,
     calibration = calibration or config.default_calibration(db.sparse)
     cals = {}
     if CALIBRATIONS[calibration].files:  # a calibration that learns: train it
-        cals[calibration] = CALIBRATIONS[calibration]().train(classifiers, db, config, runner)
+        cals[calibration] = CALIBRATIONS[calibration]().fit(classifiers, db, config, runner)
     model = Model.from_parts(db, classifiers, cals, calibration)
     cal, raw, group = model.scores(queries.matrix)
     ranked = rank(cal, raw, group, 1)

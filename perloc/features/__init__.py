@@ -12,10 +12,10 @@ from perloc.features.encode import (
     import_descriptors,
     import_query_descriptors,
 )
-from perloc.features.encoders import ENCODERS, EncodeError, ImageEncoder, parse_method
-from perloc.features.encoding import Encoding, QuerySet, load_encoder
+from perloc.features.encoding_folder import Encoding, QuerySet, load_encoder
 from perloc.features.extract import extract_features
 from perloc.features.images import list_images
+from perloc.features.methods import ENCODERS, EncodeError, ImageEncoder, parse_method
 from perloc.features.sift import SiftConfig
 
 __all__ = ["ENCODERS", "EncodeError", "Encoding", "ImageEncoder", "QuerySet", "SiftConfig",

@@ -1,9 +1,9 @@
 """``perloc encode``: fit a global representation on a dataset's features and encode images.
 
-Methods and presets come from the encoder registry (:mod:`perloc.features.encoders`):
+Methods and presets come from the encoder registry (:mod:`perloc.features.methods`):
 ``bow`` (``--words N``; presets ``bow1k``, ``bow10k``, ``bow100k``) and ``fv``
 (``--dim D``; presets ``fv128``, ``fv512``, ``fv2048``, ``fv4096``), plus imported
-descriptors. What is written, and where, is :class:`perloc.features.encoding.Encoding`'s.
+descriptors. What is written, and where, is :class:`perloc.features.encoding_folder.Encoding`'s.
 
 The pixel encoders (``densevlad``, ``densefv``: :class:`PixelImageEncoder`) read the
 images, not ``features.h5``, and run on Dask (:class:`perloc.parallel.Runner`) in two
@@ -41,7 +41,9 @@ import numpy as np
 from tqdm import tqdm
 
 from perloc.features.dense import DIMENSION, DenseConfig, dense_sift
-from perloc.features.encoders import (
+from perloc.features.encoding_folder import Encoding
+from perloc.features.images import list_images
+from perloc.features.methods import (
     EncodeError,
     FusedImageEncoder,
     ImageEncoder,
@@ -52,8 +54,6 @@ from perloc.features.encoders import (
     parse_method,
     projection_rows,
 )
-from perloc.features.encoding import Encoding
-from perloc.features.images import list_images
 from perloc.features.store import FeatureStore
 from perloc.io import atomic_write_bytes, atomic_write_json
 from perloc.layout import FEATURES, PIXEL_PARTS

@@ -3,7 +3,7 @@
 From an encoding to a model that answers queries: :func:`load_database`,
 :func:`mine_negatives`, :func:`mine_positives` (+ :func:`positives_from_graph`),
 :func:`build_problems`, :func:`fit_classifiers`, a calibration from
-:data:`CALIBRATIONS` (``PValueCalibration().train(...)``), then
+:data:`CALIBRATIONS` (``PValueCalibration().fit(...)``), then
 :meth:`Model.from_parts`; :func:`train` does all of it into a model folder and
 :func:`load_model` reads one back.
 """

@@ -38,7 +38,7 @@ class Calibration(ABC):
 
     A calibration carries its name (the CLI's ``--calibration`` choice), its labels in
     tables and figures, the files it stores in a model folder, how it is trained
-    (:meth:`train`; stateless calibrations need nothing) and how it turns scores into
+    (:meth:`fit`; stateless calibrations need nothing) and how it turns scores into
     calibrated ones (:meth:`calibrate`). Adding one: a subclass here and an entry in
     :data:`CALIBRATIONS`.
     """
@@ -53,8 +53,9 @@ class Calibration(ABC):
         """Whether training with ``config`` (a :class:`TrainConfig`) should fit this one."""
         return True
 
-    def train(self, classifiers: Classifiers, database: Database, config: Any,
-              runner: Runner, progress: bool = False) -> Calibration:
+    def fit(self, classifiers: Classifiers, database: Database, config: Any,
+            runner: Runner, progress: bool = False) -> Calibration:
+        """Learn from the trained classifiers on their database (nothing, by default)."""
         return self
 
     def save(self, folder: Path) -> list[str]:
@@ -110,8 +111,9 @@ def row_norms(queries) -> np.ndarray:
 
 @dataclass
 class PValueCalibration(Calibration):
-    """``fit(table, counts)`` stores the top-K negative scores; ``transform`` calibrates;
-    ``train`` computes the table from the classifiers (on the runner's workers)."""
+    """``fit`` computes the top-K negative scores of every classifier (on the runner's
+    workers) and keeps them (as :meth:`from_tables` does for a given table); ``transform``
+    calibrates."""
 
     name: ClassVar[str] = "pvalue"
     label: ClassVar[str] = "p-value"
@@ -124,12 +126,12 @@ class PValueCalibration(Calibration):
     def wanted(cls, config: Any) -> bool:
         return bool(config.pvalue)
 
-    def train(self, classifiers, database, config, runner, progress=False):
+    def fit(self, classifiers, database, config, runner, progress=False):
         table, counts = pvalue_tables(classifiers, database, runner, k=config.pvalue_k,
                                       radius=None if config.pvalue_all
                                       else config.negatives.radius,
                                       chunk=config.chunk, progress=progress)
-        return PValueCalibration(config.pvalue_k).fit(table, counts)
+        return PValueCalibration.from_tables(table, counts, config.pvalue_k)
 
     def save(self, folder: Path) -> list[str]:
         write_npz(folder / PVALUE_TABLES, table=self.table_, counts=self.counts_)
@@ -154,13 +156,18 @@ class PValueCalibration(Calibration):
     def calibrate(self, sim, raw, queries):
         return self.transform(raw)
 
-    def fit(self, table: np.ndarray, counts: np.ndarray) -> PValueCalibration:
+    @classmethod
+    def from_tables(cls, table: np.ndarray, counts, K: int | None = None  # noqa: N803
+                    ) -> PValueCalibration:
+        """The calibration of given top-K negative scores (classifiers x K, in any order)
+        and of how many negatives each classifier's were the top of."""
         table = np.asarray(table, np.float32)
         if table.ndim != 2 or len(counts) != len(table):
             raise ValueError("p-value table: (classifiers, K) scores and one count per row")
-        self.table_ = np.sort(table, axis=1)
-        self.counts_ = np.maximum(np.asarray(counts, np.float64), table.shape[1])
-        return self
+        cal = cls(K if K is not None else int(table.shape[1]))
+        cal.table_ = np.sort(table, axis=1)
+        cal.counts_ = np.maximum(np.asarray(counts, np.float64), table.shape[1])
+        return cal
 
     def transform(self, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(calibrated CDF values, range group: 2 above, 1 inside, 0 below), both (Q, N)."""
@@ -189,6 +196,12 @@ class PValueCalibration(Calibration):
 
 CALIBRATIONS: dict[str, type[Calibration]] = {
     cls.name: cls for cls in (NoCalibration, WNormCalibration, PValueCalibration)}
+
+
+def default_calibration(sparse: bool, available=CALIBRATIONS) -> str:
+    """The thesis' choice: p-value for BOW (sparse) when it is there, w-norm otherwise."""
+    return PValueCalibration.name if sparse and PValueCalibration.name in available \
+        else WNormCalibration.name
 
 
 def pvalue_chunk(matrix, xt, block, norms: np.ndarray, biases: np.ndarray,

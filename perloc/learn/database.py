@@ -1,7 +1,7 @@
 """The training data of the per-location classifiers: an encoding and the images' positions.
 
 The database matrix and image names come from an encoding
-(:class:`perloc.features.encoding.Encoding`); the positions from
+(:class:`perloc.features.encoding_folder.Encoding`); the positions from
 :func:`perloc.geo.positions.image_positions` (a CSV of positions, the
 dataset's ``views.csv`` or ``@UTM@`` file names), in metres.
 """
@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from perloc.features.encoding import Encoding, read_rows
+from perloc.features.encoding_folder import Encoding, read_rows
 from perloc.geo.positions import image_latlng, image_positions
 
 

@@ -37,7 +37,7 @@ import scipy.sparse as sp
 
 from perloc import __version__
 from perloc.errors import PerlocError
-from perloc.features.encoding import Encoding
+from perloc.features.encoding_folder import Encoding
 from perloc.io import file_digest, write_npy
 from perloc.layout import (
     BIASES,
@@ -51,7 +51,13 @@ from perloc.layout import (
     NORMS,
     POSITIONS,
 )
-from perloc.learn.calibration import CALIBRATIONS, Calibration, rank
+from perloc.learn.calibration import (
+    CALIBRATIONS,
+    Calibration,
+    PValueCalibration,
+    rank,
+)
+from perloc.learn.calibration import default_calibration as default_calibration_of
 from perloc.learn.database import Database
 from perloc.learn.svm import Classifiers
 
@@ -98,8 +104,7 @@ class Model:
         cals: dict[str, Calibration] = {name: c() for name, c in CALIBRATIONS.items()
                                         if not c.files}
         cals.update(calibrations or {})
-        default = default_calibration or ("pvalue" if database.sparse and "pvalue" in cals
-                                          else "wnorm")
+        default = default_calibration or default_calibration_of(database.sparse, cals)
         return cls(database, classifiers, cals, default)
 
     @property
@@ -118,7 +123,7 @@ class Model:
     @property
     def pvalue(self):
         """The p-value calibration (its table and counts), None when not trained."""
-        return self.calibrations.get("pvalue")
+        return self.calibrations.get(PValueCalibration.name)
 
     def latlng(self, indices: np.ndarray) -> np.ndarray:
         """(n, 2) lat/lng of database images (NaN where unknown)."""

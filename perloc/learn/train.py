@@ -7,7 +7,7 @@ directly; :func:`train` is the thin layer that writes them to a model folder):
 2. :func:`mine_positives`                        verified extra positives (BOW by default)
 3. :func:`build_problems`                        one exemplar problem per database image
 4. :func:`fit_classifiers`                       exemplar SVMs in chunks, on Dask
-5. ``CALIBRATIONS[name]().train(...)``           calibrations that learn (p-value tables)
+5. ``CALIBRATIONS[name]().fit(...)``             calibrations that learn (p-value tables)
 6. :meth:`perloc.learn.model.Model.from_parts`   a model that scores queries
 
 :func:`train` writes, each step skipped when its output is already there with
@@ -33,7 +33,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from perloc.errors import ConfigError, PerlocError
-from perloc.features.encoding import Encoding
+from perloc.features.encoding_folder import Encoding
 from perloc.io import atomic_write_json, write_npy, write_npz, write_sparse
 from perloc.layout import (
     BIASES,
@@ -47,7 +47,7 @@ from perloc.layout import (
     POSITIVES,
     TRAIN_TIMINGS,
 )
-from perloc.learn.calibration import CALIBRATIONS
+from perloc.learn.calibration import CALIBRATIONS, default_calibration
 from perloc.learn.database import Database, load_database
 from perloc.learn.model import (
     FORMAT,
@@ -118,7 +118,7 @@ class TrainConfig:
         return self
 
     def default_calibration(self, sparse: bool) -> str:
-        return self.calibration or ("pvalue" if sparse else "wnorm")
+        return self.calibration or default_calibration(sparse)
 
     def wants_positives(self, sparse: bool) -> bool:
         return self.use_positives if self.use_positives is not None else sparse
@@ -273,7 +273,7 @@ def fit_calibrations(classifiers: Classifiers, database: Database, config: Train
     """The calibrations that ``config`` asks for, trained (name -> calibration)."""
     runner, own = local_runner(runner)
     try:
-        return {name: cal().train(classifiers, database, config, runner, progress)
+        return {name: cal().fit(classifiers, database, config, runner, progress)
                 for name, cal in CALIBRATIONS.items() if cal.wanted(config)}
     finally:
         if own:
@@ -386,7 +386,7 @@ def train(encoding: str | Path | Encoding, out: str | Path | None = None,
                     continue
                 if cal.wanted(config):
                     t0 = time.perf_counter()
-                    files += cal().train(classifiers, db, config, runner, progress).save(out)
+                    files += cal().fit(classifiers, db, config, runner, progress).save(out)
                     timings[name] = time.perf_counter() - t0
                 else:
                     for f in cal.files:

@@ -27,7 +27,7 @@ from perloc.collect.dataset import ViewConfig
 from perloc.errors import PerlocError
 from perloc.evaluate.recall import MethodResult, load_results, recall_from_ranks
 from perloc.evaluate.stats import compare, conditions_markdown, intervals_markdown, recall_intervals
-from perloc.features.encoding import Encoding
+from perloc.features.encoding_folder import Encoding
 from perloc.io import atomic_write_json, atomic_write_text
 from perloc.layout import CONFIDENCE_FILE, FEATURES, MODELS, RANKS
 from perloc.learn.train import training_step

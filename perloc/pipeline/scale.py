@@ -198,9 +198,9 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
     """Every stage of one size into ``out``; the stage log."""
     from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
     from perloc.features.encode import encoding_step
-    from perloc.features.encoders import parse_method
     from perloc.features.extract import extract_features
     from perloc.features.images import list_images
+    from perloc.features.methods import parse_method
     from perloc.learn import NegativeConfig, TrainConfig
     from perloc.learn.train import train
     from perloc.pipeline.demo import run_demo
@@ -316,7 +316,7 @@ def negative_radius(encoding: Path, config: ScaleConfig) -> float:
 def workers_check(dataset: Path, config: ScaleConfig, train_config, progress: bool) -> dict:
     """Train FV128's classifiers and p-value tables again on one worker and extract the
     features of a sample of images again on one worker; compare with the main run's."""
-    from perloc.features.encoding import Encoding
+    from perloc.features.encoding_folder import Encoding
     from perloc.features.extract import extract_features
     from perloc.features.images import list_images
     from perloc.features.store import FeatureStore

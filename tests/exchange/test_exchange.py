@@ -14,7 +14,7 @@ import pytest
 
 from perloc.cli import main
 from perloc.features.encode import encode_queries
-from perloc.features.encoding import Encoding
+from perloc.features.encoding_folder import Encoding
 from perloc.geo.naming import parse_file_name
 from perloc.layout import LOCK_FILE
 

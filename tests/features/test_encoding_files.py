@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from perloc.features.encoders import EncodeError, parse_method
-from perloc.features.encoding import Encoding, load_encoder
+from perloc.features.encoding_folder import Encoding, load_encoder
+from perloc.features.methods import EncodeError, parse_method
 
 
 def _lists(rng, n: int = 12) -> list[np.ndarray]:

@@ -172,8 +172,8 @@ class _Lists:
 
 
 def test_fv_projection_is_learned_on_a_sample_of_images_and_applied_to_all():
-    from perloc.features.encoders import FisherImageEncoder
     from perloc.features.fisher import FisherProjection
+    from perloc.features.methods import FisherImageEncoder
 
     rng = np.random.default_rng(5)
     lists = [(rng.random((150, 128), np.float32) ** 3) for _ in range(24)]

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from perloc.features.encode import encode_dataset, encode_queries
-from perloc.features.encoders import EncodeError, FusedImageEncoder, parse_method
-from perloc.features.encoding import Encoding
+from perloc.features.encoding_folder import Encoding
+from perloc.features.methods import EncodeError, FusedImageEncoder, parse_method
 from perloc.features.sift import SiftConfig, extract
 
 

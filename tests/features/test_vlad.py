@@ -15,13 +15,13 @@ import pytest
 
 from perloc.features.dense import DenseConfig
 from perloc.features.encode import PIXEL_PARTS, encode_dataset, encode_queries
-from perloc.features.encoders import (
+from perloc.features.encoding_folder import Encoding, load_encoder
+from perloc.features.methods import (
     DenseFisherImageEncoder,
     DenseVladImageEncoder,
     EncodeError,
     parse_method,
 )
-from perloc.features.encoding import Encoding, load_encoder
 from perloc.features.vlad import VladEncoder, Whitening
 from tests.features.test_dense import texture
 

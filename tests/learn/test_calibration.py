@@ -12,7 +12,7 @@ def test_interpolated_cdf_matches_the_direct_empirical_cdf():
     n_cls, m, k = 20, 3000, 200
     negatives = rng.normal(size=(n_cls, m)) * rng.uniform(0.5, 2, (n_cls, 1))
     top = np.sort(negatives, axis=1)[:, -k:]
-    cal = PValueCalibration(k).fit(top[:, ::-1].copy(), np.full(n_cls, m))  # any order in
+    cal = PValueCalibration.from_tables(top[:, ::-1].copy(), np.full(n_cls, m), k)  # any order in
     queries = rng.normal(size=(7, n_cls)) * 2.5
     values, group = cal.transform(queries)
     for j in range(n_cls):
@@ -34,7 +34,7 @@ def test_interpolated_cdf_matches_the_direct_empirical_cdf():
 
 
 def test_ties_above_and_below_the_range_are_broken_by_raw_score():
-    cal = PValueCalibration(3).fit(np.array([[0.0, 1.0, 2.0]] * 4, np.float32), [10] * 4)
+    cal = PValueCalibration.from_tables(np.array([[0.0, 1.0, 2.0]] * 4, np.float32), [10] * 4, 3)
     raw = np.array([[5.0, 3.0, 1.5, -4.0]])  # two above, one inside, one below
     values, group = cal.transform(raw)
     assert list(group[0]) == [2, 2, 1, 0]

@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 
 from perloc.features.encode import encode_dataset, import_descriptors
-from perloc.features.encoders import parse_method
+from perloc.features.methods import parse_method
 from perloc.learn import NegativeConfig, TrainConfig
 from perloc.learn.train import train
 

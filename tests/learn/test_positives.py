@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from perloc.features.encoding import Encoding
+from perloc.features.encoding_folder import Encoding
 from perloc.layout import FEATURES
 from perloc.learn.positives import PositiveConfig, candidate_pairs, verified_matches, verify_batch
 from perloc.learn.train import load_database

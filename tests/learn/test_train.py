@@ -13,7 +13,7 @@ import scipy.sparse as sp
 from perloc.cli import main
 from perloc.evaluate.recall import recall_at_k
 from perloc.evaluate.tune import grid_search
-from perloc.features.encoding import Encoding, read_matrix
+from perloc.features.encoding_folder import Encoding, read_matrix
 from perloc.io import write_npy
 from perloc.learn.model import ModelError, load_model
 from perloc.learn.train import train

@@ -13,7 +13,7 @@ import pytest
 
 from perloc.features.dense import DenseConfig
 from perloc.features.encode import encode_dataset
-from perloc.features.encoders import DenseVladImageEncoder, FusedImageEncoder, parse_method
+from perloc.features.methods import DenseVladImageEncoder, FusedImageEncoder, parse_method
 from perloc.learn.train import train
 from perloc.localize import LocalizeConfig, Localizer
 from perloc.sim.build import load_city

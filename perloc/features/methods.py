@@ -7,7 +7,7 @@ descriptors, then every database image) and returns the database matrix,
 ``encode_images`` starts from pixels with the SIFT settings it was fitted on.
 Its fitted state is plain arrays and JSON parameters (``state`` /
 ``from_state``), never a pickle, so that loading a shared encoding cannot run
-code (:mod:`perloc.features.encoding` stores them).
+code (:mod:`perloc.features.encoding_folder` stores them).
 
     kind       class                     presets                        matrix
     bow        BowImageEncoder           bow1k, bow10k, bow100k         sparse CSR tf-idf, L2

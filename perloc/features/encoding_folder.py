@@ -30,7 +30,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from perloc import __version__
-from perloc.features.encoders import ENCODERS, EncodeError, ImageEncoder, Matrix
+from perloc.features.methods import ENCODERS, EncodeError, ImageEncoder, Matrix
 from perloc.geo.positions import positions_from_csv
 from perloc.io import atomic_write_bytes, atomic_write_json, atomic_write_text, file_digest
 from perloc.layout import (
