@@ -15,7 +15,7 @@ endif
 BENCHES := benchmarks/bench_$(NAME).py
 endif
 
-.PHONY: demo test browser lint bench fuzz clean constraints
+.PHONY: demo test browser lint bench fuzz clean constraints numbers
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -46,6 +46,7 @@ browser:
 
 test: $(VENV)/.installed-test browser
 	$(BIN)/ruff check .
+	$(BIN)/python tools/numbers.py check
 	$(BIN)/python -m pytest -q
 
 # the fuzz tests (tests/*/test_fuzz.py) with FUZZ_EXAMPLES random examples each, instead of
@@ -54,6 +55,10 @@ FUZZ_EXAMPLES ?= 10000
 fuzz: $(VENV)/.installed-test
 	HYPOTHESIS_PROFILE=fuzz HYPOTHESIS_MAX_EXAMPLES=$(FUZZ_EXAMPLES) \
 	    $(BIN)/python -m pytest -q -m fuzz --hypothesis-show-statistics --durations=0
+
+# every results table against the code it depends on (tools/numbers.py; make test runs it)
+numbers:
+	python3 tools/numbers.py check
 
 lint: $(VENV)/.installed-test
 	$(BIN)/ruff check .

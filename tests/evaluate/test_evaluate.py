@@ -11,6 +11,7 @@ import numpy as np
 from perloc.cli import main
 from perloc.learn.train import train
 from tests.learn.conftest import SMALL_TRAIN
+from tests.pinned import check_pinned
 
 
 def test_evaluate_all_methods(city_dataset, tmp_path, capsys):
@@ -31,6 +32,9 @@ def test_evaluate_all_methods(city_dataset, tmp_path, capsys):
     for r in rows:
         recalls = [float(r[f"recall@{k}"]) for k in (1, 2, 5, 10, 20)]
         assert recalls == sorted(recalls) and 0 <= recalls[0] and recalls[-1] <= 1
+    check_pinned("evaluate: the session city, bow1k and fv128, SMALL_TRAIN",
+                 {f"{r['method']} r@{k}": float(r[f"recall@{k}"]) for r in rows
+                  for k in (1, 5, 10)})
     with open(out / "ranks" / "fv128-w-norm.csv", newline="") as f:
         ranks = list(csv.DictReader(f))
     assert len(ranks) == 24 and all(int(r["first_correct_rank"]) >= 0 for r in ranks)

@@ -22,6 +22,7 @@ from perloc.sim.build import write_queries
 from perloc.sim.city import City, CityConfig
 from tests.conftest import textured_photos
 from tests.learn.conftest import SMALL_TRAIN
+from tests.pinned import check_pinned
 
 
 @pytest.fixture(scope="module")
@@ -196,6 +197,11 @@ def test_evaluate_localize_adds_a_verified_row_and_the_localization_report(model
     summary = json.loads((out / "localization" / "summary.json").read_text())
     assert summary["count"] == len(rows)
     assert 0 <= summary["recall_after"]["1"] <= 1
+    check_pinned("localize: the session city, fv128 w-norm, its own queries' map", {
+        **{f"before r@{k}": v for k, v in summary["recall_before"].items()},
+        **{f"after r@{k}": v for k, v in summary["recall_after"].items()},
+        "ece": summary.get("ece", -1.0), "answered": summary["answered"]["share"],
+        "right with a pose": summary["pose"]["share_of_queries"]})
     assert {r["confidence"] for r in summary["abstain"]} >= {"perloc probability",
                                                              "inliers alone"}
     for figure in ("error_cdf", "precision_recall", "reliability"):
