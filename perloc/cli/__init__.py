@@ -53,7 +53,7 @@ FLAGS = {"C1": "--C1", "C2": "--C2", "loss": "--loss", "negatives.count": "--neg
 
 
 # each command's reference page (under docs/ in the repository), named at the end of --help
-DOCS = {"build": "README.md", "collect": "collect", "cutout": "collect", "features": "features",
+DOCS = {"build": "build", "collect": "collect", "cutout": "collect", "features": "features",
         "encode": "features", "train": "train", "query": "train", "localize": "localize",
         "fit-confidence": "localize", "serve": "serve", "sim": "sim", "evaluate": "evaluate",
         "report": "evaluate", "import-positions": "evaluate", "benchmark": "benchmark",
