@@ -149,7 +149,7 @@ class LocalizeService:
                 "depth": bool(loc.has_depth), "shortlist": loc.config.shortlist}
 
     def localize(self, image: np.ndarray, photo: str, shortlist: int | None = None,
-                 top: int | None = None) -> dict:
+                 top: int | None = None, near=None) -> dict:
         loc = self.localizer
         if shortlist is not None:
             if not 1 <= shortlist <= 500:
@@ -160,7 +160,7 @@ class LocalizeService:
             raise PhotoError(f"top {top}: use 0..100")
         t = time.perf_counter()
         with self._lock:
-            answer = loc.localize(image, photo)
+            answer = loc.localize(image, photo, near=near)
         d = answer.to_json()
         d["timings"] = {**answer.timings, "localize": time.perf_counter() - t}
         supports = {s.image: s for s in answer.supports}
@@ -261,21 +261,31 @@ def create_app(config: ServeConfig, service: LocalizeService | None = None):
     def model() -> dict:
         return service.describe()
 
-    def answer(data: bytes, photo: str, shortlist: int | None, top: int | None) -> dict:
+    def answer(data: bytes, photo: str, shortlist: int | None, top: int | None,
+               near: str | None) -> dict:
+        from perloc.errors import ConfigError
+        from perloc.localize.localizer import Prior
+
         t = time.perf_counter()
         pixels = read_upload(data, config)
         decode = time.perf_counter() - t
-        answer = service.localize(pixels, photo, shortlist, top)
+        try:  # a prior: "LAT,LNG,RADIUS_M", or "exif" (the photo's own GPS fix, if any)
+            prior = (Prior.from_exif(data) if near == "exif" else
+                     Prior.parse(near) if near else None)
+        except ConfigError as exc:
+            raise PhotoError(f"near {exc.value}: {exc.reason}") from None
+        answer = service.localize(pixels, photo, shortlist, top, prior)
         answer["timings"]["decode"] = decode
         answer["timings"]["total"] = time.perf_counter() - t
         return answer
 
     @app.post("/api/localize")
     async def localize(image: Annotated[UploadFile, File(description="the photo")],
-                       shortlist: int | None = None, top: int | None = None) -> dict:
+                       shortlist: int | None = None, top: int | None = None,
+                       near: str | None = None) -> dict:
         data = await image.read(int((config.max_upload_mb + 1) * 2**20))
         return await asyncio.get_running_loop().run_in_executor(
-            service.executor, answer, data, image.filename or "photo", shortlist, top)
+            service.executor, answer, data, image.filename or "photo", shortlist, top, near)
 
     @app.get("/api/thumbnail/{index}")
     def thumbnail(index: int):

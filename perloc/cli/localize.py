@@ -18,10 +18,11 @@ def add_localize(sub) -> None:
                    help="answers below the probability threshold of this precision are "
                         "'unknown' (default 0.95)")
     p.add_argument("--json", action="store_true", help="the full evidence as JSON")
-    p.add_argument("--near", metavar="LAT,LNG,RADIUS_M",
+    p.add_argument("--near", metavar="LAT,LNG,RADIUS_M|exif",
                    help="a position prior (e.g. the phone's GPS fix and its accuracy): only "
                         "database views within it are shortlisted, and an answer outside it "
-                        "is 'unknown'")
+                        "is 'unknown'; 'exif': each photo's own EXIF GPS fix, within 3x the "
+                        "accuracy it states (at least 20 m; 50 m when it states none)")
     add_localize_options(p)
     p.set_defaults(func=_cmd_localize)
 
@@ -35,7 +36,11 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         read_photo(photo)
     from perloc.localize.localizer import Prior
 
-    near = Prior.parse(args.near) if args.near else None
+    near = None
+    if args.near == "exif":  # each photo its own fix; one without keeps no prior
+        near = [Prior.from_exif(photo) for photo in args.photos]
+    elif args.near:
+        near = Prior.parse(args.near)
     answers = localize_photos(localizer_of(args), args.photos, n_workers=args.workers,
                               progress=len(args.photos) > 1 and not args.json, near=near)
     if args.json:

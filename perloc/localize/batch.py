@@ -48,7 +48,7 @@ def read_photo(path: str | Path) -> np.ndarray:
 def _localize_chunk(model: str, dataset: str | None, confidence_json: str | None,
                     config_json: str, paths: list[str],
                     exclusions: list[list[int]] | None = None,
-                    near: Prior | None = None) -> list[Localization]:
+                    near: list[Prior | None] | None = None) -> list[Localization]:
     key = (model, dataset, confidence_json, config_json)
     loc = _WORKER_LOCALIZERS.get(key)
     if loc is None:  # one per worker process, reused by its later chunks
@@ -57,8 +57,8 @@ def _localize_chunk(model: str, dataset: str | None, confidence_json: str | None
         loc = Localizer(model, _config_from_json(config_json), dataset, confidence)
         _WORKER_LOCALIZERS.clear()
         _WORKER_LOCALIZERS[key] = loc
-    return [_one(loc, p, ex, near) for p, ex in zip(paths, exclusions or [()] * len(paths),
-                                                    strict=True)]
+    return [_one(loc, p, ex, prior) for p, ex, prior in
+            zip(paths, exclusions or [()] * len(paths), near or [None] * len(paths), strict=True)]
 
 
 def _config_to_json(config: LocalizeConfig) -> str:
@@ -79,16 +79,19 @@ def localize_photos(localizer: Localizer, paths: list[str | Path], runner: Runne
                     chunk: int = 8, progress: bool = False,
                     confidence: str | Path | None = "",
                     exclusions: list[list[int]] | None = None,
-                    near: Prior | None = None) -> list[Localization]:
+                    near: Prior | list[Prior | None] | None = None) -> list[Localization]:
     """The answers for photo files, in order; on a Dask cluster unless ``n_workers=0``.
 
     An unreadable photo gets an "unknown" answer with the reason, not an exception.
     ``confidence``: "" = the localizer's own map (the model's, or one given to it, e.g.
     fitted on another city), None = none, a path = that map. ``exclusions``: per photo,
     database indices left out of its shortlist; ``near``: a position prior for every photo
-    (:meth:`Localizer.localize`).
+    (:meth:`Localizer.localize`), or one per photo (None: that photo has none).
     """
     paths = [str(p) for p in paths]
+    priors = list(near) if isinstance(near, list | tuple) else [near] * len(paths)
+    if len(priors) != len(paths):
+        raise ValueError(f"{len(priors)} priors for {len(paths)} photos")
     if exclusions is None:
         exclusions = [[] for _ in paths]
     elif len(exclusions) != len(paths):
@@ -96,11 +99,11 @@ def localize_photos(localizer: Localizer, paths: list[str | Path], runner: Runne
     runner, own = local_runner(runner, scheduler, n_workers)
     try:
         if runner.inline:
-            chunks = [(paths[i:i + chunk], exclusions[i:i + chunk])
+            chunks = [(paths[i:i + chunk], exclusions[i:i + chunk], priors[i:i + chunk])
                       for i in range(0, len(paths), chunk)]
             results = []
-            for part in runner.map(lambda ps, ex: [_one(localizer, p, e, near)
-                                                   for p, e in zip(ps, ex, strict=True)],
+            for part in runner.map(lambda ps, ex, pr: [_one(localizer, p, e, n) for p, e, n
+                                                       in zip(ps, ex, pr, strict=True)],
                                    chunks, desc="localize", progress=progress):
                 results.extend(part)
             return results
@@ -110,7 +113,7 @@ def localize_photos(localizer: Localizer, paths: list[str | Path], runner: Runne
         conf = json.dumps(chosen.to_json()) if chosen is not None else None
         args = [(str(localizer.model.folder),
                  str(localizer.dataset), conf, _config_to_json(localizer.config),
-                 paths[i:i + chunk], exclusions[i:i + chunk], near)
+                 paths[i:i + chunk], exclusions[i:i + chunk], priors[i:i + chunk])
                 for i in range(0, len(paths), chunk)]
         results = []
         for part in runner.map(_localize_chunk, args, desc="localize", progress=progress):

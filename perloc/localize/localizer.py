@@ -103,6 +103,14 @@ class LocalizeConfig:
         return self
 
 
+# a phone's EXIF GPS fix as a prior: its stated horizontal error is about one sigma, and in
+# streets between buildings the error is often several times that; without a stated error,
+# 50 m covers most urban fixes
+EXIF_PRIOR_SIGMAS = 3.0
+EXIF_PRIOR_MIN = 20.0
+EXIF_PRIOR_DEFAULT = 50.0
+
+
 @dataclass(frozen=True)
 class Prior:
     """A rough position of the photo (a phone's GPS fix): lat, lng and a radius in metres
@@ -129,6 +137,21 @@ class Prior:
 
             raise ConfigError("near", text, "must be LAT,LNG,RADIUS_M") from None
         return cls(lat, lng, radius)
+
+    @classmethod
+    def from_exif(cls, photo, accuracy: float | None = None) -> Prior | None:
+        """The photo's own EXIF GPS fix as a prior: within ``EXIF_PRIOR_SIGMAS`` times the
+        accuracy the phone wrote (at least ``EXIF_PRIOR_MIN`` metres), or
+        ``EXIF_PRIOR_DEFAULT`` metres when it wrote none; None without a fix."""
+        from perloc.geo.exif import read_gps
+
+        fix = read_gps(photo)
+        if fix is None:
+            return None
+        given = accuracy if accuracy is not None else fix.accuracy
+        radius = (max(EXIF_PRIOR_SIGMAS * given, EXIF_PRIOR_MIN) if given is not None
+                  else EXIF_PRIOR_DEFAULT)
+        return cls(fix.lat, fix.lng, radius)
 
     def describe(self) -> str:
         return f"with a position prior of {self.radius:g} m"

@@ -67,7 +67,8 @@ def request(url: str, data: bytes | None = None, headers: dict | None = None
 
 
 def upload(url: str, content: bytes, filename: str = "photo.jpg",
-           ctype: str = "image/jpeg", token: str | None = None) -> tuple[int, dict]:
+           ctype: str = "image/jpeg", token: str | None = None, query: str = ""
+           ) -> tuple[int, dict]:
     boundary = "perloc-test-boundary"
     body = (f"--{boundary}\r\nContent-Disposition: form-data; name=\"image\"; "
             f"filename=\"{filename}\"\r\nContent-Type: {ctype}\r\n\r\n").encode() + content + \
@@ -75,7 +76,7 @@ def upload(url: str, content: bytes, filename: str = "photo.jpg",
     headers = {"Content-Type": f"multipart/form-data; boundary={boundary}"}
     if token:
         headers["Authorization"] = f"Bearer {token}"
-    status, data, _ = request(url + "/api/localize", body, headers)
+    status, data, _ = request(url + "/api/localize" + query, body, headers)
     return status, json.loads(data)
 
 
@@ -119,6 +120,13 @@ def test_the_api_answers_as_perloc_localize_does(server, model, photo, capsys):
             else answer[key] == cli[key], key
     status, thumb, ctype = request(server.url + f"/api/thumbnail/{answer['top'][0]['index']}")
     assert status == 200 and ctype == "image/jpeg" and thumb[:2] == b"\xff\xd8"
+    # a position prior, as --near takes it; a bad one is a 400 naming it
+    lat, lng = info["area"]["south"], info["area"]["west"]
+    status, near = upload(server.url, photo.read_bytes(), photo.name,
+                          query=f"?near={lat},{lng},40")
+    assert status == 200 and near["evidence"]["prior_radius"] == 40.0
+    status, bad = upload(server.url, photo.read_bytes(), photo.name, query="?near=1,2")
+    assert status == 400 and bad["error"].startswith("near 1,2")
 
 
 def _png(width: int, height: int) -> bytes:

@@ -158,3 +158,13 @@ def test_a_position_prior_restricts_the_shortlist_and_the_answer(model, city_dat
     assert main(["localize", str(model), r["path"], "--near", "1,2"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--near" in err, err
+    # --near exif: the photo's own GPS fix (here written 4 m accuracy: a 20 m prior); a
+    # photo without one keeps no prior
+    from tests.localize.test_exif import with_gps
+
+    tagged = with_gps(r["path"], tmp_path / "tagged.jpg", float(r["lat"]), float(r["lng"]), 4.0)
+    assert main(["localize", str(model), str(tagged), r["path"], "--json", "--near",
+                 "exif"]) == 0
+    said = json.loads(capsys.readouterr().out)
+    assert said[0]["evidence"]["prior_radius"] == 20.0
+    assert "prior_radius" not in said[1]["evidence"]
