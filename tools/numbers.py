@@ -8,9 +8,9 @@ A table stands between two markers that say where it comes from:
     | method | r@1 | ... |
     <!-- /numbers -->
 
-``write PAGE ID SOURCE`` replaces the table ``ID`` of ``PAGE`` with the one in ``SOURCE``
-(the first Markdown table of a ``.md`` file, or a ``.csv`` file as a table) and records the
-current commit. ``check [PAGE...]`` fails (exit 1) for every table whose ``depends`` paths
+``write PAGE ID SOURCE [--commit REV]`` replaces the table ``ID`` of ``PAGE`` with the one
+in ``SOURCE`` (the first Markdown table of a ``.md`` file, or a ``.csv`` file as a table) and
+records the commit of the code that wrote it (default: the current one). ``check [PAGE...]`` fails (exit 1) for every table whose ``depends`` paths
 changed in a commit after the one it records, unless the marker says why it still stands
 (``stale="measured before the refactor of ...: not re-measured"``), which is printed.
 
@@ -74,12 +74,12 @@ def table_of(source: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write(page: Path, table_id: str, source: Path) -> None:
+def write(page: Path, table_id: str, source: Path, commit: str | None = None) -> None:
     text = page.read_text()
     for attrs, m in blocks(page):
         if attrs.get("id") == table_id:
             attrs["source"] = str(source)
-            attrs["commit"] = git("rev-parse", "--short", "HEAD", cwd=page.parent)
+            attrs["commit"] = commit or git("rev-parse", "--short", "HEAD", cwd=page.parent)
             attrs.pop("stale", None)  # measured now
             new = marker(attrs) + "\n" + table_of(source) + "<!-- /numbers -->"
             page.write_text(text[:m.start()] + new + text[m.end():])
@@ -127,9 +127,10 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("page", type=Path)
     w.add_argument("id")
     w.add_argument("source", type=Path)
+    w.add_argument("--commit", help="the commit of the code that wrote SOURCE (default HEAD)")
     args = ap.parse_args(argv)
     if args.verb == "write":
-        write(args.page, args.id, args.source)
+        write(args.page, args.id, args.source, args.commit)
         return 0
     pages = args.pages or [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
     return 1 if check([p.resolve() for p in pages], ROOT) else 0
