@@ -10,8 +10,9 @@ A table stands between two markers that say where it comes from:
 
 ``write PAGE ID SOURCE [--commit REV]`` replaces the table ``ID`` of ``PAGE`` with the one
 in ``SOURCE`` (the first Markdown table of a ``.md`` file, or a ``.csv`` file as a table) and
-records the commit of the code that wrote it (default: the current one). ``check [PAGE...]`` fails (exit 1) for every table whose ``depends`` paths
-changed in a commit after the one it records, unless the marker says why it still stands
+records the commit of the code that wrote it (default: the current one). ``check
+[PAGE...]`` fails (exit 1) for every table whose ``depends`` paths changed in a commit
+after the one it records, unless the marker says why it still stands
 (``stale="measured before the refactor of ...: not re-measured"``), which is printed.
 
     python tools/numbers.py check
