@@ -234,7 +234,8 @@ def test_rendering_in_worker_processes_gives_the_same_tiles(small_city, tmp_path
             expected = render_tiles(small_city, pid, 1)
             first[pid] = expected[(0, 0)]
             for (x, y), data in expected.items():
-                status, body, _ = get(sv.tile_url(pid, x, y, 1, base=pooled.url))
+                # the first answer waits for two spawned processes to start: be patient
+                status, body, _ = get(sv.tile_url(pid, x, y, 1, base=pooled.url), timeout=300)
                 assert status == 200 and body == data
     assert all((cache / "tiles" / pid / "1" / "done").is_file() for pid in pids)
     def no_rendering(*args):
