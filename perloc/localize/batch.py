@@ -53,7 +53,7 @@ def _localize_chunk(model: str, dataset: str | None, confidence_json: str | None
     loc = _WORKER_LOCALIZERS.get(key)
     if loc is None:  # one per worker process, reused by its later chunks
         confidence = (ConfidenceMap.from_json(json.loads(confidence_json))
-                      if confidence_json else None)
+                      if confidence_json else False)  # False: none, not the folder's
         loc = Localizer(model, _config_from_json(config_json), dataset, confidence)
         _WORKER_LOCALIZERS.clear()
         _WORKER_LOCALIZERS[key] = loc

@@ -82,7 +82,7 @@ def test_interrupted_training_resumes_and_gives_the_same_model(city_dataset, tmp
     again = train(enc, out, SMALL_TRAIN, n_workers=0, progress=False)
     assert parts[0].stat().st_mtime_ns == kept  # done chunks were not recomputed
     for name, data in before.items():
-        if name != "manifest.json":
+        if name not in ("manifest.json", "timings.json"):  # wall times differ
             assert (again / name).read_bytes() == data, name
     # other parameters: the chunks of the old ones are not reused
     other = train(enc, out, replace(SMALL_TRAIN, C2=0.5), n_workers=0, progress=False)

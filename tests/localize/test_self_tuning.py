@@ -124,9 +124,13 @@ def test_self_fitted_map_is_stored_loaded_and_refused_after_retraining(model, tm
     assert "photos" in capsys.readouterr().err
     # retrained: the map belongs to another model and is refused, as a CSV-fitted one is
     manifest = model / "manifest.json"
-    manifest.write_text(manifest.read_text().replace("{", "{ ", 1))
-    with pytest.raises(LocalizeError, match="fitted for another model"):
-        Localizer(model)
+    original = manifest.read_text()
+    manifest.write_text(original.replace("{", "{ ", 1))
+    try:
+        with pytest.raises(LocalizeError, match="fitted for another model"):
+            Localizer(model)
+    finally:  # the module's other tests use the model as trained
+        manifest.write_text(original)
 
 
 def test_a_position_prior_restricts_the_shortlist_and_the_answer(model, city_dataset,
