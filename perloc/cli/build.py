@@ -26,7 +26,8 @@ def add_build(sub) -> None:
                "  perloc sim build --seed 3 --blocks 1x1 -o city   # a synthetic city ...\n"
                "  perloc sim serve city --port 8765 &              # ... on loopback\n"
                "  perloc build --circle 50.08726,14.42132,80 --base http://127.0.0.1:8765 "
-               "-o mycity/\n"
+               "--zoom 1 --yaws 6 --pitches 8 --size 320x240 --encoding fv128 "
+               "--negative-radius 25 -o mycity/\n"
                "  perloc collect --check && perloc build --box 50.086,14.418,50.089,14.424 "
                "-o prague/")
     add_area_options(p)
