@@ -180,27 +180,27 @@ class Runner:
     def map(self, fn: Callable, args_list: list[tuple], desc: str = "", progress: bool = False,
             on_result: Callable[[int, Any], None] | None = None) -> list:
         """``[fn(*args) for args in args_list]``; ``on_result(i, result)`` as each finishes."""
-        bar = tqdm(total=len(args_list), desc=desc, unit="chunk", disable=not progress)
         results: list = [None] * len(args_list)
-        if self.inline:
-            for i, args in enumerate(args_list):
-                results[i] = fn(*args)
-                if on_result:
-                    on_result(i, results[i])
-                bar.update(1)
-        else:
-            from dask.distributed import as_completed
+        # closed on the way out of an interrupt too, so that the CLI's last line is its own
+        with tqdm(total=len(args_list), desc=desc, unit="chunk", disable=not progress) as bar:
+            if self.inline:
+                for i, args in enumerate(args_list):
+                    results[i] = fn(*args)
+                    if on_result:
+                        on_result(i, results[i])
+                    bar.update(1)
+            else:
+                from dask.distributed import as_completed
 
-            futures = [self.client.submit(fn, *args, pure=False) for args in args_list]
-            index = {f.key: i for i, f in enumerate(futures)}
-            for future in as_completed(futures):
-                i = index[future.key]
-                results[i] = future.result()
-                if on_result:
-                    on_result(i, results[i])
-                future.release()
-                bar.update(1)
-        bar.close()
+                futures = [self.client.submit(fn, *args, pure=False) for args in args_list]
+                index = {f.key: i for i, f in enumerate(futures)}
+                for future in as_completed(futures):
+                    i = index[future.key]
+                    results[i] = future.result()
+                    if on_result:
+                        on_result(i, results[i])
+                    future.release()
+                    bar.update(1)
         return results
 
     def close(self) -> None:

@@ -4,4 +4,6 @@ import sys
 
 from perloc.cli import main
 
-sys.exit(main())
+# under the guard: Dask's worker processes import this module again, and must not run it
+if __name__ == "__main__":
+    sys.exit(main())

@@ -182,8 +182,9 @@ def _confuser_suppression(model, cache: Path) -> sp.csr_matrix | None:
         return None
     encoder = image_encoder.bow_
     words, keypoints = [], []
-    with FeatureStore(features) as store:
-        for name in tqdm(db.names, desc="confuser suppression", unit="image", leave=False):
+    with FeatureStore(features) as store, tqdm(db.names, desc="confuser suppression",
+                                               unit="image", leave=False) as names:
+        for name in names:
             kp, desc = store.get(name)
             words.append(encoder.vocabulary.assign(desc))
             keypoints.append(kp)

@@ -78,21 +78,23 @@ def export_hloc(dataset: str | Path, out: str | Path, queries_csv: str | Path | 
         tmp = out / (HLOC_FEATURES + TMP_SUFFIX)
         out.mkdir(parents=True, exist_ok=True)
         with h5py.File(tmp, "w") as h5:
-            for name in tqdm(names, desc="database", unit="img", disable=not progress):
-                kp, desc = store.get(name)
-                link(root / name, out / HLOC_IMAGES / name)
-                _write(h5, name, kp, desc, _image_size(root / name))
-            for r in tqdm(rows, desc="queries", unit="img", disable=not progress):
-                path = Path(r["path"])
-                image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-                if image is None:
-                    raise ExportError(f"{path}: not a readable image")
-                if r["file"] in store or r["file"] in h5:
-                    raise ExportError(f"{queries_csv}: query {r['file']!r} has a database "
-                                      "view's name")
-                kp, desc = extract(image, config)
-                link(path, out / HLOC_IMAGES / r["file"])
-                _write(h5, r["file"], kp, desc, (image.shape[1], image.shape[0]))
+            with tqdm(names, desc="database", unit="img", disable=not progress) as bar:
+                for name in bar:
+                    kp, desc = store.get(name)
+                    link(root / name, out / HLOC_IMAGES / name)
+                    _write(h5, name, kp, desc, _image_size(root / name))
+            with tqdm(rows, desc="queries", unit="img", disable=not progress) as bar:
+                for r in bar:
+                    path = Path(r["path"])
+                    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+                    if image is None:
+                        raise ExportError(f"{path}: not a readable image")
+                    if r["file"] in store or r["file"] in h5:
+                        raise ExportError(f"{queries_csv}: query {r['file']!r} has a database "
+                                          "view's name")
+                    kp, desc = extract(image, config)
+                    link(path, out / HLOC_IMAGES / r["file"])
+                    _write(h5, r["file"], kp, desc, (image.shape[1], image.shape[0]))
         tmp.replace(out / HLOC_FEATURES)
         pairs = 0
         if model is not None:

@@ -409,13 +409,14 @@ def encode_queries(encoding: str | Path | Encoding, folder: str | Path,
                                               unreadable=failed, from_parts=True)
         root, names = list_images(folder)
         images, kept, failed = [], [], []
-        for name in tqdm(names, desc="queries", unit="img", disable=not progress):
-            image = cv2.imread(str(Path(root) / name), cv2.IMREAD_COLOR)
-            if image is None:
-                failed.append(name)
-                continue
-            images.append(image)
-            kept.append(name)
+        with tqdm(names, desc="queries", unit="img", disable=not progress) as bar:
+            for name in bar:
+                image = cv2.imread(str(Path(root) / name), cv2.IMREAD_COLOR)
+                if image is None:
+                    failed.append(name)
+                    continue
+                images.append(image)
+                kept.append(name)
         if not images:
             raise EncodeError(f"{folder}: no readable query image")
         matrix = encoder.encode_images(images)

@@ -214,16 +214,15 @@ class FisherImageEncoder(ImageEncoder):
         # twice
         picked = np.sort(np.random.default_rng(self.seed).choice(
             n, self.projection_sample, replace=False))
-        bar = tqdm(total=len(picked), desc=f"{self.name} projection sample", unit="img",
-                   disable=not progress, leave=False)
         raw = np.zeros((len(picked), 0), np.float32)
-        for row, i in enumerate(picked):
-            v = fv(descriptor_lists[int(i)])
-            if raw.shape[1] == 0:
-                raw = np.zeros((len(picked), v.size), np.float32)
-            raw[row] = v
-            bar.update(1)
-        bar.close()
+        with tqdm(total=len(picked), desc=f"{self.name} projection sample", unit="img",
+                  disable=not progress, leave=False) as bar:
+            for row, i in enumerate(picked):
+                v = fv(descriptor_lists[int(i)])
+                if raw.shape[1] == 0:
+                    raw = np.zeros((len(picked), v.size), np.float32)
+                raw[row] = v
+                bar.update(1)
         self.projection_ = FisherProjection(self.dim, seed=self.seed).fit(raw)
         rows = dict(zip(picked.tolist(), range(len(picked)), strict=True))
         out = np.zeros((n, self.projection_.dim_), np.float32)

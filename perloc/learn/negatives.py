@@ -78,22 +78,23 @@ def mine_negatives(matrix, positions: np.ndarray, config: NegativeConfig = Negat
     n = matrix.shape[0]
     count = min(config.count, n)
     out = np.full((n, count), -1, np.int32)
-    for start in tqdm(range(0, n, config.block), desc="negatives", unit="block",
-                      disable=not progress):
-        rows = slice(start, min(start + config.block, n))
-        sim = similarities(matrix, rows)
-        far = far_mask(positions, rows, config.radius)
-        sim[~far] = -np.inf
-        if count < n:
-            top = np.argpartition(-sim, count - 1, axis=1)[:, :count]
-        else:
-            top = np.broadcast_to(np.arange(n), sim.shape)
-        values = np.take_along_axis(sim, top, axis=1)
-        # most similar first; equal similarities by index, so the result is unique
-        order = np.lexsort((top, -values), axis=1)
-        top = np.take_along_axis(top, order, axis=1)
-        values = np.take_along_axis(values, order, axis=1)
-        out[rows] = np.where(np.isfinite(values), top, -1)
+    with tqdm(range(0, n, config.block), desc="negatives", unit="block",
+              disable=not progress) as starts:
+        for start in starts:
+            rows = slice(start, min(start + config.block, n))
+            sim = similarities(matrix, rows)
+            far = far_mask(positions, rows, config.radius)
+            sim[~far] = -np.inf
+            if count < n:
+                top = np.argpartition(-sim, count - 1, axis=1)[:, :count]
+            else:
+                top = np.broadcast_to(np.arange(n), sim.shape)
+            values = np.take_along_axis(sim, top, axis=1)
+            # most similar first; equal similarities by index, so the result is unique
+            order = np.lexsort((top, -values), axis=1)
+            top = np.take_along_axis(top, order, axis=1)
+            values = np.take_along_axis(values, order, axis=1)
+            out[rows] = np.where(np.isfinite(values), top, -1)
     return out
 
 

@@ -248,37 +248,36 @@ def make_tuning_photos(dataset: str | Path, out: str | Path,
     by_pano: dict[str, list[_Plan]] = {}
     for p in plans:
         by_pano.setdefault(p.pano["pano_id"], []).append(p)
-    bar = tqdm(total=len(plans), desc="tuning photos", unit="photo", disable=not progress)
-    for pano_id, group in sorted(by_pano.items()):
-        panorama = None
-        pano = group[0].pano
-        heading = float(pano["heading"])
-        caster = _caster(dataset, pano) if config.offset != (0.0, 0.0) else None
-        utm = (float(pano["utm_east"]), float(pano["utm_north"]), int(pano["utm_zone"]),
-               pano["utm_letter"] < "N")
-        for p in group:
-            name = f"photos/tuning_{p.index:05d}.jpg"
-            offset = _free_offset(caster, heading, p.offset)
-            if not (out / name).is_file():
-                if panorama is None:
-                    panorama = cv2.imread(str(dataset / pano["image"]), cv2.IMREAD_COLOR)
+    with tqdm(total=len(plans), desc="tuning photos", unit="photo", disable=not progress) as bar:
+        for pano_id, group in sorted(by_pano.items()):
+            panorama = None
+            pano = group[0].pano
+            heading = float(pano["heading"])
+            caster = _caster(dataset, pano) if config.offset != (0.0, 0.0) else None
+            utm = (float(pano["utm_east"]), float(pano["utm_north"]), int(pano["utm_zone"]),
+                   pano["utm_letter"] < "N")
+            for p in group:
+                name = f"photos/tuning_{p.index:05d}.jpg"
+                offset = _free_offset(caster, heading, p.offset)
+                if not (out / name).is_file():
                     if panorama is None:
-                        raise SelfTuningError(f"{dataset / pano['image']}: not a readable "
-                                              "panorama image")
-                write_image(out / name, _photo(panorama, caster, offset, p, config),
-                            config.jpeg_quality)
-            v = p.view
-            lat, lng = ((float(pano["lat"]), float(pano["lng"])) if offset == (0.0, 0.0) else
-                        from_utm(utm[0] + offset[0], utm[1] + offset[1], utm[2], utm[3]))
-            rows.append({"file": name, "lat": f"{lat:.8f}", "lng": f"{lng:.8f}",
-                         "pano_id": pano_id, "offset_east": f"{offset[0]:.2f}",
-                         "offset_north": f"{offset[1]:.2f}", "condition": p.condition,
-                         "yaw": f"{v.yaw:.2f}",
-                         "pitch": f"{v.pitch:.2f}", "roll": f"{v.roll:.2f}",
-                         "fov": f"{v.fov:.2f}", "width": v.width, "height": v.height,
-                         "occluded": int(p.occluder is not None), "_i": p.index})
-            bar.update()
-    bar.close()
+                        panorama = cv2.imread(str(dataset / pano["image"]), cv2.IMREAD_COLOR)
+                        if panorama is None:
+                            raise SelfTuningError(f"{dataset / pano['image']}: not a readable "
+                                                  "panorama image")
+                    write_image(out / name, _photo(panorama, caster, offset, p, config),
+                                config.jpeg_quality)
+                v = p.view
+                lat, lng = ((float(pano["lat"]), float(pano["lng"])) if offset == (0.0, 0.0) else
+                            from_utm(utm[0] + offset[0], utm[1] + offset[1], utm[2], utm[3]))
+                rows.append({"file": name, "lat": f"{lat:.8f}", "lng": f"{lng:.8f}",
+                             "pano_id": pano_id, "offset_east": f"{offset[0]:.2f}",
+                             "offset_north": f"{offset[1]:.2f}", "condition": p.condition,
+                             "yaw": f"{v.yaw:.2f}",
+                             "pitch": f"{v.pitch:.2f}", "roll": f"{v.roll:.2f}",
+                             "fov": f"{v.fov:.2f}", "width": v.width, "height": v.height,
+                             "occluded": int(p.occluder is not None), "_i": p.index})
+                bar.update()
     rows.sort(key=lambda r: r.pop("_i"))
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=PHOTO_FIELDS, lineterminator="\n")
