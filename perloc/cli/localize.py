@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 
 from perloc.cli.common import (
+    UsageError,
     add_localize_options,
     localizer_of,
 )
@@ -66,6 +68,11 @@ def add_fit_confidence(sub) -> None:
     p.add_argument("--photos", type=int, default=600,
                    help="how many tuning photos to cut when no CSV is given (default 600)")
     p.add_argument("--seed", type=int, default=0, help="their random seed (default 0)")
+    p.add_argument("--priors", type=float, metavar="SHARE",
+                   help="the share of tuning photos localized once more with a GPS prior drawn "
+                        "around their position, so that the map knows what 'perloc localize "
+                        "--near' changes (default 0.5 for photos cut from the dataset, 0 "
+                        "with a CSV)")
     add_localize_options(p)
     p.set_defaults(func=_cmd_fit_confidence)
 
@@ -73,16 +80,23 @@ def add_fit_confidence(sub) -> None:
 def _cmd_fit_confidence(args: argparse.Namespace) -> int:
     from perloc.localize.batch import fit_confidence
     from perloc.localize.confidence import CONFIDENCE_FILE
+    from perloc.localize.localizer import GPS_ERROR
 
     loc = localizer_of(args, confidence=False)  # the stored map is what this replaces
+    share = args.priors if args.priors is not None else (
+        GPS_ERROR.share if args.queries is None else 0.0)
+    if not 0 <= share <= 1:
+        raise UsageError(f"--priors {share:g}: must be a share in [0, 1]")
+    priors = replace(GPS_ERROR, share=share) if share > 0 else None
     if args.queries is None:
         from perloc.localize.self_tuning import SelfTuningConfig, fit_self_confidence
 
         m = fit_self_confidence(loc, SelfTuningConfig(photos=args.photos, seed=args.seed),
-                                n_workers=args.workers, progress=True)
+                                n_workers=args.workers, progress=True, priors=priors)
         what = "tuning photos cut from the dataset's own panoramas"
     else:
-        m = fit_confidence(loc, args.queries, n_workers=args.workers, progress=True)
+        m = fit_confidence(loc, args.queries, n_workers=args.workers, progress=True,
+                           priors=priors)
         what = "queries"
     t = m.threshold(0.95)
     print(f"confidence map fitted on {m.fitted_on['count']} {what} "

@@ -22,6 +22,7 @@ from perloc.localize.confidence import (
 )
 from perloc.localize.localizer import (
     UNKNOWN,
+    GpsError,
     Localization,
     LocalizeConfig,
     LocalizeError,
@@ -160,7 +161,8 @@ def position_errors(answers: list[Localization], rows: list[dict]) -> np.ndarray
 
 
 def current_confidence_map(path: Path, localizer: Localizer, queries_csv: str | Path,
-                 recipe: dict | None) -> ConfidenceMap | None:
+                           recipe: dict | None, priors: GpsError | None = None
+                           ) -> ConfidenceMap | None:
     """The map at ``path`` when it was fitted on exactly these inputs, else None."""
     try:
         m = ConfidenceMap.load(path)
@@ -170,8 +172,13 @@ def current_confidence_map(path: Path, localizer: Localizer, queries_csv: str | 
     wanted = {"queries_checksum": file_digest(queries_csv),
               "model_checksum": localizer.model_checksum,
               "config": json.loads(_config_to_json(localizer.config)),
-              "self_tuning": recipe}
+              "self_tuning": recipe, "priors": _priors_json(priors)}
     return m if all(done.get(k) == v for k, v in wanted.items()) else None
+
+
+def _priors_json(priors: GpsError | None) -> dict | None:
+    """The priors' settings as they read back from JSON (lists, not tuples)."""
+    return json.loads(json.dumps(asdict(priors))) if priors is not None else None
 
 
 def panorama_exclusions(localizer: Localizer, rows: list[dict]) -> list[list[int]] | None:
@@ -193,11 +200,13 @@ def panorama_exclusions(localizer: Localizer, rows: list[dict]) -> list[list[int
 def fit_confidence(localizer: Localizer, queries_csv: str | Path, runner: Runner | None = None,
                    n_workers: int | None = 0, progress: bool = False,
                    save: bool = True, recipe: dict | None = None,
-                   overwrite: bool = False) -> ConfidenceMap:
+                   overwrite: bool = False, priors: GpsError | None = None) -> ConfidenceMap:
     """Localize the tuning queries, fit the map of evidence to P(right), store it in the
     model folder (``confidence.json``) with what it was fitted on. Rows with a ``pano_id``
     (photos cut from the dataset's own panoramas, :mod:`perloc.localize.self_tuning`) are
-    localized without that panorama's views.
+    localized without that panorama's views. With ``priors``, a share of the rows is
+    localized once more with a GPS prior drawn around its position, so that the map knows
+    what a prior changes (``perloc localize --near``).
 
     A map already stored for the same model, queries (by checksum), settings and recipe is
     loaded, not fitted again, unless ``overwrite``."""
@@ -205,18 +214,26 @@ def fit_confidence(localizer: Localizer, queries_csv: str | Path, runner: Runner
         with writing(localizer.model.folder, "perloc fit-confidence"):
             path = localizer.model.folder / CONFIDENCE_FILE
             current = (None if overwrite else
-                       current_confidence_map(path, localizer, queries_csv, recipe))
+                       current_confidence_map(path, localizer, queries_csv, recipe, priors))
             if current is not None:
                 return current
             fitted = fit_confidence(localizer, queries_csv, runner, n_workers, progress, False,
-                                    recipe)
+                                    recipe, priors=priors)
             fitted.save(localizer.model.folder / CONFIDENCE_FILE)
             return fitted
     rows = read_query_table(queries_csv)
     plain = localizer.with_confidence(False)
+    exclusions = panorama_exclusions(localizer, rows)
     answers = localize_photos(plain, [r["path"] for r in rows], runner, n_workers=n_workers,
-                              progress=progress, confidence=None,
-                              exclusions=panorama_exclusions(localizer, rows))
+                              progress=progress, confidence=None, exclusions=exclusions)
+    if priors is not None:
+        drawn = priors.draw(rows)
+        picked = [i for i, _ in drawn]
+        answers += localize_photos(plain, [rows[i]["path"] for i in picked], runner,
+                                   n_workers=n_workers, progress=progress, confidence=None,
+                                   exclusions=[exclusions[i] for i in picked] if exclusions
+                                   else None, near=[p for _, p in drawn])
+        rows = rows + [rows[i] for i in picked]
     errors = position_errors(answers, rows)
     right = errors <= localizer.config.correct_radius
     X = np.array([evidence_vector(a.evidence) for a in answers])  # noqa: N806
@@ -236,4 +253,6 @@ def fit_confidence(localizer: Localizer, queries_csv: str | Path, runner: Runner
                  "config": json.loads(_config_to_json(localizer.config))}
     if recipe is not None:  # how the tuning photos were made (self-supervised ones)
         fitted_on["self_tuning"] = recipe
+    if priors is not None:  # count: the answers, those with a prior included
+        fitted_on["priors"] = _priors_json(priors)
     return ConfidenceMap(fitted_on=fitted_on, radius=radius, radius_scale=scale).fit(X, right)

@@ -31,8 +31,13 @@ from perloc.errors import PerlocError
 from perloc.io import atomic_write_json
 from perloc.layout import CONFIDENCE_FILE  # noqa: F401 - re-exported: the map's file
 
+# prior_excluded: the share of the database a position prior left out of the shortlist (0
+# without one): with fewer views there are fewer confusers, so the same inliers mean more
 EVIDENCE = ("pose_inliers", "best_inliers", "other_place_inliers", "supporting_views",
-            "top_score", "best_score", "shortlist_agreement", "shortlist_spread")
+            "top_score", "best_score", "shortlist_agreement", "shortlist_spread",
+            "prior_excluded")
+# maps fitted before the prior was evidence: read with the prior's weight 0 (what they were)
+_EVIDENCE_BEFORE_PRIORS = list(EVIDENCE[:-1])
 FORMAT = "perloc-confidence"
 VERSION = 2
 
@@ -122,9 +127,12 @@ class ConfidenceMap:
     @classmethod
     def from_json(cls, d: dict, source: str = "confidence map") -> ConfidenceMap:
         if d.get("format") != FORMAT or d.get("version") != VERSION or \
-                d.get("evidence") != list(EVIDENCE):
+                d.get("evidence") not in (list(EVIDENCE), _EVIDENCE_BEFORE_PRIORS):
             raise ConfidenceError(f"{source}: not a confidence map of this perloc; refit it "
                                   "with 'perloc fit-confidence'")
+        if d["evidence"] == _EVIDENCE_BEFORE_PRIORS:
+            d = {**d, "mean": [*d["mean"], 0.0], "scale": [*d["scale"], 1.0],
+                 "coef": [*d["coef"], 0.0]}
         m = cls(C=d["C"], fitted_on=d.get("fitted_on", {}), radius=d.get("radius", {}),
                 radius_scale=d.get("radius_scale", {}))
         m.C_ = float(d["chosen_C"])

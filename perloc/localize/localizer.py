@@ -156,6 +156,46 @@ class Prior:
     def describe(self) -> str:
         return f"with a position prior of {self.radius:g} m"
 
+    @classmethod
+    def around(cls, lat: float, lng: float, sigma: float, radius: float,
+               rng: np.random.Generator) -> Prior:
+        """A GPS fix drawn around a true position (2-D Gaussian error of ``sigma`` metres
+        on each axis), with a prior of ``radius`` metres around the fix."""
+        utm = to_utm(lat, lng)
+        de, dn = rng.normal(0.0, sigma, 2)
+        flat, flng = from_utm(utm.easting + de, utm.northing + dn, utm.zone, lat < 0)
+        return cls(flat, flng, radius)
+
+
+@dataclass(frozen=True)
+class GpsError:
+    """How phones' GPS fixes err, for tuning photos localized with a prior so that the
+    confidence map learns what a prior changes: a ``share`` of the tuning photos is
+    localized a second time with a fix drawn around its true position, its sigma (the
+    accuracy the phone states) uniform in ``sigma`` metres (urban fixes: 5 m in the open,
+    tens of metres between tall buildings), the prior's radius by the EXIF rule
+    (:meth:`Prior.from_exif`)."""
+
+    share: float = 0.5
+    sigma: tuple[float, float] = (5.0, 25.0)
+    seed: int = 0
+
+    def draw(self, rows: Sequence[dict]) -> list[tuple[int, Prior]]:
+        """(row index, its prior) for the drawn share of ``rows`` (with ``lat``, ``lng``)."""
+        rng = np.random.default_rng(self.seed)
+        picked = np.flatnonzero(rng.random(len(rows)) < self.share)
+        out = []
+        for i in picked.tolist():
+            sigma = float(rng.uniform(*self.sigma))
+            radius = max(EXIF_PRIOR_SIGMAS * sigma, EXIF_PRIOR_MIN)
+            out.append((i, Prior.around(float(rows[i]["lat"]), float(rows[i]["lng"]), sigma,
+                                        radius, rng)))
+        return out
+
+
+# the tuning photos cut from a dataset are localized with these priors too (perloc build)
+GPS_ERROR = GpsError()
+
 
 @dataclass
 class Support:
@@ -417,11 +457,16 @@ class Localizer:
         faiss.omp_set_num_threads(1)
         try:
             with threadpool_limits(1):
-                if near is None:
-                    return self._localize(image, photo, exclude)
-                outside = self.outside(near)
-                answer = self._localize(image, photo, np.union1d(outside, exclude))
-                return self._within(answer, near)
+                outside = self.outside(near) if near is not None else ()
+                answer = self._localize(image, photo, np.union1d(outside, exclude)
+                                        if near is not None else exclude)
+                if near is not None and answer.evidence:
+                    # evidence of its own: a shortlist from fewer views has fewer confusers,
+                    # and a map fitted with priors (perloc.localize.batch) weighs that
+                    answer.evidence["prior_excluded"] = len(outside) / max(len(self.positions), 1)
+                if answer.evidence:
+                    answer = self._decide(answer)
+                return answer if near is None else self._within(answer, near)
         finally:
             faiss.omp_set_num_threads(threads)
 
@@ -496,7 +541,7 @@ class Localizer:
                 origin: tuple[float, float, float], size: tuple[int, int]) -> Localization:
         """The answer from the verified shortlist, in steps: the verified views grouped
         into places, the best place by its pooled pose, its position and heading, the
-        evidence, then the decision."""
+        evidence (the decision on its probability is :meth:`_decide`'s)."""
         min_inliers = self.config.pose.min_inliers
         verified = sorted((c for c in cands if c.n_inliers >= min_inliers),
                           key=lambda c: (-c.n_inliers, c.rank))
@@ -510,10 +555,10 @@ class Localizer:
         shortlist = [c.index for c in cands]
         if not verified:
             evidence.update(self._spread(cands, self.positions[cands[0].index]))
-            return self._decide(Localization(
+            return Localization(
                 photo, UNKNOWN, f"no shortlisted view verified (at least {min_inliers} "
                 "inliers)", ranking=[c.index for c in verified] + unverified,
-                shortlist=shortlist, evidence=evidence))
+                shortlist=shortlist, evidence=evidence)
         place, pose, second_place = self._best_place(self._places(verified), size)
         best = place[0]
         others = [c for c in verified if c not in place]
@@ -551,7 +596,7 @@ class Localizer:
             shortlist=shortlist,
             inlier_query_xy=best.query_xy[best.inliers].tolist(),
             inlier_database_xy=best.database_xy[best.inliers].tolist())
-        return self._decide(answer)
+        return answer
 
     def _places(self, verified: list[_Candidate]) -> list[list[_Candidate]]:
         """The verified views grouped around the best-verified view not yet grouped."""

@@ -39,6 +39,7 @@ from perloc.errors import ConfigError, PerlocError
 from perloc.geo.naming import from_utm
 from perloc.io import atomic_write_json, atomic_write_text, write_image
 from perloc.layout import PANORAMAS_TABLE, SELF_TUNING
+from perloc.localize.localizer import GPS_ERROR, GpsError
 from perloc.sim.camera import expose, linear_to_srgb, srgb_to_linear
 
 TUNING_TABLE = "tuning.csv"
@@ -289,10 +290,11 @@ def make_tuning_photos(dataset: str | Path, out: str | Path,
 
 def fit_self_confidence(localizer, config: SelfTuningConfig = SelfTuningConfig(),
                         runner=None, n_workers: int | None = 0, progress: bool = False,
-                        overwrite: bool = False):
+                        overwrite: bool = False, priors: GpsError | None = GPS_ERROR):
     """The confidence map of ``localizer``'s model fitted on tuning photos cut from its own
     dataset (in ``MODEL/self_tuning/``), stored as ``confidence.json`` with the recipe; the
-    stored map when it was fitted so already (unless ``overwrite``)."""
+    stored map when it was fitted so already (unless ``overwrite``). ``priors``: a share of
+    the photos localized once more with a drawn GPS prior (None: none)."""
     from perloc.localize.batch import current_confidence_map, fit_confidence
     from perloc.localize.confidence import CONFIDENCE_FILE
     from perloc.locks import writing
@@ -303,10 +305,11 @@ def fit_self_confidence(localizer, config: SelfTuningConfig = SelfTuningConfig()
         table = make_tuning_photos(localizer.dataset, out, config, progress)
         recipe = json.loads((out / RECIPE_FILE).read_text())
         current = (None if overwrite else
-                   current_confidence_map(folder / CONFIDENCE_FILE, localizer, table, recipe))
+                   current_confidence_map(folder / CONFIDENCE_FILE, localizer, table, recipe,
+                                          priors))
         if current is not None:
             return current
         fitted = fit_confidence(localizer, table, runner, n_workers, progress, save=False,
-                                recipe=recipe)
+                                recipe=recipe, priors=priors)
         fitted.save(folder / CONFIDENCE_FILE)
         return fitted

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import cv2
 import numpy as np
@@ -16,7 +16,8 @@ from perloc.geo.views import read_views
 from perloc.learn.train import train
 from perloc.localize import ConfidenceMap, LocalizeError, Localizer
 from perloc.localize.batch import localize_photos, panorama_exclusions, read_query_table
-from perloc.localize.confidence import CONFIDENCE_FILE
+from perloc.localize.confidence import CONFIDENCE_FILE, EVIDENCE
+from perloc.localize.localizer import GPS_ERROR, GpsError, Prior
 from perloc.localize.self_tuning import (
     SelfTuningConfig,
     fit_self_confidence,
@@ -102,7 +103,12 @@ def test_self_fitted_map_is_stored_loaded_and_refused_after_retraining(model, tm
     saved = json.loads((model / CONFIDENCE_FILE).read_text())
     recipe = saved["fitted_on"]["self_tuning"]
     assert recipe["seed"] == FEW.seed and recipe["photos"] == FEW.photos
-    assert saved["fitted_on"]["count"] == FEW.photos
+    # and a share of them once more with a GPS prior drawn around them: the map knows priors
+    rows = read_query_table(model / "self_tuning" / "tuning.csv")
+    assert saved["fitted_on"]["priors"] == {**asdict(GPS_ERROR), "sigma": [5.0, 25.0]}
+    drawn = GPS_ERROR.draw(rows)
+    assert 0 < len(drawn) < FEW.photos
+    assert saved["fitted_on"]["count"] == FEW.photos + len(drawn)
     # an answer's radius: its own sigma times a scale fitted on the right tuning answers
     assert set(m.radius_scale) <= {"pose", "view"} and all(v > 0 for v in
                                                           m.radius_scale.values())
@@ -136,7 +142,6 @@ def test_self_fitted_map_is_stored_loaded_and_refused_after_retraining(model, tm
 def test_a_position_prior_restricts_the_shortlist_and_the_answer(model, city_dataset,
                                                                   tmp_path, capsys):
     from perloc.geo.naming import from_utm, to_utm
-    from perloc.localize.localizer import Prior
 
     table = make_tuning_photos(city_dataset, tmp_path / "t", replace(FEW, photos=10, night=0,
                                                                      dusk=0, occluded=0))
@@ -172,3 +177,45 @@ def test_a_position_prior_restricts_the_shortlist_and_the_answer(model, city_dat
     said = json.loads(capsys.readouterr().out)
     assert said[0]["evidence"]["prior_radius"] == 20.0
     assert "prior_radius" not in said[1]["evidence"]
+
+
+def test_drawn_priors_hold_their_photos_and_the_evidence_names_the_prior(model, city_dataset,
+                                                                         tmp_path):
+    from perloc.geo.naming import to_utm
+
+    table = make_tuning_photos(city_dataset, tmp_path / "t", replace(FEW, photos=12))
+    rows = read_query_table(table)
+    errors = GpsError(share=1.0, sigma=(5.0, 5.0), seed=1)
+    drawn = errors.draw(rows)
+    assert [i for i, _ in drawn] == list(range(len(rows)))
+    assert drawn == errors.draw(rows)  # seeded: the same priors for the same rows
+    for i, prior in drawn:
+        truth, fix = to_utm(float(rows[i]["lat"]), float(rows[i]["lng"])), to_utm(prior.lat,
+                                                                                  prior.lng)
+        off = np.hypot(truth.easting - fix.easting, truth.northing - fix.northing)
+        assert prior.radius == 20.0 and off < prior.radius  # 3 sigma: the EXIF rule
+    assert GpsError(share=0.0).draw(rows) == []
+    loc = Localizer(model, confidence=False)
+    answers = localize_photos(loc, [r["path"] for r in rows[:4]], n_workers=0,
+                              near=[p for _, p in drawn[:4]])
+    plain = localize_photos(loc, [r["path"] for r in rows[:4]], n_workers=0)
+    for a, b in zip(answers, plain, strict=True):
+        if a.evidence:  # the share of the database the prior left out
+            assert 0 < a.evidence["prior_excluded"] < 1
+        assert "prior_excluded" not in b.evidence
+
+
+def test_a_map_from_before_priors_reads_with_the_prior_weighing_nothing(model, tmp_path):
+    m = fit_self_confidence(Localizer(model), FEW)
+    old = m.to_json()
+    assert old["evidence"] == list(EVIDENCE) and EVIDENCE[-1] == "prior_excluded"
+    old = {**old, "evidence": old["evidence"][:-1], "mean": old["mean"][:-1],
+           "scale": old["scale"][:-1], "coef": old["coef"][:-1]}
+    before = ConfidenceMap.from_json(old)
+    X = np.random.default_rng(0).normal(size=(20, len(EVIDENCE)))  # noqa: N806
+    other = X.copy()
+    other[:, -1] += 1.0  # another prior: the old map's probabilities do not move
+    assert np.allclose(before.predict_proba(X), before.predict_proba(other))
+    assert before.coef_[-1] == 0.0 and np.allclose(before.coef_[:-1], m.coef_[:-1])
+    with pytest.raises(Exception, match="not a confidence map"):
+        ConfidenceMap.from_json({**old, "evidence": old["evidence"][:-2]})
