@@ -44,10 +44,12 @@ browser:
 	    }; \
 	}
 
+# the suite on 2 processes (pytest-xdist; a module's tests stay on one, so that its shared
+# fixtures are built once), with coverage.py's report of perloc per module
 test: $(VENV)/.installed-test browser
 	$(BIN)/ruff check .
 	$(BIN)/python tools/numbers.py check
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadscope --cov=perloc --cov-report=term
 
 # the fuzz tests (tests/*/test_fuzz.py) with FUZZ_EXAMPLES random examples each, instead of
 # the few hundred fixed ones `make test` runs; a failure is saved in .hypothesis/ and replayed

@@ -78,7 +78,7 @@ class ConfidenceMap:
         Z = (X - self.mean_) / self.scale_  # noqa: N806
         if self.C is None:
             # the regularisation that predicts held-out tuning answers best (log-loss): a few
-            # hundred answers and eight features overfit without it
+            # hundred answers and nine features overfit without it
             folds = int(min(5, y.sum(), (~y).sum()))
             with warnings.catch_warnings():  # sklearn 1.8's notices of coming API changes
                 warnings.simplefilter("ignore", FutureWarning)

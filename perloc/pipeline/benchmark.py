@@ -590,7 +590,7 @@ def tiny(config: BenchmarkConfig = BenchmarkConfig()) -> BenchmarkConfig:
     return replace(config, test_seeds=(1,), tuning_seed=100, blocks=(1, 1), queries=16,
                    tuning_queries=12,
                    encodings=("bow1k", "fv128", "densevlad64", "fv128+densevlad64"), zoom=1,
-                   views=ViewConfig(yaws=6, pitches=(8.0,), size=(320, 240)),
+                   views=ViewConfig(yaws=4, pitches=(8.0,), size=(320, 240)),
                    negative_radius=25.0, negative_radii=(25.0, 40.0), negative_counts=(20,),
                    grid_c1=(1.0,), grid_c2=(0.1,), pvalue_k=50, pvalue_ks=(20, 50),
                    sample_images=100, per_image=100, unknown_photos=6, nordland_frames=60)

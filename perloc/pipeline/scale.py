@@ -467,7 +467,7 @@ def run_sizes(config: ScaleConfig, sizes: list[tuple[int, int]], out: str | Path
 def tiny(config: ScaleConfig = ScaleConfig()) -> ScaleConfig:
     """A 1x1 city with small views and vocabularies: every stage in a couple of minutes."""
     return replace(config, blocks=(1, 1), queries=12, zoom=1,
-                   views=ViewConfig(yaws=6, pitches=(8.0,), size=(320, 240)),
+                   views=ViewConfig(yaws=4, pitches=(8.0,), size=(320, 240)),
                    encodings=("bow1k", "fv128", "densevlad64", "fv128+densevlad64"),
                    localize_encoding="fv128+densevlad64",
                    samples={"bow": (100, 100), "fv": (100, 100), "densevlad": (40, 300)},

@@ -27,14 +27,22 @@ def test_parse_method_knows_a_fusion_and_refuses_bad_ones():
         parse_method("fv128+vlad")
 
 
-def test_a_fusion_adds_its_parts_similarities_in_units_of_their_spread(city_dataset,
-                                                                       tmp_path):
-    data = tmp_path / "data"
+@pytest.fixture(scope="module")
+def fused_data(city_dataset, tmp_path_factory):
+    """A copy of the dataset with the fusion of FV128 and DenseVLAD64 (its dense part made
+    by the fusion: it was missing), and no dense query rows yet: made once, as it is the
+    dearest encoding of these tests."""
+    data = tmp_path_factory.mktemp("fused") / "data"
     shutil.copytree(city_dataset, data, symlinks=True)
     shutil.rmtree(data / "encodings" / "bow1k")
-    # the dense part is missing: the fusion makes it first
+    assert not (data / "encodings" / "densevlad64").exists()
     folder = encode_dataset(data, parse_method("fv128+densevlad64"), sample_images=60,
                             per_image=200, progress=False, n_workers=0)
+    return data, folder
+
+
+def test_a_fusion_adds_its_parts_similarities_in_units_of_their_spread(fused_data):
+    data, folder = fused_data
     enc = Encoding(folder)
     info = enc.manifest
     assert info["kind"] == "fused" and set(info["parts"]) == {"fv128", "densevlad64"}
@@ -62,12 +70,10 @@ def test_a_fusion_adds_its_parts_similarities_in_units_of_their_spread(city_data
     np.testing.assert_allclose(encoder.encode_photo(image, desc), row, atol=1e-6)
 
 
-def test_a_fusion_encodes_queries_from_its_parts_queries(city_dataset, tmp_path):
-    data = tmp_path / "data"
-    shutil.copytree(city_dataset, data, symlinks=True)
+def test_a_fusion_encodes_queries_from_its_parts_queries(city_dataset, fused_data):
+    data, folder = fused_data
     queries = city_dataset.parent / "city" / "queries"  # the folder fv128's queries came from
-    fused = Encoding(encode_dataset(data, parse_method("fv128+densevlad64"), sample_images=40,
-                                    per_image=200, progress=False, n_workers=0))
+    fused = Encoding(folder)
     # the dense part has no queries yet: the fusion encodes the photos itself
     encode_queries(fused, queries, progress=False)
     direct, names = fused.query_rows()

@@ -50,10 +50,12 @@ def tiny_server(tmp_path_factory):
 
 
 def _args(url: str, circle: str, out, *extra: str) -> list[str]:
+    # in-process steps (--workers 0): ten runs would start ten Dask clusters, and the
+    # resumption of Dask's steps after a kill is tested beside each step (tests/*/test_interrupt)
     return ["build", "--circle", circle, "--base", url, "--max-panoramas", "24", "--zoom", "1",
             "--yaws", "6", "--pitches", "8", "--size", "320x240", "--encoding", "fv128",
-            "--negative-radius", "25", "--sample-images", "60", "--photos", "30",
-            "--check-photos", "12", "--workers", "1", "-o", str(out), *extra]
+            "--negative-radius", "25", "--sample-images", "60", "--photos", "20",
+            "--check-photos", "12", "--workers", "0", "-o", str(out), *extra]
 
 
 def test_build_killed_in_every_step_resumes_to_the_same_model(tiny_server, tmp_path, capsys):
