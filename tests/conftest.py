@@ -91,10 +91,58 @@ def belgravia_depth_payload(belgravia_search: object) -> str:
     return belgravia_search[1][5][0][5][1][2]  # type: ignore[index]
 
 
+def built_once(tmp_path_factory, name: str, build) -> Path:
+    """``build(folder) -> path`` once per test run, however many pytest-xdist processes
+    ask: the first builds it under a file lock, the others wait and get the same path.
+    What it builds is read, never written, by the tests (they copy what they change)."""
+    import fcntl
+    import shutil
+
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the run's folder, shared by its worker processes
+    folder, done = base / name, base / f"{name}.done"
+    with open(base / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            done.write_text(str(build(folder).relative_to(folder)))
+    return folder / done.read_text()
+
+
 @pytest.fixture(scope="session")
 def city_dataset(tmp_path_factory) -> Path:
     """A crawled synthetic city (loopback server) with features, BOW and FV encodings
-    and encoded query photos: the input of ``perloc train``."""
+    and encoded query photos: the input of ``perloc train``. Built once per run."""
+    return built_once(tmp_path_factory, "learn-city", _build_city_dataset)
+
+
+@pytest.fixture(scope="session")
+def fv128_source(city_dataset, tmp_path_factory) -> Path:
+    """The FV128 model of ``city_dataset`` (the small test settings, no p-values), trained
+    once per run: copy it (:func:`fv128_copy`) before writing into it."""
+    from dataclasses import replace
+
+    from perloc.learn.train import train
+    from tests.learn.conftest import SMALL_TRAIN
+
+    return built_once(tmp_path_factory, "fv128-model", lambda folder: train(
+        city_dataset / "encodings" / "fv128", folder / "fv128",
+        replace(SMALL_TRAIN, pvalue=False), n_workers=0, progress=False))
+
+
+def fv128_copy(source: Path, folder: Path) -> Path:
+    """A copy of the shared FV128 model of its own, in ``folder``/fv128."""
+    import shutil
+
+    from perloc.layout import LOCK_FILE
+
+    return Path(shutil.copytree(source, folder / "fv128",
+                                ignore=shutil.ignore_patterns(LOCK_FILE)))
+
+
+def _build_city_dataset(out: Path) -> Path:
     from perloc.collect.dataset import ViewConfig
     from perloc.features.encode import encode_dataset, encode_queries
     from perloc.features.extract import extract_features
@@ -105,7 +153,6 @@ def city_dataset(tmp_path_factory) -> Path:
     from perloc.pipeline.demo import run_demo
     from perloc.sim.city import DEFAULT_CAPTURES, CityConfig
 
-    out = tmp_path_factory.mktemp("learn-city")
     city = CityConfig(seed=21, blocks=(2, 1), captures=DEFAULT_CAPTURES[:2])
     dataset = run_demo(out, city, zoom=1, n_queries=24,
                        views=ViewConfig(yaws=6, pitches=(8.0,), size=(320, 240)))

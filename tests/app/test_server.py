@@ -13,15 +13,12 @@ import threading
 import time
 import urllib.error
 import urllib.request
-from dataclasses import replace
 from pathlib import Path
 
 import pytest
 from PIL import Image
 
-from perloc.learn.train import train
-from tests.conftest import textured_photos
-from tests.learn.conftest import SMALL_TRAIN
+from tests.conftest import fv128_copy, textured_photos
 
 
 def free_port() -> int:
@@ -81,10 +78,8 @@ def upload(url: str, content: bytes, filename: str = "photo.jpg",
 
 
 @pytest.fixture(scope="module")
-def model(city_dataset, tmp_path_factory):
-    out = tmp_path_factory.mktemp("serve") / "fv128"
-    return train(city_dataset / "encodings" / "fv128", out, replace(SMALL_TRAIN, pvalue=False),
-                 n_workers=0, progress=False)
+def model(fv128_source, tmp_path_factory):
+    return fv128_copy(fv128_source, tmp_path_factory.mktemp("serve"))
 
 
 @pytest.fixture(scope="module")

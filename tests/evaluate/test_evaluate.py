@@ -92,10 +92,17 @@ def check_report_in_browser(page) -> None:
     assert '<table id="results">' in dom and dom.count("<tr>") >= 3
 
 
-def test_demo_recognition_half_reuses_what_is_done(city_dataset, capsys):
+def test_demo_recognition_half_reuses_what_is_done(city_dataset, tmp_path, capsys):
+    import shutil
+
+    from perloc.layout import LOCK_FILE
     from perloc.pipeline.demo import run_recognition
 
     queries = city_dataset.parent / "city" / "queries.csv"
+    # a copy: the run's shared dataset is read by other processes' tests, never written
+    dataset = tmp_path / "dataset"
+    shutil.copytree(city_dataset, dataset, ignore=shutil.ignore_patterns("models", LOCK_FILE))
+    city_dataset = dataset
     report = run_recognition(city_dataset, queries, encodings=("bow1k", "fv128"))
     printed = capsys.readouterr().out
     assert "| FV128 w-norm |" in printed and "| BOW1K p-value |" in printed
@@ -115,27 +122,33 @@ def _tiny_image(path) -> np.ndarray:
 
 
 def test_imported_descriptor_with_and_without_classifiers(city_dataset, tmp_path, capsys):
+    import shutil
+
     from perloc.features.images import list_images
+    from perloc.layout import LOCK_FILE
 
     city = city_dataset.parent / "city"
-    root, names = list_images(city_dataset)
+    # a copy: the run's shared dataset is read by other processes' tests, never written
+    dataset = tmp_path / "dataset"
+    shutil.copytree(city_dataset, dataset, ignore=shutil.ignore_patterns(LOCK_FILE))
+    root, names = list_images(dataset)
     with h5py.File(tmp_path / "tiny.h5", "w") as h5:  # database: HDF5 keyed by image name
         for n in names:
             h5[n] = _tiny_image(root / n)
     qroot, qnames = list_images(city / "queries")  # queries: .npy and a names file
     np.save(tmp_path / "tiny-queries.npy", np.stack([_tiny_image(qroot / n) for n in qnames]))
     (tmp_path / "tiny-queries.txt").write_text("\n".join(reversed(qnames)))
-    assert main(["encode", str(city_dataset), "--import", str(tmp_path / "tiny.h5"),
+    assert main(["encode", str(dataset), "--import", str(tmp_path / "tiny.h5"),
                  "--name", "tiny"]) == 0
     # rows in another order than the folder's: matched by name
     q = np.load(tmp_path / "tiny-queries.npy")[::-1]
     np.save(tmp_path / "tiny-queries.npy", q)
-    assert main(["encode", str(city_dataset), "--import", str(tmp_path / "tiny-queries.npy"),
+    assert main(["encode", str(dataset), "--import", str(tmp_path / "tiny-queries.npy"),
                  "--names", str(tmp_path / "tiny-queries.txt"), "--queries",
                  str(city / "queries"), "--name", "tiny"]) == 0
-    imported = np.load(city_dataset / "encodings/tiny/queries/database.npy")
+    imported = np.load(dataset / "encodings/tiny/queries/database.npy")
     assert np.allclose(imported[0], q[-1] / np.linalg.norm(q[-1]), atol=1e-6)
-    model = train(city_dataset / "encodings" / "tiny", tmp_path / "tiny", SMALL_TRAIN,
+    model = train(dataset / "encodings" / "tiny", tmp_path / "tiny", SMALL_TRAIN,
                   n_workers=0, progress=False)
     capsys.readouterr()
     out = tmp_path / "eval"
@@ -147,7 +160,7 @@ def test_imported_descriptor_with_and_without_classifiers(city_dataset, tmp_path
     assert (out / "examples-tiny.png").is_file()
     # a descriptor of another dimension is refused, in one line
     np.save(tmp_path / "short.npy", q[:, :10])
-    assert main(["encode", str(city_dataset), "--import", str(tmp_path / "short.npy"),
+    assert main(["encode", str(dataset), "--import", str(tmp_path / "short.npy"),
                  "--names", str(tmp_path / "tiny-queries.txt"), "--queries",
                  str(city / "queries"), "--name", "tiny"]) == 2
     assert "10-dimensional descriptors for a 192-dimensional" in capsys.readouterr().err

@@ -18,6 +18,7 @@ from perloc.learn.train import train
 from perloc.localize import LocalizeConfig, Localizer
 from perloc.sim.build import load_city
 from perloc.sim.city import CAMERA_HEIGHT, QuerySpec
+from tests.conftest import fv128_copy
 from tests.learn.conftest import SMALL_TRAIN
 
 
@@ -54,10 +55,8 @@ def _night_photos(city_dataset, dataset, n: int):
 
 
 @pytest.fixture(scope="module")
-def sparse_model(city_dataset, tmp_path_factory):
-    out = tmp_path_factory.mktemp("dense-verify") / "fv128"
-    return train(city_dataset / "encodings" / "fv128", out, replace(SMALL_TRAIN, pvalue=False),
-                 n_workers=0, progress=False)
+def sparse_model(fv128_source, tmp_path_factory):
+    return fv128_copy(fv128_source, tmp_path_factory.mktemp("dense-verify"))
 
 
 def test_a_dense_model_shortlists_from_the_photos_pixels(dense_model):

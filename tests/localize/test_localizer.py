@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import json
 import shutil
-from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -14,22 +13,18 @@ import pytest
 from perloc.cli import main
 from perloc.collect.cutouts import CutoutPlan, View
 from perloc.geo.naming import to_utm
-from perloc.learn.train import train
 from perloc.localize import ConfidenceMap, LocalizeConfig, LocalizeError, Localizer
 from perloc.localize.batch import fit_confidence, localize_photos, position_errors
 from perloc.localize.confidence import CONFIDENCE_FILE
 from perloc.sim.build import write_queries
 from perloc.sim.city import City, CityConfig
-from tests.conftest import textured_photos
-from tests.learn.conftest import SMALL_TRAIN
+from tests.conftest import fv128_copy, textured_photos
 from tests.pinned import check_pinned
 
 
 @pytest.fixture(scope="module")
-def model(city_dataset, tmp_path_factory):
-    out = tmp_path_factory.mktemp("localize") / "fv128"
-    return train(city_dataset / "encodings" / "fv128", out,
-                 replace(SMALL_TRAIN, pvalue=False), n_workers=0, progress=False)
+def model(fv128_source, tmp_path_factory):
+    return fv128_copy(fv128_source, tmp_path_factory.mktemp("localize"))
 
 
 @pytest.fixture(scope="module")

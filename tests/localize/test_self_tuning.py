@@ -13,7 +13,6 @@ import pytest
 
 from perloc.cli import main
 from perloc.geo.views import read_views
-from perloc.learn.train import train
 from perloc.localize import ConfidenceMap, LocalizeError, Localizer
 from perloc.localize.batch import localize_photos, panorama_exclusions, read_query_table
 from perloc.localize.confidence import CONFIDENCE_FILE, EVIDENCE
@@ -23,16 +22,14 @@ from perloc.localize.self_tuning import (
     fit_self_confidence,
     make_tuning_photos,
 )
-from tests.learn.conftest import SMALL_TRAIN
+from tests.conftest import fv128_copy
 
 FEW = SelfTuningConfig(photos=40, seed=3)
 
 
 @pytest.fixture(scope="module")
-def model(city_dataset, tmp_path_factory):
-    out = tmp_path_factory.mktemp("self_tuning") / "fv128"
-    return train(city_dataset / "encodings" / "fv128", out,
-                 replace(SMALL_TRAIN, pvalue=False), n_workers=0, progress=False)
+def model(fv128_source, tmp_path_factory):
+    return fv128_copy(fv128_source, tmp_path_factory.mktemp("self_tuning"))
 
 
 def test_tuning_photos_are_deterministic_and_kept(city_dataset, tmp_path):
