@@ -183,7 +183,9 @@ def _priors_json(priors: GpsError | None) -> dict | None:
 
 def panorama_exclusions(localizer: Localizer, rows: list[dict]) -> list[list[int]] | None:
     """Per row with a ``pano_id`` (a photo cut from that panorama), the database indices of
-    the panorama's views, and of views synthesized from it; None when no row names one."""
+    the panorama's views, and of views synthesized from it, and with a ``left_out`` radius
+    (a photo of a place the model must not know) of every view within that many metres of
+    the row's position; None when no row names one."""
     if not any(r.get("pano_id") for r in rows):
         return None
     index = {name: i for i, name in enumerate(localizer.model.database.names)}
@@ -194,7 +196,17 @@ def panorama_exclusions(localizer: Localizer, rows: list[dict]) -> list[list[int
             continue
         for pano in {v.get("pano_id"), v.get("source_pano")} - {None, ""}:
             of_pano.setdefault(pano, []).append(i)
-    return [sorted(of_pano.get(r.get("pano_id") or "", [])) for r in rows]
+    out = []
+    for r in rows:
+        left = set(of_pano.get(r.get("pano_id") or "", []))
+        radius = float(r.get("left_out") or 0.0)
+        if radius > 0:
+            at = to_utm(float(r["lat"]), float(r["lng"]))
+            d = np.hypot(localizer.positions[:, 0] - at.easting,
+                         localizer.positions[:, 1] - at.northing)
+            left.update(np.flatnonzero(d <= radius).tolist())
+        out.append(sorted(left))
+    return out
 
 
 def fit_confidence(localizer: Localizer, queries_csv: str | Path, runner: Runner | None = None,

@@ -45,7 +45,7 @@ from perloc.sim.camera import expose, linear_to_srgb, srgb_to_linear
 TUNING_TABLE = "tuning.csv"
 RECIPE_FILE = "recipe.json"
 PHOTO_FIELDS = ["file", "lat", "lng", "pano_id", "offset_east", "offset_north", "condition",
-                "yaw", "pitch", "roll", "fov", "width", "height", "occluded"]
+                "yaw", "pitch", "roll", "fov", "width", "height", "occluded", "left_out"]
 
 
 class SelfTuningError(PerlocError):
@@ -73,6 +73,11 @@ class SelfTuningConfig:
     # space, else at the centre; none without a depth model). (0, 0): cut at the centre
     offset: tuple[float, float] = (2.0, 8.0)
     jpeg_quality: int = 90
+    # share of photos whose whole place is left out of the database (every view within
+    # left_out_radius metres, not only their panorama's): a photo of a place the model does
+    # not know, as people take them, so that the map learns what an answer looks like then
+    unknown: float = 0.25
+    left_out_radius: float = 40.0
 
     def validate(self) -> SelfTuningConfig:
         if self.photos < 10:
@@ -80,9 +85,13 @@ class SelfTuningConfig:
         lo, hi = self.fov
         if not 0 < lo <= hi < 180:
             raise ConfigError("fov", self.fov, "must be 0 < low <= high < 180 degrees")
-        if not 0 <= self.night + self.dusk <= 1 or not 0 <= self.occluded <= 1:
-            raise ConfigError("night, dusk, occluded", (self.night, self.dusk, self.occluded),
+        if not 0 <= self.night + self.dusk <= 1 or not 0 <= self.occluded <= 1 or \
+                not 0 <= self.unknown <= 1:
+            raise ConfigError("night, dusk, occluded, unknown",
+                              (self.night, self.dusk, self.occluded, self.unknown),
                               "shares must lie in [0, 1]")
+        if self.left_out_radius < 0:
+            raise ConfigError("left_out_radius", self.left_out_radius, "must be 0 or more")
         return self
 
     def digest(self) -> str:
@@ -103,6 +112,7 @@ class _Plan:
     gains: tuple[float, float, float]
     occluder: tuple[float, float, float, float, tuple[int, int, int]] | None  # x, y, w, h, bgr
     offset: tuple[float, float]  # wanted (east, north) metres from the panorama's centre
+    left_out: float  # metres around the photo left out of the database (0: its panorama)
 
 
 def _panoramas(dataset: Path) -> list[dict]:
@@ -141,8 +151,11 @@ def _plan(i: int, panos: list[dict], config: SelfTuningConfig) -> _Plan:
         occluder = (float(rng.uniform(0, 1 - w)), float(rng.uniform(0, 1 - h)), w, h,
                     tuple(int(c) for c in rng.integers(0, 256, 3)))
     r, a = float(rng.uniform(*config.offset)), float(rng.uniform(0, 2 * math.pi))
+    # a stream of its own: the photos themselves do not depend on which are unknown places
+    unknown = np.random.default_rng([config.seed, i, 3]).random() < config.unknown
     return _Plan(i, pano, view, condition, stops, gains, occluder,
-                 (r * math.sin(a), r * math.cos(a)))
+                 (r * math.sin(a), r * math.cos(a)),
+                 config.left_out_radius if unknown else 0.0)
 
 
 def _caster(dataset: Path, pano: dict):
@@ -277,7 +290,8 @@ def make_tuning_photos(dataset: str | Path, out: str | Path,
                              "yaw": f"{v.yaw:.2f}",
                              "pitch": f"{v.pitch:.2f}", "roll": f"{v.roll:.2f}",
                              "fov": f"{v.fov:.2f}", "width": v.width, "height": v.height,
-                             "occluded": int(p.occluder is not None), "_i": p.index})
+                             "occluded": int(p.occluder is not None),
+                             "left_out": f"{p.left_out:g}", "_i": p.index})
                 bar.update()
     rows.sort(key=lambda r: r.pop("_i"))
     buf = io.StringIO()

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from perloc.cli import main
+from perloc.geo.naming import to_utm
 from perloc.geo.views import read_views
 from perloc.localize import ConfidenceMap, LocalizeError, Localizer
 from perloc.localize.batch import localize_photos, panorama_exclusions, read_query_table
@@ -80,9 +81,17 @@ def test_the_left_out_panorama_is_never_in_the_shortlist(model, city_dataset, tm
     exclusions = panorama_exclusions(loc, rows)
     views = {v["file"]: v["pano_id"] for v in read_views(city_dataset)}
     names = loc.model.database.names
-    for r, ex in zip(rows, exclusions, strict=True):
-        assert ex and {views[names[i]] for i in ex} == {r["pano_id"]}
-        assert len(ex) == sum(1 for p in views.values() if p == r["pano_id"])
+    own = [float(r["left_out"]) == 0 for r in rows]
+    assert any(own) and not all(own)  # some photos are of places left out of the database
+    for r, ex, alone in zip(rows, exclusions, own, strict=True):
+        pano_views = {i for i, n in enumerate(names) if views[n] == r["pano_id"]}
+        if alone:  # only its own panorama's views
+            assert ex and set(ex) == pano_views
+            continue
+        at = to_utm(float(r["lat"]), float(r["lng"]))
+        d = np.hypot(loc.positions[:, 0] - at.easting, loc.positions[:, 1] - at.northing)
+        assert set(ex) == pano_views | set(np.flatnonzero(d <= float(r["left_out"])).tolist())
+        assert len(ex) > len(pano_views)  # the other capture dates of the place too
     answers = localize_photos(loc, [r["path"] for r in rows], n_workers=0,
                               exclusions=exclusions)
     for a, ex in zip(answers, exclusions, strict=True):
