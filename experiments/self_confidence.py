@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import pickle
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -31,7 +32,7 @@ import numpy as np
 
 from perloc.evaluate import answers as am
 from perloc.evaluate.stats import compare
-from perloc.io import atomic_write_json, atomic_write_text
+from perloc.io import atomic_write_bytes, atomic_write_json, atomic_write_text, file_digest
 from perloc.localize import LocalizeConfig, Localizer
 from perloc.localize.batch import (
     fit_confidence,
@@ -148,13 +149,25 @@ def main() -> None:
                     [Prior.around(*map(float, views[rng.integers(len(views))]),
                                   args.prior_sigma, args.prior_radius, rng) for _ in urows])}
     t = time.perf_counter()
-    runs = {}
-    for run, (qp, up) in near.items():
-        answers = localize_photos(loc, paths, n_workers=args.workers, progress=True, near=qp)
-        errors = position_errors(answers, rows)
-        unknown = (localize_photos(loc, upaths, n_workers=args.workers, progress=True,
-                                   near=up) if urows else [])
-        runs[run] = (answers, errors, errors <= loc.config.correct_radius, unknown)
+    # the answers do not depend on any map: kept (an experiment's own cache, never shipped)
+    # for a rerun with the same model, photos and priors that compares other maps
+    key = json.dumps([loc.model_checksum, file_digest(args.queries),
+                      file_digest(args.unknown) if args.unknown else None, args.prior_radius,
+                      args.prior_sigma, args.seed])
+    cache = out / "answers.pickle"
+    stored = pickle.loads(cache.read_bytes()) if cache.is_file() else {}
+    if stored.get("key") == key:
+        runs = stored["runs"]
+    else:
+        runs = {}
+        for run, (qp, up) in near.items():
+            answers = localize_photos(loc, paths, n_workers=args.workers, progress=True,
+                                      near=qp)
+            errors = position_errors(answers, rows)
+            unknown = (localize_photos(loc, upaths, n_workers=args.workers, progress=True,
+                                       near=up) if urows else [])
+            runs[run] = (answers, errors, errors <= loc.config.correct_radius, unknown)
+        atomic_write_bytes(cache, pickle.dumps({"key": key, "runs": runs}))
     result = {"model": args.model, "queries": args.queries, "count": len(rows),
               "prior": {"radius": args.prior_radius, "sigma": args.prior_sigma},
               "right_after_verification": {k: float(v[2].mean()) for k, v in runs.items()},
