@@ -132,12 +132,15 @@ def fv128_source(city_dataset, tmp_path_factory) -> Path:
         replace(SMALL_TRAIN, pvalue=False), n_workers=0, progress=False))
 
 
-def fv128_copy(source: Path, folder: Path) -> Path:
-    """A copy of the shared FV128 model of its own, in ``folder``/fv128."""
+def fv128_copy(source: Path, name: str) -> Path:
+    """A copy of the shared FV128 model of its own (``name``: the module's), beside the
+    source: a model finds its dataset by a relative path, so the copy keeps its depth."""
     import shutil
 
     from perloc.layout import LOCK_FILE
 
+    folder = source.parent.parent / f"{name}-{os.environ.get('PYTEST_XDIST_WORKER', 'main')}"
+    shutil.rmtree(folder, ignore_errors=True)
     return Path(shutil.copytree(source, folder / "fv128",
                                 ignore=shutil.ignore_patterns(LOCK_FILE)))
 

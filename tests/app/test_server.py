@@ -78,8 +78,8 @@ def upload(url: str, content: bytes, filename: str = "photo.jpg",
 
 
 @pytest.fixture(scope="module")
-def model(fv128_source, tmp_path_factory):
-    return fv128_copy(fv128_source, tmp_path_factory.mktemp("serve"))
+def model(fv128_source):
+    return fv128_copy(fv128_source, "serve")
 
 
 @pytest.fixture(scope="module")

@@ -55,8 +55,8 @@ def _night_photos(city_dataset, dataset, n: int):
 
 
 @pytest.fixture(scope="module")
-def sparse_model(fv128_source, tmp_path_factory):
-    return fv128_copy(fv128_source, tmp_path_factory.mktemp("dense-verify"))
+def sparse_model(fv128_source):
+    return fv128_copy(fv128_source, "dense-verify")
 
 
 def test_a_dense_model_shortlists_from_the_photos_pixels(dense_model):

@@ -23,8 +23,8 @@ from tests.pinned import check_pinned
 
 
 @pytest.fixture(scope="module")
-def model(fv128_source, tmp_path_factory):
-    return fv128_copy(fv128_source, tmp_path_factory.mktemp("localize"))
+def model(fv128_source):
+    return fv128_copy(fv128_source, "localize")
 
 
 @pytest.fixture(scope="module")

@@ -29,8 +29,8 @@ FEW = SelfTuningConfig(photos=40, seed=3)
 
 
 @pytest.fixture(scope="module")
-def model(fv128_source, tmp_path_factory):
-    return fv128_copy(fv128_source, tmp_path_factory.mktemp("self_tuning"))
+def model(fv128_source):
+    return fv128_copy(fv128_source, "self_tuning")
 
 
 def test_tuning_photos_are_deterministic_and_kept(city_dataset, tmp_path):

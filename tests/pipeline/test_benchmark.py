@@ -63,8 +63,10 @@ def test_tiny_benchmark_runs_the_whole_path(tiny_run, capsys):
         rows = list(csv.DictReader(f))
     methods = {r["method"] for r in rows}
     assert {"FV128 raw", "FV128 w-norm", "BOW1K raw", "BOW1K p-value", "DENSEVLAD64 raw",
-            "FV128+DENSEVLAD64 w-norm",
-            f"{frozen.localize_encoding.upper()} w-norm + verification"} <= methods
+            "FV128+DENSEVLAD64 w-norm"} <= methods
+    # the verified row of the chosen encoding, under its model's own calibration
+    verified = [m for m in methods if m.endswith(" + verification")]
+    assert len(verified) == 1 and verified[0].startswith(frozen.localize_encoding.upper() + " ")
     for r in rows:
         assert float(r["recall@1_low"]) <= float(r["recall@1"]) <= float(r["recall@1_high"])
     text = (out / "benchmark.md").read_text()
