@@ -34,7 +34,9 @@ def test_features_killed_three_times_and_interrupted_resume_to_the_same_file(cit
     parts = out / "features.h5.parts"
     started, extracting = exists(out / LOCK_FILE), glob(parts, "part-*.h5")
     disk_full_run(args, 1 << 20)
-    early, late = 0.6 * seconds, 0.3 * seconds
+    # a rerun finds the first part on disk at once and has only the rest to extract: its
+    # kill comes within the first 15% of an uninterrupted run's time, or it finishes first
+    early, late = 0.6 * seconds, 0.15 * seconds
     codes = interrupt(args,
                       [(signal.SIGKILL, started, early), (signal.SIGKILL, extracting, late),
                        (signal.SIGINT, extracting, late), (signal.SIGKILL, extracting, late)],
