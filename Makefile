@@ -45,7 +45,7 @@ browser:
 	}
 
 # the suite on 2 processes (pytest-xdist; a module's tests stay on one, so that its shared
-# fixtures are built once), with coverage.py's report of perloc per module
+# fixtures are built once), with coverage.py's report of perloc per module (docs/reliability.md)
 test: $(VENV)/.installed-test browser
 	$(BIN)/ruff check .
 	$(BIN)/python tools/numbers.py check

@@ -168,14 +168,3 @@ def _build_city_dataset(out: Path) -> Path:
         encode_queries(enc, out / "city" / "queries", progress=False)
     return dataset
 
-
-# the slowest modules first: pytest-xdist (--dist loadscope) hands modules out in the order
-# they were collected, and a long one handed out last leaves the other process idle at the end
-SLOW_FIRST = ("tests/pipeline/test_benchmark.py", "tests/pipeline/test_build.py",
-              "tests/pipeline/test_scale.py", "tests/collect/test_crawler.py",
-              "tests/evaluate/test_evaluate.py", "tests/app/test_server.py")
-
-
-def pytest_collection_modifyitems(config, items) -> None:
-    rank = {module: i for i, module in enumerate(SLOW_FIRST)}
-    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))
