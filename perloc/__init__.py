@@ -8,6 +8,8 @@ recognition".
 
 __version__ = "0.1.0"
 
+from perloc.cpu import pin_avx2_paths as _pin_avx2_paths
 from perloc.watchdog import leave_interrupts_to_parent as _leave_interrupts_to_parent
 
+_pin_avx2_paths()  # before numpy loads: the same bits on every x86-64 CPU (perloc/cpu.py)
 _leave_interrupts_to_parent()  # in a worker process perloc spawned: the parent handles Ctrl-C

@@ -13,7 +13,8 @@ import logging
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from functools import lru_cache
 from typing import Any
 
@@ -87,17 +88,60 @@ def warn_if_unguarded(workers: str) -> str | None:
     return where
 
 
+class _SharedSlot:
+    """The local cluster of a :func:`shared_cluster` block, started by its first user."""
+
+    def __init__(self, n_workers: int) -> None:
+        self.n_workers = n_workers
+        self.cluster = None
+
+
+_SHARED: list[_SharedSlot] = []
+
+
+@contextmanager
+def shared_cluster(n_workers: int | None = None) -> Iterator[None]:
+    """Within it, the local clusters the steps ask for (of this many workers: by default
+    one per core) are one cluster, started when the first step needs it and closed at
+    the end: a pipeline of a dozen Dask steps starts its worker processes once (each start
+    costs about a second and the workers' imports), not once per step. Each step still has
+    a client of its own, and closing it releases what the step left on the workers; a
+    step that asks for another size (the scale run's one-worker check) starts its own."""
+    slot = _SharedSlot(n_workers or os.cpu_count() or 1)
+    _SHARED.append(slot)
+    try:
+        yield
+    finally:
+        _SHARED.remove(slot)
+        if slot.cluster is not None:
+            close_client(None, slot.cluster)
+
+
 def make_client(scheduler: str | None = None, n_workers: int | None = None):
     """(client, cluster): on ``scheduler`` if given (cluster None), else on a new local
-    cluster of ``n_workers`` single-threaded worker processes.
+    cluster of ``n_workers`` single-threaded worker processes (inside
+    :func:`shared_cluster`: a client of its cluster, and cluster None).
 
     Called from a script's top level without the ``__main__`` guard, the local workers
     are threads of this process instead (spawned processes would run the script again),
     with a one-line warning that names the fix."""
-    from dask.distributed import Client, LocalCluster
+    from dask.distributed import Client
 
     if scheduler:
         return Client(scheduler), None
+    workers = n_workers or os.cpu_count() or 1
+    slot = _SHARED[-1] if _SHARED and _SHARED[-1].n_workers == workers else None
+    if slot is None:
+        return _local_cluster(workers)
+    if slot.cluster is None:
+        client, slot.cluster = _local_cluster(workers)
+        return client, None
+    return Client(slot.cluster), None
+
+
+def _local_cluster(workers: int):
+    from dask.distributed import Client, LocalCluster
+
     where = warn_if_unguarded("Dask workers")
     from perloc.watchdog import PARENT_ENV, PRELOAD
 
@@ -115,7 +159,6 @@ def make_client(scheduler: str | None = None, n_workers: int | None = None):
     client = None
     try:
         client = Client(cluster)
-        workers = n_workers or os.cpu_count() or 1
         cluster.scale(workers)
         client.wait_for_workers(workers)
     except BaseException:

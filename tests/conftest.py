@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+import perloc  # noqa: F401  (first: it pins the numeric libraries' CPU paths, perloc/cpu.py)
+
 try:
     from hypothesis import HealthCheck, settings
 except ImportError:  # the fuzz tests need the test extra; the others do not
@@ -36,6 +38,13 @@ if settings is not None:
         "fuzz", max_examples=int(os.environ.get("HYPOTHESIS_MAX_EXAMPLES", "10000")),
         deadline=None, suppress_health_check=_SLOW, print_blob=True)
     settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+def pytest_report_header(config) -> str:
+    """The numeric platform the pinned results are compared on (tests/pinned.py)."""
+    from tests.pinned import numeric_platform
+
+    return f"perloc numeric platform: {numeric_platform()}"
 
 
 def textured_photos(paths: list, min_keypoints: int = 100) -> list:

@@ -6,27 +6,62 @@ is updated in the same commit, with the reason in the commit message:
         tests/localize/test_localizer.py -k "all_methods or localize_adds"
 
 rewrites ``tests/pinned.json`` from the run (then ``git diff tests/pinned.json`` shows what
-moved)."""
+moved).
+
+The results are pinned per numeric platform (:func:`numeric_platform`): the FV128 encoder's
+EM fit turns the last bits of a BLAS kernel into other models, so a machine whose libraries
+run other code gives other numbers from the same code (perloc/cpu.py pins x86-64 machines
+to the AVX2 paths, which removes that where it works). ``PERLOC_UPDATE_PINS=1`` keeps only
+this platform's set (the others are stale after an intended change); ``=add`` adds this
+platform's set beside the others. On a platform without a set of its own the results must
+equal one of the recorded sets (said in a warning): a change of code still fails there.
+"""
 
 from __future__ import annotations
 
 import json
 import os
+import platform
+import warnings
 from pathlib import Path
 
+from perloc.cpu import cpu_flags
+
 PINS = Path(__file__).with_name("pinned.json")
+
+
+def numeric_platform() -> str:
+    """What decides the numeric code the libraries run: the CPU's vector class and whether
+    perloc's AVX2 paths are in force."""
+    flags = cpu_flags()
+    vector = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "other"
+    pinned = (os.environ.get("OPENBLAS_CORETYPE") == "Haswell"
+              and os.environ.get("FAISS_OPT_LEVEL") == "AVX2")
+    return (f"{platform.machine()}, {vector} CPU, "
+            f"{'AVX2 paths pinned' if pinned else 'native paths'}")
 
 
 def check_pinned(name: str, observed: dict[str, float]) -> None:
     got = {k: round(float(v), 4) for k, v in sorted(observed.items())}
     pins = json.loads(PINS.read_text()) if PINS.is_file() else {}
-    if os.environ.get("PERLOC_UPDATE_PINS"):
-        pins[name] = got
+    here = numeric_platform()
+    update = os.environ.get("PERLOC_UPDATE_PINS")
+    if update:
+        pins[name] = {**(pins.get(name, {}) if update == "add" else {}), here: got}
         PINS.write_text(json.dumps(pins, indent=1, sort_keys=True) + "\n")
         return
-    assert name in pins, (f"no pinned results for {name!r} in {PINS.name}: run with "
-                          "PERLOC_UPDATE_PINS=1 and commit the file")
-    moved = {k: (pins[name].get(k), v) for k, v in got.items() if pins[name].get(k) != v}
-    moved.update({k: (v, None) for k, v in pins[name].items() if k not in got})
-    assert not moved, (f"{name}: results moved (pinned, now): {moved}; if intended, update "
-                       f"{PINS.name} (PERLOC_UPDATE_PINS=1) in the same commit with the reason")
+    assert pins.get(name), (f"no pinned results for {name!r} in {PINS.name}: run with "
+                            "PERLOC_UPDATE_PINS=1 and commit the file")
+    sets = pins[name]
+    if here not in sets:
+        same = [p for p, pinned in sets.items() if pinned == got]
+        if same:
+            warnings.warn(f"{name}: no pins for {here!r}; the results equal those of "
+                          f"{same[0]!r}", stacklevel=2)
+            return
+    pinned = sets.get(here) or next(iter(sets.values()))
+    moved = {k: (pinned.get(k), v) for k, v in got.items() if pinned.get(k) != v}
+    moved.update({k: (v, None) for k, v in pinned.items() if k not in got})
+    assert not moved, (f"{name} on {here!r}: results moved (pinned, now): {moved} (pinned "
+                       f"platforms: {list(sets)}); if intended, update {PINS.name} "
+                       "(PERLOC_UPDATE_PINS=1) in the same commit with the reason")

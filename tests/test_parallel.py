@@ -221,3 +221,32 @@ def test_ctrl_c_to_the_whole_group_while_workers_start_ends_in_one_line(moment, 
     while time.time() < deadline and any(Path(f"/proc/{p}").exists() for p in tree):
         time.sleep(0.1)
     assert not [p for p in tree if Path(f"/proc/{p}").exists()]
+
+
+def _square(x: int) -> int:
+    return x * x
+
+
+def test_steps_in_a_shared_cluster_start_their_workers_once():
+    from perloc.parallel import Runner, shared_cluster
+
+    cores = os.cpu_count() or 1
+    with shared_cluster():  # of the default size, one worker per core, as the steps ask
+        with Runner() as first:
+            address = first.client.scheduler.address
+            workers = set(first.client.scheduler_info()["workers"])
+            assert first.map(_square, [(2,), (3,)]) == [4, 9]
+        with Runner(None, cores) as second:
+            # the same scheduler and worker processes, a client of its own
+            assert second.client.scheduler.address == address
+            assert set(second.client.scheduler_info()["workers"]) == workers
+            assert second.map(_square, [(4,)]) == [16]
+            assert second.client is not first.client
+        other_size = 1 if cores > 1 else 2
+        with Runner(None, other_size) as other:  # another size: a cluster of its own
+            assert other.client.scheduler.address != address
+            assert len(other.client.scheduler_info()["workers"]) == other_size
+    from dask.distributed import Client
+
+    with pytest.raises(OSError):  # closed with the block
+        Client(address, timeout=2)

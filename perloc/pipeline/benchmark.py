@@ -289,10 +289,12 @@ def results_with_conditions(eval_dir: Path, queries_csv: Path
 def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = True) -> dict:
     """The whole benchmark into ``out``; the summary (tables as text, settings)."""
     from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
+    from perloc.parallel import shared_cluster
 
     config = config.validate()
     out = Path(out)
-    with writing(out, "perloc benchmark"):
+    # one writer per folder; the steps' Dask workers started once
+    with writing(out, "perloc benchmark"), shared_cluster():
         imported = imported_worlds(out, config)  # a world that cannot be used: say so first
         settings_path = out / SETTINGS_FILE
         if config.settings and not settings_path.is_file():

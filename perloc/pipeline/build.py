@@ -42,6 +42,7 @@ from perloc.layout import (
     VIEWS_TABLE,
 )
 from perloc.locks import writing
+from perloc.parallel import shared_cluster
 
 DEFAULT_SETTINGS = Path(__file__).with_name("tuning100.json")  # the benchmark's frozen ones
 STEPS = ("collect", "features", "encode", "train", "confidence", "check")
@@ -174,7 +175,8 @@ def run_build(config: BuildConfig, out: str | Path, progress: bool = True) -> di
         record["steps"].append({"step": label, "seconds": round(time.perf_counter() - t0, 1)})
         return result
 
-    with writing(out, "perloc build"):
+    # one writer per folder; the steps' Dask workers started once
+    with writing(out, "perloc build"), shared_cluster(config.workers):
         summary = step("collect", lambda: collect_step(config, dataset))
         record["steps"][0]["summary"] = str(summary)
         if not (dataset / VIEWS_TABLE).is_file():

@@ -86,36 +86,38 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
     from perloc.layout import FEATURES, MODELS
     from perloc.learn.negatives import NegativeConfig
     from perloc.learn.train import TrainConfig, training_step
+    from perloc.parallel import shared_cluster
 
-    root, names = list_images(dataset)
-    summary = extract_features(root, names, dataset / FEATURES)
-    print(f"features: {summary}")
-    models = []
-    # The demo city spans ~150 m: the thesis' 200 m negative radius would leave none.
-    # 50 hard negatives are ~2.5% of an image's ~1,900 far-away images, the thesis' share
-    # (500 of 25k); with 300 (16%) the classifiers lost to raw BOW. Extra verified
-    # positives hurt here (BOW p-value recall@1 23.3 / 20.0 on the two query halves with
-    # them, 31.7 / 26.7 without, on an earlier build of the city): half are other views of
-    # the same panorama, the rest the same place in the other captures.
-    # experiments/demo_study.py measures all of this (docs/demo.md).
-    config = TrainConfig(negatives=NegativeConfig(radius=negative_radius, count=50),
-                         pvalue_k=300, use_positives=False)
-    for name in encodings:
-        enc = encoding_step(dataset, name, queries_csv.parent / "queries", sample_images=600,
-                            per_image=150, progress=True)
-        model = training_step(enc, dataset / MODELS / enc.name, config)
-        models.append(model)
-        print(f"model:   {model}")
-    out = dataset.parent / "evaluation"
-    results = evaluate_models(models, queries_csv, out)
-    print(results_markdown(results), end="")
-    summary = run_localization(dataset, queries_csv, dataset / MODELS / "fv128", out)
-    report = write_report(results, out, title="perloc demo: the synthetic city",
-                          localization=[summary])
-    print(f"report:  {report}")
-    print(f"serve:   perloc serve {dataset / MODELS / 'fv128'}   "
-          "(a page and an API at http://127.0.0.1:8000/ to localize your own photos)")
-    return report
+    with shared_cluster():  # the steps' Dask workers started once
+        root, names = list_images(dataset)
+        summary = extract_features(root, names, dataset / FEATURES)
+        print(f"features: {summary}")
+        models = []
+        # The demo city spans ~150 m: the thesis' 200 m negative radius would leave none.
+        # 50 hard negatives are ~2.5% of an image's ~1,900 far-away images, the thesis' share
+        # (500 of 25k); with 300 (16%) the classifiers lost to raw BOW. Extra verified
+        # positives hurt here (BOW p-value recall@1 23.3 / 20.0 on the two query halves with
+        # them, 31.7 / 26.7 without, on an earlier build of the city): half are other views of
+        # the same panorama, the rest the same place in the other captures.
+        # experiments/demo_study.py measures all of this (docs/demo.md).
+        config = TrainConfig(negatives=NegativeConfig(radius=negative_radius, count=50),
+                             pvalue_k=300, use_positives=False)
+        for name in encodings:
+            enc = encoding_step(dataset, name, queries_csv.parent / "queries", sample_images=600,
+                                per_image=150, progress=True)
+            model = training_step(enc, dataset / MODELS / enc.name, config)
+            models.append(model)
+            print(f"model:   {model}")
+        out = dataset.parent / "evaluation"
+        results = evaluate_models(models, queries_csv, out)
+        print(results_markdown(results), end="")
+        summary = run_localization(dataset, queries_csv, dataset / MODELS / "fv128", out)
+        report = write_report(results, out, title="perloc demo: the synthetic city",
+                              localization=[summary])
+        print(f"report:  {report}")
+        print(f"serve:   perloc serve {dataset / MODELS / 'fv128'}   "
+              "(a page and an API at http://127.0.0.1:8000/ to localize your own photos)")
+        return report
 
 
 def run_localization(dataset: Path, queries_csv: Path, model: Path, out: Path,

@@ -115,7 +115,15 @@ def test_confidence_map_is_fitted_stored_and_used(model, queries, tmp_path):
         photos = [str(tmp_path / r["file"]) for r in csv.DictReader(f)]
     strict = loc.with_config(precision=0.99)
     answers = localize_photos(strict, photos, n_workers=0)
-    assert all(a.verdict == "unknown" for a in answers)
+    # the threshold decides: below it "unknown" with the reason; 24 tuning answers put the
+    # 99% threshold where one photo of another city can pass it (on one numeric platform
+    # of two: tests/pinned.py), so most, not all, of them are refused
+    threshold = m.threshold(0.99)
+    for a in answers:
+        if a.probability is not None and a.probability < threshold:
+            assert a.verdict == "unknown" and "below" in a.reason, a
+        assert a.verdict == "unknown" or a.probability >= threshold, a
+    assert sum(a.verdict == "unknown" for a in answers) >= 2, answers
 
 
 def test_json_output_and_one_line_errors(model, queries, city_dataset, tmp_path, capsys):

@@ -1,0 +1,75 @@
+"""The same bits on every x86-64 CPU: the numeric libraries' code paths pinned to AVX2.
+
+OpenBLAS (numpy's, scipy's, OpenCV's and faiss' copies), numpy's own loops, faiss and
+OpenCV pick their code at load time by the CPU they find: on an AVX-512 machine other
+kernels than on an AVX2 one, which sum in another order. The results differ in the last
+bits, and an EM fit amplifies that: the same descriptors gave three different FV128
+encoders (PCA components and GMM means up to 0.2 apart) under OpenBLAS' Haswell,
+SandyBridge and Nehalem kernels on one machine, and no tolerance or fixed iteration count
+of the EM made them agree (docs/reliability.md). So perloc asks every library for its
+AVX2 path, which every x86-64 server CPU of the last decade has, before any of them
+loads; the same instructions give the same bits on any CPU that runs them.
+
+This must run before numpy is first imported (``perloc/__init__.py`` does it first, and
+the tests' conftest before any test module); the settings are environment variables, so
+the processes perloc starts (Dask workers, the render pool, subprocesses) inherit them. A
+variable the user set is left as it is; a program that imports numpy before perloc keeps
+its CPU's kernels (its results agree with other machines to rounding, not bit for bit).
+Not on x86-64, or without AVX2 and FMA, nothing is pinned.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from collections.abc import MutableMapping
+
+# OpenCV warns about a feature it is asked to disable that the CPU lacks: its AVX-512
+# groups, each with the Linux flags OpenCV requires of it
+_OPENCV_AVX512 = {
+    "AVX512F": {"avx512f"},
+    "AVX512-COMMON": {"avx512f", "avx512cd"},
+    "AVX512-KNL": {"avx512f", "avx512cd", "avx512er", "avx512pf"},
+    "AVX512-SKX": {"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"},
+    "AVX512-CLX": {"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl", "avx512_vnni"},
+    "AVX512-CNL": {"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl", "avx512ifma",
+                   "avx512vbmi"},
+}
+
+
+def cpu_flags(path: str = "/proc/cpuinfo") -> set[str]:
+    """The CPU's feature flags as Linux lists them (empty where it cannot tell)."""
+    try:
+        with open(path, encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def avx2_paths(flags: set[str]) -> dict[str, str]:
+    """Each library's switch to its AVX2 code on a CPU with these flags ({} if it cannot
+    run AVX2 code)."""
+    if not {"avx2", "fma"} <= flags:
+        return {}
+    paths = {"OPENBLAS_CORETYPE": "Haswell",
+             "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512F AVX512CD AVX512_KNL AVX512_KNM "
+                                         "AVX512_SKX AVX512_CLX AVX512_CNL AVX512_ICL "
+                                         "AVX512_SPR",
+             "FAISS_OPT_LEVEL": "AVX2"}
+    opencv = [name for name, needs in _OPENCV_AVX512.items() if needs <= flags]
+    if opencv:
+        paths["OPENCV_CPU_DISABLE"] = ",".join(opencv)
+    return paths
+
+
+def pin_avx2_paths(environ: MutableMapping[str, str] | None = None) -> dict[str, str]:
+    """Set the variables of :func:`avx2_paths` that are not set yet; the ones it set."""
+    env = os.environ if environ is None else environ
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return {}
+    pinned = {k: v for k, v in avx2_paths(cpu_flags()).items() if k not in env}
+    env.update(pinned)
+    return pinned

@@ -1,0 +1,56 @@
+"""perloc/cpu.py: every numeric library on its AVX2 code, set before any of them loads."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+
+import pytest
+
+from perloc.cpu import avx2_paths, cpu_flags, pin_avx2_paths
+
+AVX2 = {"sse4_2", "avx", "avx2", "fma"}
+SKYLAKE_X = AVX2 | {"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"}
+
+
+def test_the_paths_follow_the_cpus_flags():
+    assert avx2_paths({"sse2", "avx"}) == {}  # no AVX2: nothing to pin
+    paths = avx2_paths(AVX2)
+    assert paths["OPENBLAS_CORETYPE"] == "Haswell" and paths["FAISS_OPT_LEVEL"] == "AVX2"
+    assert "AVX512_SKX" in paths["NPY_DISABLE_CPU_FEATURES"].split()
+    # OpenCV warns about a feature it is asked to disable that the CPU lacks
+    assert "OPENCV_CPU_DISABLE" not in paths
+    disabled = avx2_paths(SKYLAKE_X)["OPENCV_CPU_DISABLE"].split(",")
+    assert disabled == ["AVX512F", "AVX512-COMMON", "AVX512-SKX"]
+
+
+def test_a_variable_the_user_set_is_kept(monkeypatch):
+    if platform.machine().lower() not in ("x86_64", "amd64") or \
+            not {"avx2", "fma"} <= cpu_flags():
+        pytest.skip("not an x86-64 CPU with AVX2 and FMA: perloc pins nothing here")
+    env = {"OPENBLAS_CORETYPE": "SandyBridge"}
+    pinned = pin_avx2_paths(env)
+    assert env["OPENBLAS_CORETYPE"] == "SandyBridge" and "OPENBLAS_CORETYPE" not in pinned
+    assert env["FAISS_OPT_LEVEL"] == "AVX2" == pinned["FAISS_OPT_LEVEL"]
+
+
+def test_import_perloc_puts_every_openblas_on_the_same_kernels():
+    if platform.machine().lower() not in ("x86_64", "amd64") or \
+            not {"avx2", "fma"} <= cpu_flags():
+        pytest.skip("not an x86-64 CPU with AVX2 and FMA: perloc pins nothing here")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "FAISS_OPT_LEVEL",
+                        "OPENCV_CPU_DISABLE")}
+    code = ("import perloc, numpy, scipy.linalg, cv2, faiss, json\n"
+            "from threadpoolctl import threadpool_info\n"
+            "print(json.dumps(sorted({i.get('architecture') for i in threadpool_info()"
+            " if i['internal_api'] == 'openblas'})))")
+    run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert run.returncode == 0 and run.stderr == "", run.stderr
+    # numpy's, scipy's, OpenCV's and faiss' OpenBLAS copies, each on Haswell's kernels
+    # (without the pin, they pick by the CPU: Zen, SkylakeX, ...)
+    assert json.loads(run.stdout) == ["Haswell"]
