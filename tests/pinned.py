@@ -13,8 +13,9 @@ EM fit turns the last bits of a BLAS kernel into other models, so a machine whos
 run other code gives other numbers from the same code (perloc/cpu.py pins x86-64 machines
 to the AVX2 paths, which removes that where it works). ``PERLOC_UPDATE_PINS=1`` keeps only
 this platform's set (the others are stale after an intended change); ``=add`` adds this
-platform's set beside the others. On a platform without a set of its own the results must
-equal one of the recorded sets (said in a warning): a change of code still fails there.
+platform's set beside the others. The results must equal one of the recorded sets (a
+warning says so when it is another platform's: the platform's name may not tell two
+machines apart); a change of code still fails.
 """
 
 from __future__ import annotations
@@ -53,12 +54,12 @@ def check_pinned(name: str, observed: dict[str, float]) -> None:
     assert pins.get(name), (f"no pinned results for {name!r} in {PINS.name}: run with "
                             "PERLOC_UPDATE_PINS=1 and commit the file")
     sets = pins[name]
-    if here not in sets:
-        same = [p for p, pinned in sets.items() if pinned == got]
-        if same:
-            warnings.warn(f"{name}: no pins for {here!r}; the results equal those of "
+    same = [p for p, pinned in sets.items() if pinned == got]
+    if same:
+        if here not in same:
+            warnings.warn(f"{name}: the results on {here!r} equal the set pinned for "
                           f"{same[0]!r}", stacklevel=2)
-            return
+        return
     pinned = sets.get(here) or next(iter(sets.values()))
     moved = {k: (pinned.get(k), v) for k, v in got.items() if pinned.get(k) != v}
     moved.update({k: (v, None) for k, v in pinned.items() if k not in got})
