@@ -24,6 +24,11 @@ import os
 import platform
 from collections.abc import MutableMapping
 
+# numpy's AVX-512 targets (numpy 2.4's names; it warns about a name it does not dispatch
+# on or a feature the CPU lacks, an ImportWarning), each with the flags that mark it
+_SKX = {"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"}
+_NUMPY_AVX512 = {"X86_V4": _SKX, "AVX512_ICL": _SKX | {"avx512_vbmi2"},
+                 "AVX512_SPR": _SKX | {"avx512_fp16"}}
 # OpenCV warns about a feature it is asked to disable that the CPU lacks: its AVX-512
 # groups, each with the Linux flags OpenCV requires of it
 _OPENCV_AVX512 = {
@@ -54,11 +59,10 @@ def avx2_paths(flags: set[str]) -> dict[str, str]:
     run AVX2 code)."""
     if not {"avx2", "fma"} <= flags:
         return {}
-    paths = {"OPENBLAS_CORETYPE": "Haswell",
-             "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512F AVX512CD AVX512_KNL AVX512_KNM "
-                                         "AVX512_SKX AVX512_CLX AVX512_CNL AVX512_ICL "
-                                         "AVX512_SPR",
-             "FAISS_OPT_LEVEL": "AVX2"}
+    paths = {"OPENBLAS_CORETYPE": "Haswell", "FAISS_OPT_LEVEL": "AVX2"}
+    numpy = [name for name, needs in _NUMPY_AVX512.items() if needs <= flags]
+    if numpy:
+        paths["NPY_DISABLE_CPU_FEATURES"] = " ".join(numpy)
     opencv = [name for name, needs in _OPENCV_AVX512.items() if needs <= flags]
     if opencv:
         paths["OPENCV_CPU_DISABLE"] = ",".join(opencv)

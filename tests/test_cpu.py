@@ -20,11 +20,11 @@ def test_the_paths_follow_the_cpus_flags():
     assert avx2_paths({"sse2", "avx"}) == {}  # no AVX2: nothing to pin
     paths = avx2_paths(AVX2)
     assert paths["OPENBLAS_CORETYPE"] == "Haswell" and paths["FAISS_OPT_LEVEL"] == "AVX2"
-    assert "AVX512_SKX" in paths["NPY_DISABLE_CPU_FEATURES"].split()
-    # OpenCV warns about a feature it is asked to disable that the CPU lacks
-    assert "OPENCV_CPU_DISABLE" not in paths
-    disabled = avx2_paths(SKYLAKE_X)["OPENCV_CPU_DISABLE"].split(",")
-    assert disabled == ["AVX512F", "AVX512-COMMON", "AVX512-SKX"]
+    # numpy and OpenCV warn about a feature they are asked to disable that the CPU lacks
+    assert "NPY_DISABLE_CPU_FEATURES" not in paths and "OPENCV_CPU_DISABLE" not in paths
+    skylake = avx2_paths(SKYLAKE_X)
+    assert skylake["NPY_DISABLE_CPU_FEATURES"] == "X86_V4"
+    assert skylake["OPENCV_CPU_DISABLE"].split(",") == ["AVX512F", "AVX512-COMMON", "AVX512-SKX"]
 
 
 def test_a_variable_the_user_set_is_kept(monkeypatch):
