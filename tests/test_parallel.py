@@ -160,9 +160,12 @@ def test_worker_processes_end_with_a_killed_parent(tmp_path):
 
 
 INTERRUPTED_WHILE_STARTING = """
-import sys, time
+import signal, sys, time
 from perloc.parallel import make_client
 if __name__ == "__main__":
+    # as from a terminal, also when the suite runs in the background (``make test &``
+    # starts it with SIGINT ignored, which Python would inherit)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         client, cluster = make_client(n_workers=2)
         print("started", flush=True)

@@ -99,16 +99,20 @@ class _DescriptorLists:
 def encode_dataset(dataset: str | Path, method: ImageEncoder, features: str | Path | None = None,
                    sample_images: int = 5000, per_image: int = 1000, seed: int = 0,
                    progress: bool = True, scheduler: str | None = None,
-                   n_workers: int | None = None) -> Path:
+                   n_workers: int | None = None, dense: DenseConfig | None = None) -> Path:
     """Fit ``method`` (an unfitted encoder, e.g. ``parse_method("fv128")``) on the dataset's
     features and write the database encoding; returns its folder.
 
     A pixel encoder (``densevlad``, ``densefv``) reads the dataset's images instead of
     ``features``, on Dask: ``scheduler`` or a local cluster of ``n_workers`` (0: in this
-    process); see the module's description."""
+    process); see the module's description. ``dense``: its grid (the encoder's own when
+    None, :class:`DenseConfig`'s defaults); it is stored with the encoder, so photos are
+    encoded on the same grid."""
     if isinstance(method, FusedImageEncoder):
         return _encode_fused(Path(dataset), method, features, sample_images, per_image, seed,
-                             progress, scheduler, n_workers)
+                             progress, scheduler, n_workers, dense)
+    if method.pixels and dense is not None:
+        method.dense = dense
     if method.pixels:
         return _encode_pixels(Path(dataset), method, sample_images, per_image, seed, progress,
                               scheduler, n_workers)
@@ -138,15 +142,16 @@ def encode_dataset(dataset: str | Path, method: ImageEncoder, features: str | Pa
 
 def encoding_step(dataset: str | Path, name: str, queries: str | Path | None = None, *,
                   sample_images: int = 5000, per_image: int = 1000,
-                  progress: bool = False) -> Encoding:
+                  progress: bool = False, dense: DenseConfig | None = None) -> Encoding:
     """A pipeline's step (hloc's idiom: it skips what is done): the dataset's encoding
     ``name`` and, given a folder of query photos, their rows, each made only when missing
-    (or when the encoding is an early perloc's pickled one); the :class:`Encoding`."""
+    (or when the encoding is an early perloc's pickled one); the :class:`Encoding`.
+    ``dense``: the grid of a pixel encoding (see :func:`encode_dataset`)."""
     method = parse_method(name)
     enc = Encoding.of(dataset, method.name)
     if not (enc.exists and enc.has_encoder):
         encode_dataset(dataset, method, sample_images=sample_images, per_image=per_image,
-                       progress=progress)
+                       progress=progress, dense=dense)
         enc = Encoding.of(dataset, method.name)
     if queries is not None and not enc.has_queries:
         encode_queries(enc, queries, progress=progress)
@@ -155,7 +160,8 @@ def encoding_step(dataset: str | Path, name: str, queries: str | Path | None = N
 
 def _encode_fused(dataset: Path, method: FusedImageEncoder, features: str | Path | None,
                   sample_images: int, per_image: int, seed: int, progress: bool,
-                  scheduler: str | None, n_workers: int | None) -> Path:
+                  scheduler: str | None, n_workers: int | None,
+                  dense: DenseConfig | None) -> Path:
     """A fusion from its parts' encodings, each made first if missing (with these
     settings)."""
     parts = []
@@ -163,7 +169,7 @@ def _encode_fused(dataset: Path, method: FusedImageEncoder, features: str | Path
         enc = Encoding.of(dataset, name)
         if not (enc.exists and enc.has_encoder):
             encode_dataset(dataset, parse_method(name), features, sample_images, per_image,
-                           seed, progress, scheduler, n_workers)
+                           seed, progress, scheduler, n_workers, dense)
         parts.append(Encoding.of(dataset, name))
     names = parts[0].names()
     for enc in parts[1:]:

@@ -66,6 +66,7 @@ class BenchmarkConfig:
     pvalue_k: int = 300
     sample_images: int = 600  # the encoders' training sample
     per_image: int = 150
+    dense_step: int = 2  # the dense grid's step in pixels (DenseVLAD's, vl_phow's default)
     threshold: float = 20.0  # metres for a right answer
     # the localization step: its shortlist's encoding ("auto": the one with the best
     # recall@1 on the tuning city, at its chosen settings) and confidence map are chosen
@@ -151,6 +152,7 @@ def prepare_city(out: Path, seed: int, config: BenchmarkConfig, n_queries: int,
                  progress: bool = True) -> tuple[Path, Path]:
     """A city built, served, crawled, with features and every encoding (its encoded
     queries too); (dataset, queries.csv). Reuses what is there."""
+    from perloc.features.dense import DenseConfig
     from perloc.features.encode import encoding_step
     from perloc.features.extract import extract_features
     from perloc.features.images import list_images
@@ -164,7 +166,7 @@ def prepare_city(out: Path, seed: int, config: BenchmarkConfig, n_queries: int,
     for name in config.encodings:
         encoding_step(dataset, name, out / "city" / "queries",
                       sample_images=config.sample_images, per_image=config.per_image,
-                      progress=progress)
+                      progress=progress, dense=DenseConfig(step=config.dense_step))
     return dataset, out / "city" / "queries.csv"
 
 
@@ -588,11 +590,13 @@ def write_tables(out: Path, per_city: dict, frozen: FrozenSettings, config: Benc
 
 
 def tiny(config: BenchmarkConfig = BenchmarkConfig()) -> BenchmarkConfig:
-    """Two 1x1 cities with a few queries and small grids: the whole code path in minutes."""
+    """Two 1x1 cities with a few queries and small grids (the dense one a quarter of the
+    points): the whole code path in minutes."""
     return replace(config, test_seeds=(1,), tuning_seed=100, blocks=(1, 1), queries=16,
                    tuning_queries=12,
                    encodings=("bow1k", "fv128", "densevlad64", "fv128+densevlad64"), zoom=1,
                    views=ViewConfig(yaws=4, pitches=(8.0,), size=(320, 240)),
                    negative_radius=25.0, negative_radii=(25.0, 40.0), negative_counts=(20,),
                    grid_c1=(1.0,), grid_c2=(0.1,), pvalue_k=50, pvalue_ks=(20, 50),
-                   sample_images=100, per_image=100, unknown_photos=6, nordland_frames=60)
+                   sample_images=100, per_image=100, dense_step=4, unknown_photos=6,
+                   nordland_frames=60)

@@ -7,12 +7,15 @@ runs the recognition half: rootSIFT features, BOW and FV128 encodings,
 per-location classifiers with both calibrations, the evaluation of every
 method on the city's query photos, and the report.
 Rerunning reuses what is done: the server's rendered tiles are cached in the
-city folder, the crawl resumes, features already extracted are skipped, and
-encodings and models already written are kept.
+city folder, the crawl resumes, features already extracted are skipped,
+encodings and models already written are kept, and so are the evaluation and
+the localization while the models, their confidence maps and the queries are
+those they were made from (``evaluation/evaluated.json``).
 """
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -21,6 +24,9 @@ from perloc.collect.client import ClientConfig
 from perloc.collect.crawler import CrawlConfig, crawl, resume
 from perloc.collect.dataset import ViewConfig
 from perloc.collect.state import STATE_FILE
+from perloc.errors import PerlocError
+from perloc.io import atomic_write_json, file_digest
+from perloc.layout import MANIFEST
 from perloc.locks import writing
 from perloc.sim.build import build_city
 from perloc.sim.city import CityConfig
@@ -32,6 +38,7 @@ DEMO_QUERIES = 120
 DEMO_ENCODINGS = ("bow10k", "fv128")
 DEMO_TUNING_STREAM = 6  # the tuning photos: another random stream than the queries' (5)
 DEMO_UNKNOWN_SEED_OFFSET = 1000  # the city whose photos are the unknown places
+EVALUATED = "evaluated.json"  # in the evaluation folder: what its results were made from
 
 
 def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = 2,
@@ -74,11 +81,23 @@ def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = 2,
         return dataset
 
 
+def _evaluated_from(models: list[Path], queries_csv: Path) -> dict:
+    """What the demo's evaluation depends on: the models' manifests (their files'
+    checksums), their confidence maps and the queries."""
+    from perloc.localize.confidence import CONFIDENCE_FILE
+
+    files = [Path(m) / MANIFEST for m in models]
+    files += [Path(m) / CONFIDENCE_FILE for m in models if (Path(m) / CONFIDENCE_FILE).is_file()]
+    return {"files": {str(f): file_digest(f) for f in files},
+            "queries": file_digest(queries_csv)}
+
+
 def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
                     negative_radius: float = 40.0) -> Path:
     """Features, encodings, classifiers, evaluation and report; return the report path."""
     from perloc.evaluate.evaluate import evaluate_models
-    from perloc.evaluate.recall import results_markdown
+    from perloc.evaluate.localization import load_summary, summary_markdown
+    from perloc.evaluate.recall import load_results, results_markdown
     from perloc.evaluate.report import write_report
     from perloc.features.encode import encoding_step
     from perloc.features.extract import extract_features
@@ -109,9 +128,17 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
             models.append(model)
             print(f"model:   {model}")
         out = dataset.parent / "evaluation"
-        results = evaluate_models(models, queries_csv, out)
-        print(results_markdown(results), end="")
-        summary = run_localization(dataset, queries_csv, dataset / MODELS / "fv128", out)
+        try:  # evaluated from these very models and queries already: the stored results
+            if json.loads((out / EVALUATED).read_text()) != _evaluated_from(models, queries_csv):
+                raise ValueError("other models or queries")
+            results, summary = load_results(out), load_summary(out)
+            print(results_markdown(results), end="")
+            print(summary_markdown(summary), end="")
+        except (OSError, ValueError, PerlocError):
+            results = evaluate_models(models, queries_csv, out)
+            print(results_markdown(results), end="")
+            summary = run_localization(dataset, queries_csv, dataset / MODELS / "fv128", out)
+            atomic_write_json(out / EVALUATED, _evaluated_from(models, queries_csv))
         report = write_report(results, out, title="perloc demo: the synthetic city",
                               localization=[summary])
         print(f"report:  {report}")
@@ -125,7 +152,6 @@ def run_localization(dataset: Path, queries_csv: Path, model: Path, out: Path,
     """``perloc localize`` on the demo's queries: the confidence map is fitted on tuning
     photos of the same city (another random stream, never the reported queries), and
     photos of another city are mixed in as unknown places."""
-    import json
 
     from perloc.evaluate.localization import evaluate_localization, summary_markdown
     from perloc.localize import Localizer, fit_confidence

@@ -32,6 +32,7 @@ import numpy as np
 
 from perloc.collect.dataset import ViewConfig
 from perloc.errors import PerlocError
+from perloc.features.dense import DenseConfig
 from perloc.io import atomic_write_json, atomic_write_text
 from perloc.layout import FEATURES, MANIFEST, MODELS, TRAIN_TIMINGS
 from perloc.locks import writing
@@ -62,6 +63,7 @@ class ScaleConfig:
                                                    "densefv": (500, 1000)})
     negative_radius: float = 200.0  # the thesis' settings
     negative_count: int = 500
+    dense_step: int = 2  # the dense grid's step in pixels (DenseVLAD's, vl_phow's default)
     threshold: float = 20.0
     workers: int = 2  # Dask workers (LocalCluster) of the main run
     scheduler: str | None = None  # an existing Dask cluster instead
@@ -191,6 +193,8 @@ def _config_json(config: ScaleConfig) -> dict:
     d["samples"] = {k: list(v) for k, v in config.samples.items()}
     d.pop("scheduler")  # where the work runs does not change the results
     d.pop("render_workers")
+    if config.dense_step == DenseConfig.step:
+        d.pop("dense_step")  # the grid of the runs before it could be set: theirs resume
     return json.loads(json.dumps(d))
 
 
@@ -239,7 +243,8 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
             def work() -> dict:
                 n_images, per_image = config.samples.get(parse_method(name).kind, (2000, 1000))
                 enc = encoding_step(dataset, name, city_dir / "queries", sample_images=n_images,
-                                    per_image=per_image, progress=progress)
+                                    per_image=per_image, progress=progress,
+                                    dense=DenseConfig(step=config.dense_step))
                 return {"dimension": int(enc.matrix().shape[1])}
             return work
 
@@ -471,4 +476,4 @@ def tiny(config: ScaleConfig = ScaleConfig()) -> ScaleConfig:
                    encodings=("bow1k", "fv128", "densevlad64", "fv128+densevlad64"),
                    localize_encoding="fv128+densevlad64",
                    samples={"bow": (100, 100), "fv": (100, 100), "densevlad": (40, 300)},
-                   negative_radius=25.0, negative_count=20, check_images=10)
+                   negative_radius=25.0, negative_count=20, dense_step=4, check_images=10)

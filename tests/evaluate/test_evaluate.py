@@ -110,8 +110,15 @@ def test_demo_recognition_half_reuses_what_is_done(city_dataset, tmp_path, capsy
     manifests = sorted((city_dataset / "models").glob("*/manifest.json"))
     assert len(manifests) == 2
     stamps = [m.stat().st_mtime_ns for m in manifests]
+    results = city_dataset.parent / "evaluation" / "results.csv"
+    evaluated = results.stat().st_mtime_ns
     run_recognition(city_dataset, queries, encodings=("bow1k", "fv128"))
     assert [m.stat().st_mtime_ns for m in manifests] == stamps  # nothing was retrained
+    # nor evaluated again: the same models and queries, the stored tables printed
+    assert results.stat().st_mtime_ns == evaluated
+    def tables(text: str) -> list[str]:
+        return [line for line in text.splitlines() if line.startswith("|")]
+    assert tables(capsys.readouterr().out) == tables(printed) != []
 
 
 def _tiny_image(path) -> np.ndarray:

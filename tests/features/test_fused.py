@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from perloc.features.dense import DenseConfig
 from perloc.features.encode import encode_dataset, encode_queries
 from perloc.features.encoding_folder import Encoding
 from perloc.features.methods import EncodeError, FusedImageEncoder, parse_method
@@ -36,8 +37,11 @@ def fused_data(city_dataset, tmp_path_factory):
     shutil.copytree(city_dataset, data, symlinks=True)
     shutil.rmtree(data / "encodings" / "bow1k")
     assert not (data / "encodings" / "densevlad64").exists()
+    # a 4-pixel grid (a quarter of the points) passed through the fusion to its dense part
     folder = encode_dataset(data, parse_method("fv128+densevlad64"), sample_images=60,
-                            per_image=200, progress=False, n_workers=0)
+                            per_image=200, progress=False, n_workers=0,
+                            dense=DenseConfig(step=4))
+    assert Encoding.of(data, "densevlad64").encoder().dense == DenseConfig(step=4)
     return data, folder
 
 

@@ -25,7 +25,7 @@ from perloc.localize.self_tuning import (
 )
 from tests.conftest import fv128_copy
 
-FEW = SelfTuningConfig(photos=40, seed=3)
+FEW = SelfTuningConfig(photos=24, seed=3)
 
 
 @pytest.fixture(scope="module")

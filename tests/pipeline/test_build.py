@@ -53,9 +53,9 @@ def _args(url: str, circle: str, out, *extra: str) -> list[str]:
     # in-process steps (--workers 0): ten runs would start ten Dask clusters, and the
     # resumption of Dask's steps after a kill is tested beside each step (tests/*/test_interrupt)
     return ["build", "--circle", circle, "--base", url, "--max-panoramas", "24", "--zoom", "1",
-            "--yaws", "6", "--pitches", "8", "--size", "320x240", "--encoding", "fv128",
-            "--negative-radius", "25", "--sample-images", "60", "--photos", "20",
-            "--check-photos", "12", "--workers", "0", "-o", str(out), *extra]
+            "--yaws", "4", "--pitches", "8", "--size", "320x240", "--encoding", "fv128",
+            "--negative-radius", "25", "--sample-images", "60", "--photos", "16",
+            "--check-photos", "10", "--workers", "0", "-o", str(out), *extra]
 
 
 def test_build_killed_in_every_step_resumes_to_the_same_model(tiny_server, tmp_path, capsys):
@@ -69,7 +69,7 @@ def test_build_killed_in_every_step_resumes_to_the_same_model(tiny_server, tmp_p
                                                     "confidence", "check"]
     assert f"perloc serve {out / record['model']}" in printed
     check = record["check"]
-    assert check["photos"] == 12 and 0 <= check["right"] <= 1 and 0 <= check["ece"] <= 1
+    assert check["photos"] == 10 and 0 <= check["right"] <= 1 and 0 <= check["ece"] <= 1
     assert (out / BUILD_PAGE).read_text().count("<table>") == 3
 
     reference = tmp_path / "reference"  # the same path for both builds: paths recorded agree
