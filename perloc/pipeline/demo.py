@@ -26,7 +26,7 @@ from perloc.collect.dataset import ViewConfig
 from perloc.collect.state import STATE_FILE
 from perloc.errors import PerlocError
 from perloc.io import atomic_write_json, file_digest
-from perloc.layout import MANIFEST
+from perloc.layout import MANIFEST, RESULTS_TABLE
 from perloc.locks import writing
 from perloc.sim.build import build_city
 from perloc.sim.city import CityConfig
@@ -96,7 +96,8 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
                     negative_radius: float = 40.0) -> Path:
     """Features, encodings, classifiers, evaluation and report; return the report path."""
     from perloc.evaluate.evaluate import evaluate_models
-    from perloc.evaluate.localization import load_summary, summary_markdown
+    from perloc.evaluate.localization import FOLDER as LOCALIZATION
+    from perloc.evaluate.localization import load_summary
     from perloc.evaluate.recall import load_results, results_markdown
     from perloc.evaluate.report import write_report
     from perloc.features.encode import encoding_step
@@ -132,8 +133,9 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
             if json.loads((out / EVALUATED).read_text()) != _evaluated_from(models, queries_csv):
                 raise ValueError("other models or queries")
             results, summary = load_results(out), load_summary(out)
-            print(results_markdown(results), end="")
-            print(summary_markdown(summary), end="")
+            # the tables as the first run printed them (their files)
+            print((out / RESULTS_TABLE).read_text(), end="")
+            print((out / LOCALIZATION / "localization.md").read_text(), end="")
         except (OSError, ValueError, PerlocError):
             results = evaluate_models(models, queries_csv, out)
             print(results_markdown(results), end="")
