@@ -32,6 +32,7 @@ from perloc.io import atomic_write_json, atomic_write_text
 from perloc.layout import CONFIDENCE_FILE, FEATURES, MODELS, RANKS
 from perloc.learn.train import training_step
 from perloc.locks import writing
+from perloc.sim.config import DEFAULT_CAPTURES
 
 SETTINGS_FILE = "settings.json"
 KS = (1, 5, 10, 20)
@@ -49,6 +50,7 @@ class BenchmarkConfig:
     tuning_seed: int = 100
     test_seeds: tuple[int, ...] = (1, 2, 3)
     blocks: tuple[int, int] = (2, 2)
+    captures: int = 0  # the cities' first N captures of DEFAULT_CAPTURES (0: all of them)
     queries: int = 480
     tuning_queries: int = 240
     # sparse detected rootSIFT, dense grid descriptors (Torii et al.'s DenseVLAD) and their
@@ -82,6 +84,13 @@ class BenchmarkConfig:
     # --settings): its choices are used instead of choosing them again
     settings: str | None = None
 
+    def city(self, seed: int):
+        """The :class:`perloc.sim.city.CityConfig` of the city of ``seed``."""
+        from perloc.sim.city import CityConfig
+
+        captures = DEFAULT_CAPTURES[:self.captures] if self.captures else DEFAULT_CAPTURES
+        return CityConfig(seed=seed, blocks=self.blocks, captures=captures)
+
     def validate(self) -> BenchmarkConfig:
         if self.tuning_seed in self.test_seeds:
             raise BenchmarkError(f"tuning seed {self.tuning_seed} is also a test seed: "
@@ -90,6 +99,9 @@ class BenchmarkConfig:
             raise BenchmarkError("no test cities (--seeds)")
         if self.queries < 1 or self.tuning_queries < 1:
             raise BenchmarkError("cities need query photos (--queries, --tuning-queries)")
+        if not 0 <= self.captures <= len(DEFAULT_CAPTURES):
+            raise BenchmarkError(f"captures {self.captures}: 1 to {len(DEFAULT_CAPTURES)} "
+                                 "(0: all of them)")
         if self.localize_encoding not in (None, AUTO, *self.encodings):
             raise BenchmarkError(f"localize encoding {self.localize_encoding}: not one of the "
                                  f"benchmark's encodings {', '.join(self.encodings)}")
@@ -157,9 +169,8 @@ def prepare_city(out: Path, seed: int, config: BenchmarkConfig, n_queries: int,
     from perloc.features.extract import extract_features
     from perloc.features.images import list_images
     from perloc.pipeline.demo import run_demo
-    from perloc.sim.city import CityConfig
 
-    city = CityConfig(seed=seed, blocks=config.blocks)
+    city = config.city(seed)
     dataset = run_demo(out, city, zoom=config.zoom, n_queries=n_queries, views=config.views)
     root, names = list_images(dataset)
     extract_features(root, names, dataset / FEATURES, progress=progress)
@@ -384,7 +395,7 @@ def localize_city(city_dir: Path, seed: int, model: Path, confidence, config: Be
     from perloc.evaluate.localization import evaluate_localization, load_summary
     from perloc.localize import Localizer
     from perloc.sim.build import write_queries
-    from perloc.sim.city import City, CityConfig
+    from perloc.sim.city import City
 
     eval_dir = city_dir / "evaluation"
     try:
@@ -393,7 +404,7 @@ def localize_city(city_dir: Path, seed: int, model: Path, confidence, config: Be
         pass
     unknown = city_dir / "city" / "unknown.csv"
     if not unknown.is_file():
-        other = City(CityConfig(seed=seed + config.unknown_seed_offset, blocks=config.blocks))
+        other = City(config.city(seed + config.unknown_seed_offset))
         write_queries(other, city_dir / "city", config.unknown_photos, folder="unknown",
                       query_pano_width=2048, progress=progress, workers=os.cpu_count() or 1)
     return evaluate_localization(Localizer(model, confidence=confidence),
@@ -590,9 +601,10 @@ def write_tables(out: Path, per_city: dict, frozen: FrozenSettings, config: Benc
 
 
 def tiny(config: BenchmarkConfig = BenchmarkConfig()) -> BenchmarkConfig:
-    """Two 1x1 cities with a few queries and small grids (the dense one a quarter of the
-    points): the whole code path in minutes."""
-    return replace(config, test_seeds=(1,), tuning_seed=100, blocks=(1, 1), queries=16,
+    """Two 1x1 cities of two captures with a few queries and small grids (the dense one a
+    quarter of the points): the whole code path in minutes."""
+    return replace(config, test_seeds=(1,), tuning_seed=100, blocks=(1, 1), captures=2,
+                   queries=16,
                    tuning_queries=12,
                    encodings=("bow1k", "fv128", "densevlad64", "fv128+densevlad64"), zoom=1,
                    views=ViewConfig(yaws=4, pitches=(8.0,), size=(320, 240)),

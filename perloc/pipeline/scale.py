@@ -36,6 +36,7 @@ from perloc.features.dense import DenseConfig
 from perloc.io import atomic_write_json, atomic_write_text
 from perloc.layout import FEATURES, MANIFEST, MODELS, TRAIN_TIMINGS
 from perloc.locks import writing
+from perloc.sim.config import DEFAULT_CAPTURES
 
 STAGES_FILE = "stages.json"
 KS = (1, 5, 10, 20)
@@ -48,6 +49,7 @@ class ScaleError(PerlocError):
 @dataclass(frozen=True)
 class ScaleConfig:
     blocks: tuple[int, int] = (8, 8)
+    captures: int = 0  # the city's first N captures of DEFAULT_CAPTURES (0: all of them)
     seed: int = 200  # neither the benchmark's tuning city (100) nor its test cities
     queries: int = 2000
     zoom: int = 2
@@ -193,8 +195,9 @@ def _config_json(config: ScaleConfig) -> dict:
     d["samples"] = {k: list(v) for k, v in config.samples.items()}
     d.pop("scheduler")  # where the work runs does not change the results
     d.pop("render_workers")
-    if config.dense_step == DenseConfig.step:
-        d.pop("dense_step")  # the grid of the runs before it could be set: theirs resume
+    for name, default in (("dense_step", DenseConfig.step), ("captures", 0)):
+        if d[name] == default:
+            d.pop(name)  # the settings of the runs before they could be set: theirs resume
     return json.loads(json.dumps(d))
 
 
@@ -216,7 +219,8 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
     out.mkdir(parents=True, exist_ok=True)
     with writing(out, "perloc scale"):
         log = StageLog(out / STAGES_FILE, config)
-        city_config = CityConfig(seed=config.seed, blocks=config.blocks)
+        captures = DEFAULT_CAPTURES[:config.captures] if config.captures else DEFAULT_CAPTURES
+        city_config = CityConfig(seed=config.seed, blocks=config.blocks, captures=captures)
         city_dir, dataset = out / "city", out / "dataset"
         workers = config.render_workers or os.cpu_count() or 1
         queries_csv = city_dir / "queries.csv"
@@ -470,8 +474,9 @@ def run_sizes(config: ScaleConfig, sizes: list[tuple[int, int]], out: str | Path
 
 
 def tiny(config: ScaleConfig = ScaleConfig()) -> ScaleConfig:
-    """A 1x1 city with small views and vocabularies: every stage in a couple of minutes."""
-    return replace(config, blocks=(1, 1), queries=12, zoom=1,
+    """A 1x1 city of two captures with small views and vocabularies: every stage in a couple
+    of minutes."""
+    return replace(config, blocks=(1, 1), captures=2, queries=12, zoom=1,
                    views=ViewConfig(yaws=4, pitches=(8.0,), size=(320, 240)),
                    encodings=("bow1k", "fv128", "densevlad64", "fv128+densevlad64"),
                    localize_encoding="fv128+densevlad64",
