@@ -47,6 +47,31 @@ def pytest_report_header(config) -> str:
     return f"perloc numeric platform: {numeric_platform()}"
 
 
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """With PERLOC_TEST_CPU=FILE: each test's CPU seconds appended to FILE (its process's,
+    its reaped subprocesses' and Dask workers', its wall seconds), setup and teardown
+    included: where the suite's CPU goes (docs/reliability.md)."""
+    path = os.environ.get("PERLOC_TEST_CPU")
+    if not path:
+        yield
+        return
+    import resource
+    import time
+
+    def cpu(who: int) -> float:
+        r = resource.getrusage(who)
+        return r.ru_utime + r.ru_stime
+
+    own, children, start = cpu(resource.RUSAGE_SELF), cpu(resource.RUSAGE_CHILDREN), \
+        time.monotonic()
+    yield
+    with open(path, "a") as f:  # one short line per write: both processes' lines stay whole
+        f.write(f"{cpu(resource.RUSAGE_SELF) - own:.1f}\t"
+                f"{cpu(resource.RUSAGE_CHILDREN) - children:.1f}\t"
+                f"{time.monotonic() - start:.1f}\t{item.nodeid}\n")
+
+
 def textured_photos(paths: list, min_keypoints: int = 100) -> list:
     """The photos (paths, in order) with at least ``min_keypoints`` SIFT keypoints: a test
     about what is done with an answer needs a photo that gets one (some query photos face a
