@@ -160,11 +160,17 @@ def svm_chunk(matrix, examples: np.ndarray, labels: np.ndarray, C1: float, C2: f
 # ---- the steps, in memory ----
 
 def mine_positives(database: Database, config: PositiveConfig | None = None,
-                   runner: Runner | None = None, progress: bool = False
+                   runner: Runner | None = None, progress: bool = False,
+                   known: dict[tuple[str, str], int] | None = None
                    ) -> tuple[np.ndarray, np.ndarray]:
     """(pairs (P, 2), verified match counts (P,)): the candidate pairs within the radius,
     matched and verified geometrically on the runner's workers. Turn them into each
-    image's extra positives with :func:`perloc.learn.positives.positives_from_graph`."""
+    image's extra positives with :func:`perloc.learn.positives.positives_from_graph`.
+
+    ``known``: counts by pair of image names from earlier calls on the same features with
+    the same ``config`` (another encoding's candidates overlap most of these); its pairs
+    are not verified again and the new ones are added to it. A pair's count depends on
+    its two images only (``tests/learn/test_positives.py``)."""
     config = config or PositiveConfig()
     if database.dataset is None or not (database.dataset / FEATURES).is_file():
         where = database.dataset / FEATURES if database.dataset else "the dataset's features"
@@ -172,20 +178,29 @@ def mine_positives(database: Database, config: PositiveConfig | None = None,
                          f"'perloc features {database.dataset}' or pass --no-positives")
     features = database.dataset / FEATURES
     pairs = candidate_pairs(database.matrix, database.positions, config)
+    keys = [(database.names[a], database.names[b]) for a, b in pairs]
+    todo = pairs if known is None else pairs[[k not in known for k in keys]]
     args = []
-    for i in range(0, len(pairs), 64):
+    for i in range(0, len(todo), 64):
         # each task carries the names of its own images only: with the whole list (26k
         # names, 2.8 MB pickled) in each of 2,513 tasks, the client held 7 GB at 8x8 blocks
-        used, local = np.unique(pairs[i:i + 64], return_inverse=True)
+        used, local = np.unique(todo[i:i + 64], return_inverse=True)
         args.append((str(features), [database.names[j] for j in used],
                      local.reshape(-1, 2), config))
-    runner, own = local_runner(runner)
-    try:
-        counts = runner.map(verify_batch, args, "verify positives", progress)
-    finally:
-        if own:
-            runner.close()
-    return pairs, (np.concatenate(counts) if counts else np.zeros(0, np.int32))
+    counts = []
+    if args:
+        runner, own = local_runner(runner)
+        try:
+            counts = runner.map(verify_batch, args, "verify positives", progress)
+        finally:
+            if own:
+                runner.close()
+    verified = np.concatenate(counts) if counts else np.zeros(0, np.int32)
+    if known is None:
+        return pairs, verified
+    for (a, b), count in zip(todo, verified, strict=True):
+        known[database.names[a], database.names[b]] = int(count)
+    return pairs, np.array([known[k] for k in keys], np.int32)
 
 
 def build_problems(n: int, negatives: np.ndarray, extra: list[list[int]] | None = None

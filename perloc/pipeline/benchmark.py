@@ -189,22 +189,26 @@ def choose_settings(dataset: Path, queries_csv: Path, config: BenchmarkConfig,
     from perloc.parallel import Runner
 
     frozen = FrozenSettings(config.tuning_seed)
+    verified: dict = {}  # the extra positives' verified pairs, shared by the encodings
     with Runner() as runner:
         for name in config.encodings:
             enc = Encoding.of(dataset, name)
             chosen, record = choose_training(load_database(enc), enc.load_queries(queries_csv),
-                                             config, runner, progress, label=name)
+                                             config, runner, progress, label=name,
+                                             verified=verified)
             frozen.per_encoding[name] = asdict(chosen)
             frozen.chosen_on[name] = record
     return frozen
 
 
 def choose_training(db, queries, config: BenchmarkConfig, runner, progress: bool = True,
-                    label: str = ""):
+                    label: str = "", verified: dict | None = None):
     """(TrainConfig, record): first (number of negatives, C1, C2) on the full grid, then
     one at a time at that choice the negatives' radius, verified extra positives, and the
     p-value tables' K (scored with the p-value calibration, the one it changes). A later
-    step keeps the earlier choice unless a candidate does strictly better."""
+    step keeps the earlier choice unless a candidate does strictly better. ``verified``:
+    the extra positives' verified pairs of earlier encodings of the same dataset
+    (:func:`perloc.learn.train.mine_positives`' ``known``), kept and added to."""
     from perloc.evaluate.tune import grid_search, held_out_recall
     from perloc.learn import (
         NegativeConfig,
@@ -256,7 +260,7 @@ def choose_training(db, queries, config: BenchmarkConfig, runner, progress: bool
                 r1, chosen = score, cfg
     extra = None
     if config.try_positives:
-        pairs, matches = mine_positives(db, PositiveConfig(), runner, progress)
+        pairs, matches = mine_positives(db, PositiveConfig(), runner, progress, verified)
         candidate = positives_from_graph(len(db), pairs, matches, PositiveConfig())
         cfg = replace(chosen, use_positives=True)
         score = trial(cfg, candidate)
