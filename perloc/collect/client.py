@@ -20,6 +20,7 @@
 from __future__ import annotations
 
 import http.client
+import math
 import random
 import ssl
 import threading
@@ -207,7 +208,8 @@ class ClientConfig:
 class ClientStats:
     requests: int = 0
     retries: int = 0
-    pushbacks: int = 0
+    pushbacks: int = 0  # replies that were push-back
+    pauses: int = 0  # the pauses they led to (replies to requests already in flight: one)
     throttled: int = 0  # 429 and 5xx
     failures: int = 0
     started: float = field(default_factory=time.monotonic)
@@ -229,17 +231,22 @@ class Pacer:
         self.pause_until = 0.0
 
     def wait(self) -> None:
-        with self._lock:
-            now = time.monotonic()
-            start = max(now, self._next, self.pause_until)
-            if self.rate:
-                self._next = start + 1.0 / self.rate
-            self._recent.append(start)
-            while self._recent and self._recent[0] < now - 2.0:
-                self._recent.popleft()
-        delay = start - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
+        """Until this request's turn; a pause begun while it waited holds it too."""
+        while True:
+            with self._lock:
+                now = time.monotonic()
+                start = max(now, self._next, self.pause_until)
+                if self.rate:
+                    self._next = start + 1.0 / self.rate
+                self._recent.append(start)
+                while self._recent and self._recent[0] < now - 2.0:
+                    self._recent.popleft()
+            delay = start - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            with self._lock:
+                if self.pause_until <= start:
+                    return
 
     def observed_rate(self) -> float:
         with self._lock:
@@ -280,6 +287,7 @@ class StreetViewClient:
         self._blocked_since: float | None = None  # the first push-back since a success
         self._block_reason = ""
         self._pause = 0.0
+        self._paused_at = -math.inf  # when the last pause began
         self.search_form = "post"  # "get" once the POST form has been refused (404/405)
 
     def close(self) -> None:
@@ -305,19 +313,26 @@ class StreetViewClient:
                 raise Blocked(f"the service has refused every request for more than "
                               f"{self.config.max_pause:g} s ({self._block_reason})")
 
-    def _pushed_back(self, exc: _PushBack) -> None:
-        """Pause every request, longer after each push-back in a row (1, 2, 4 ... 60 s)."""
+    def _pushed_back(self, exc: _PushBack, sent: float) -> None:
+        """Pause every request, longer after each push-back in a row (1, 2, 4 ... 60 s).
+        A reply to a request sent before the pause under way began is that same push-back
+        (up to ``max_requests`` of them arrive together): it neither lengthens the pause
+        nor slows the pace again."""
         self._count(pushbacks=1)
         with self._block_lock:
             now = time.monotonic()
             if self._blocked_since is None:
                 self._blocked_since = now
             self._block_reason = str(exc)
+            if sent < self._paused_at:
+                return
+            self._paused_at = now
             self._pause = min(60.0, max(1.0, 2 * self._pause))
             pause = max(self._pause, exc.retry_after or 0.0)
             # never pause past the moment the block would stop the crawl
             pause = min(pause, max(0.0, self._blocked_since + self.config.max_pause - now)
                         + 0.05)
+        self._count(pauses=1)
         self.pacer.slow_down(pause, 0.5)
 
     def _answered(self) -> None:
@@ -340,11 +355,12 @@ class StreetViewClient:
             try:
                 with self.slots:
                     self._count(requests=1)
+                    sent = time.monotonic()
                     reply = self.http.request(url, headers, body)
                 result = self._check(reply, parse)
             except _PushBack as exc:
                 last = str(exc)
-                self._pushed_back(exc)
+                self._pushed_back(exc, sent)
                 continue  # a pause, not a failed attempt
             except _Final as exc:
                 self._count(failures=1)

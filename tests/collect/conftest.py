@@ -2,10 +2,12 @@ from __future__ import annotations
 
 import pytest
 
-from perloc.sim.city import City, CityConfig
+from perloc.sim.city import DEFAULT_CAPTURES, City, CityConfig
 from perloc.sim.server import StreetViewServer
 
-CRAWL_CITY = CityConfig(seed=21, blocks=(2, 1))
+# two captures: every link kind (spatial, temporal) and a date filter, a third of the
+# panoramas fewer than the default three
+CRAWL_CITY = CityConfig(seed=21, blocks=(2, 1), captures=DEFAULT_CAPTURES[:2])
 
 
 @pytest.fixture(scope="session")
