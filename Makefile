@@ -45,11 +45,13 @@ browser:
 	}
 
 # the suite on 2 processes (pytest-xdist; a module's tests stay on one, so that its shared
-# fixtures are built once), with coverage.py's report of perloc per module (docs/reliability.md)
+# fixtures are built once; the longest modules first, tests/conftest.py), with coverage.py's
+# report of perloc per module (docs/reliability.md)
 test: $(VENV)/.installed-test browser
 	$(BIN)/ruff check .
 	$(BIN)/python tools/numbers.py check
-	$(BIN)/python -m pytest -q -n 2 --dist loadscope --cov=perloc --cov-report=term
+	$(BIN)/python -m pytest -q -n 2 --dist loadscope --no-loadscope-reorder \
+	    --cov=perloc --cov-report=term
 
 # the fuzz tests (tests/*/test_fuzz.py) with FUZZ_EXAMPLES random examples each, instead of
 # the few hundred fixed ones `make test` runs; a failure is saved in .hypothesis/ and replayed

@@ -47,11 +47,32 @@ def pytest_report_header(config) -> str:
     return f"perloc numeric platform: {numeric_platform()}"
 
 
+# The modules that take longest, longest first (their wall seconds in the suite at 3c253e7,
+# PERLOC_TEST_CPU): pytest-xdist hands whole modules out in the order of the collection
+# (`--no-loadscope-reorder` in the Makefile; by default it orders them by their number of
+# tests, which put these last), so the run does not end with one process on a long module
+# and the other idle. The other modules follow in the order they are collected.
+LONGEST_FIRST = (
+    "tests/pipeline/test_benchmark.py", "tests/pipeline/test_build.py",
+    "tests/evaluate/test_evaluate.py", "tests/localize/test_self_tuning.py",
+    "tests/pipeline/test_scale.py", "tests/features/test_interrupt.py",
+    "tests/learn/test_interrupt.py", "tests/collect/test_fuzz.py",
+    "tests/collect/test_crawler.py", "tests/localize/test_dense_localize.py",
+    "tests/test_readme.py", "tests/evaluate/test_interrupt.py",
+)
+
+
+def pytest_collection_modifyitems(session, config, items) -> None:
+    rank = {module: i for i, module in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))  # stable
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
     """With PERLOC_TEST_CPU=FILE: each test's CPU seconds appended to FILE (its process's,
     its reaped subprocesses' and Dask workers', its wall seconds), setup and teardown
-    included: where the suite's CPU goes (docs/reliability.md)."""
+    included, then its node id, its pytest-xdist process and when it ended: where the
+    suite's CPU goes and how the processes share it (docs/reliability.md)."""
     path = os.environ.get("PERLOC_TEST_CPU")
     if not path:
         yield
@@ -69,7 +90,8 @@ def pytest_runtest_protocol(item, nextitem):
     with open(path, "a") as f:  # one short line per write: both processes' lines stay whole
         f.write(f"{cpu(resource.RUSAGE_SELF) - own:.1f}\t"
                 f"{cpu(resource.RUSAGE_CHILDREN) - children:.1f}\t"
-                f"{time.monotonic() - start:.1f}\t{item.nodeid}\n")
+                f"{time.monotonic() - start:.1f}\t{item.nodeid}\t"
+                f"{os.environ.get('PYTEST_XDIST_WORKER', 'main')}\t{time.time():.1f}\n")
 
 
 def textured_photos(paths: list, min_keypoints: int = 100) -> list:

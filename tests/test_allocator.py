@@ -13,34 +13,36 @@ from perloc.allocator import KEPT, _glibc, keep_freed_memory
 
 pytestmark = pytest.mark.skipif(_glibc() is None, reason="not glibc: perloc changes nothing")
 
-# 20 arrays of 48 MB (above the largest size glibc's adaptive threshold reaches, 32 MB),
-# each allocated, written and freed: the page faults it took
-CHURN = ("import resource, numpy as np\n"
-         "before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
-         "for _ in range(20):\n"
-         "    a = np.ones(6 << 20); del a\n"
-         "print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)\n")
+# an array of 48 MB (above the largest size glibc's adaptive threshold reaches, 32 MB)
+# written and freed: how much of it the process still holds (from /proc: page faults are
+# no measure where the kernel gives huge pages)
+CHURN = ("import os, numpy as np\n"
+         "def resident():\n"
+         "    return int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGESIZE')\n"
+         "a = np.ones(6 << 20); held = resident(); del a\n"
+         "print((resident() - held) / (48 << 20) + 1)\n")
 
 
-def _faults(env: dict, setup: str) -> int:
+def _kept(env: dict, setup: str) -> float:
+    """The share of the freed array's memory the process keeps for the next one."""
     run = subprocess.run([sys.executable, "-c", setup + CHURN], env=env, capture_output=True,
                          text=True, timeout=120)
     assert run.returncode == 0, run.stderr
-    return int(run.stdout)
+    return float(run.stdout)
 
 
 def _clean_env() -> dict:
     return {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
 
 
-def test_freed_arrays_are_reused_without_faulting_their_pages_again():
-    plain = _faults(_clean_env(), "")
+def test_freed_arrays_memory_is_kept_for_the_next_ones():
+    plain = _kept(_clean_env(), "")
     # in the running process (mallopt) and in the processes it starts (the variables)
-    running = _faults(_clean_env(), "import perloc\n")
-    started = _faults({**_clean_env(), **{k: str(v) for k, (_, v) in KEPT.items()}}, "")
-    # faulted in again for each array (fewer faults with the kernel's huge pages), and
-    # with perloc's settings once
-    assert running < plain / 5 and started < plain / 5, (plain, running, started)
+    running = _kept(_clean_env(), "import perloc\n")
+    started = _kept({**_clean_env(), **{k: str(v) for k, (_, v) in KEPT.items()}}, "")
+    # glibc hands the pages back (the next array faults them in and zeroes them again);
+    # with perloc's settings the process keeps them
+    assert plain < 0.1 and running > 0.9 and started > 0.9, (plain, running, started)
 
 
 def test_the_users_allocator_settings_are_kept():
