@@ -37,7 +37,7 @@ from perloc.sim.config import (
 )
 from perloc.sim.plan import PanoNode, StreetPlan, bearing, pano_id_for
 from perloc.sim.queries import QueryPhoto, QueryPhotos, QuerySpec
-from perloc.sim.render import Scene, render_panorama
+from perloc.sim.render import Scene, Window, render_window
 from perloc.sim.scenery import Scenery
 
 __all__ = ["CAMERA_HEIGHT", "DEFAULT_CAPTURES", "MAX_ZOOM", "QUERY_CONDITIONS", "Capture", "City",
@@ -153,9 +153,9 @@ class City:
         cap = self.config.captures[node.capture]
         width, height = self.metadata_sizes(pano_id)[zoom]
         scene = self.visible_scene(node.capture, node.x, node.y)
-        image, _ = render_panorama(scene, (node.x, node.y, CAMERA_HEIGHT), node.heading,
-                                   width, height, cap.lighting)
-        return image
+        # the image alone: the depth model is served with the metadata (depth_model)
+        return render_window(scene, (node.x, node.y, CAMERA_HEIGHT), node.heading, width,
+                             height, Window.full(width, height), cap.lighting)
 
     def depth_model(self, pano_id: str) -> DepthModel:
         from perloc.sim.render import depth_model

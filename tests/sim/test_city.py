@@ -13,7 +13,13 @@ from perloc.collect.cutouts import CutoutPlan, View, default_views
 from perloc.collect.depth import decode_depth_payload, encode_depth_payload
 from perloc.collect.streetview import write_photometa
 from perloc.sim.city import CAMERA_HEIGHT, QUERY_CONDITIONS, City, CityConfig
-from perloc.sim.render import Window, range_map, render_window, sampled_window
+from perloc.sim.render import (
+    Window,
+    range_map,
+    render_panorama,
+    render_window,
+    sampled_window,
+)
 
 
 def test_same_seed_same_city_byte_for_byte(small_city):
@@ -36,6 +42,17 @@ def test_pixels_do_not_depend_on_which_capture_was_built_first(small_city):
     for key in (2, 1):
         later.scene(key)
     assert np.array_equal(fresh.render(pid, 2), later.render(pid, 2))  # (zoom 1 hides it)
+
+
+def test_the_servers_image_is_the_panorama_with_its_depth_model_left_out(small_city):
+    # City.render draws the image alone (the server sends the depth with the metadata)
+    pid = next(iter(small_city.nodes))
+    node = small_city.nodes[pid]
+    width, height = small_city.metadata_sizes(pid)[1]
+    image, _ = render_panorama(small_city.visible_scene(node.capture, node.x, node.y),
+                               (node.x, node.y, CAMERA_HEIGHT), node.heading, width, height,
+                               small_city.config.captures[node.capture].lighting)
+    assert np.array_equal(small_city.render(pid, 1), image)
 
 
 def test_pano_ids_look_like_street_view_ids(small_city):
