@@ -77,3 +77,21 @@ def pin_avx2_paths(environ: MutableMapping[str, str] | None = None) -> dict[str,
     pinned = {k: v for k, v in avx2_paths(cpu_flags()).items() if k not in env}
     env.update(pinned)
     return pinned
+
+
+# A library thread with nothing to do sleeps at once instead of spinning: OpenMP's (faiss)
+# and OpenBLAS' worker threads busy-wait for the next call by default (OpenBLAS 2^28
+# cycles, about 0.1 s), which is free on an idle many-core machine but takes a core from
+# perloc's Dask worker processes and render pool on a small one. The tiny benchmark took
+# 183 CPU-seconds with these against 190-195 without (docs/reliability.md); only the
+# waiting changes, not what is computed (the same results tables).
+IDLE_THREADS_SLEEP = {"OMP_WAIT_POLICY": "PASSIVE", "OPENBLAS_THREAD_TIMEOUT": "4"}
+
+
+def idle_threads_sleep(environ: MutableMapping[str, str] | None = None) -> dict[str, str]:
+    """Set :data:`IDLE_THREADS_SLEEP`'s variables that are not set yet (before the
+    libraries load: they read them then); the ones it set."""
+    env = os.environ if environ is None else environ
+    chosen = {k: v for k, v in IDLE_THREADS_SLEEP.items() if k not in env}
+    env.update(chosen)
+    return chosen

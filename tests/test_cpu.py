@@ -10,7 +10,13 @@ import sys
 
 import pytest
 
-from perloc.cpu import avx2_paths, cpu_flags, pin_avx2_paths
+from perloc.cpu import (
+    IDLE_THREADS_SLEEP,
+    avx2_paths,
+    cpu_flags,
+    idle_threads_sleep,
+    pin_avx2_paths,
+)
 
 AVX2 = {"sse4_2", "avx", "avx2", "fma"}
 SKYLAKE_X = AVX2 | {"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"}
@@ -54,3 +60,39 @@ def test_import_perloc_puts_every_openblas_on_the_same_kernels():
     # numpy's, scipy's, OpenCV's and faiss' OpenBLAS copies, each on Haswell's kernels
     # (without the pin, they pick by the CPU: Zen, SkylakeX, ...)
     assert json.loads(run.stdout) == ["Haswell"]
+
+
+# ten matrix products, each followed by 0.3 s of sleep: the CPU the process took while asleep
+SPIN = ("import time, resource, numpy as np\n"
+        "a = np.random.default_rng(0).random((400, 400))\n"
+        "def cpu():\n"
+        "    r = resource.getrusage(resource.RUSAGE_SELF)\n"
+        "    return r.ru_utime + r.ru_stime\n"
+        "asleep = 0.0\n"
+        "for _ in range(10):\n"
+        "    a @ a\n"
+        "    c = cpu(); time.sleep(0.3); asleep += cpu() - c\n"
+        "print(asleep)\n")
+
+
+def test_library_threads_sleep_when_they_have_no_work():
+    if (os.cpu_count() or 1) < 2:
+        pytest.skip("one core: OpenBLAS runs one thread, no thread waits")
+    env = {k: v for k, v in os.environ.items()
+           if k not in IDLE_THREADS_SLEEP and k != "OPENBLAS_NUM_THREADS"}
+
+    def asleep(setup: str, extra: dict) -> float:
+        run = subprocess.run([sys.executable, "-c", setup + SPIN], env={**env, **extra},
+                             capture_output=True, text=True, timeout=120)
+        assert run.returncode == 0, run.stderr
+        return float(run.stdout)
+
+    spinning = asleep("", {})
+    # OpenBLAS' threads spin about 0.1 s after each product by default; not after
+    # `import perloc`, nor in a process it starts (the variables)
+    assert asleep("import perloc\n", {}) < spinning / 5
+    assert asleep("", IDLE_THREADS_SLEEP) < spinning / 5
+    assert spinning > 0.2, spinning
+    mine = {"OMP_WAIT_POLICY": "ACTIVE"}
+    assert idle_threads_sleep(mine) == {"OPENBLAS_THREAD_TIMEOUT": "4"}
+    assert mine["OMP_WAIT_POLICY"] == "ACTIVE"  # the user's choice kept
