@@ -51,10 +51,12 @@ def pytest_report_header(config) -> str:
 # PERLOC_TEST_CPU): pytest-xdist hands whole modules out in the order of the collection
 # (`--no-loadscope-reorder` in the Makefile; by default it orders them by their number of
 # tests, which put these last), so the run does not end with one process on a long module
-# and the other idle. The other modules follow in the order they are collected.
+# and the other idle. The second builds the session city while the first module, which
+# does not need it, runs: no process waits for it (at 07394b7 one waited 65 s). The other
+# modules follow in the order they are collected.
 LONGEST_FIRST = (
-    "tests/pipeline/test_benchmark.py", "tests/pipeline/test_build.py",
-    "tests/evaluate/test_evaluate.py", "tests/localize/test_self_tuning.py",
+    "tests/pipeline/test_benchmark.py", "tests/evaluate/test_evaluate.py",
+    "tests/pipeline/test_build.py", "tests/localize/test_self_tuning.py",
     "tests/pipeline/test_scale.py", "tests/features/test_interrupt.py",
     "tests/learn/test_interrupt.py", "tests/collect/test_fuzz.py",
     "tests/collect/test_crawler.py", "tests/localize/test_dense_localize.py",
