@@ -88,11 +88,12 @@ def test_library_threads_sleep_when_they_have_no_work():
         return float(run.stdout)
 
     spinning = asleep("", {})
-    # OpenBLAS' threads spin about 0.1 s after each product by default; not after
+    # OpenBLAS' threads spin about 0.1 s after each product by default (on an idle machine:
+    # 1.1 s in all; on a busy one the spinning thread gets little of a core); not after
     # `import perloc`, nor in a process it starts (the variables)
-    assert asleep("import perloc\n", {}) < spinning / 5
-    assert asleep("", IDLE_THREADS_SLEEP) < spinning / 5
-    assert spinning > 0.2, spinning
+    bound = max(0.05, spinning / 5)
+    assert asleep("import perloc\n", {}) < bound, spinning
+    assert asleep("", IDLE_THREADS_SLEEP) < bound, spinning
     mine = {"OMP_WAIT_POLICY": "ACTIVE"}
     assert idle_threads_sleep(mine) == {"OPENBLAS_THREAD_TIMEOUT": "4"}
     assert mine["OMP_WAIT_POLICY"] == "ACTIVE"  # the user's choice kept

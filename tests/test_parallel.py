@@ -187,8 +187,14 @@ def _ignores_sigint(pid: int) -> bool:
 
 
 def _spawned(pid: int) -> list[int]:
-    return [k for k in _process_tree(pid)
-            if b"--multiprocessing-fork" in Path(f"/proc/{k}/cmdline").read_bytes()]
+    return [k for k in _process_tree(pid) if b"--multiprocessing-fork" in _cmdline(k)]
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:  # it ended after it was listed
+        return b""
 
 
 @pytest.mark.parametrize("moment", ["workers starting", "workers running"])
