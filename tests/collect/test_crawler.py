@@ -98,7 +98,7 @@ def test_faults_give_the_identical_dataset_and_a_slower_pace(reference, crawl_se
                                  method="POST")
     urllib.request.urlopen(req).read()
     set_faults(crawl_server, error_rate=0.1, drop_rate=0.02, truncate_rate=0.03,
-               pushback_rps=25, pushback_seconds=1.0, seed=5)
+               pushback_rps=15, pushback_seconds=1.0, seed=5)
     try:
         out = tmp_path / "faulty"
         assert main(crawl_args(crawl_server, crawl_city, out) + ["--retries", "12"]) == 0
@@ -109,11 +109,13 @@ def test_faults_give_the_identical_dataset_and_a_slower_pace(reference, crawl_se
     faults = [e["fault"] for e in log]
     assert faults.count("error") > 5 and faults.count("drop") > 0
     assert "truncate" in faults and "pushback" in faults
-    # the pace slowed down after the first push-back
+    # the pace slowed down after the first push-back: a pause of a second, then half the
+    # pace, so the two seconds after it saw fewer requests than the second before it (which
+    # saw more than 15: the server pushes back above 15 a second)
     first = next(e["t"] for e in log if e["fault"] == "pushback")
     before = [e for e in log if first - 1.0 <= e["t"] < first]
-    after = [e for e in log if first + 1.0 <= e["t"] < first + 2.0]
-    assert len(after) < len(before)
+    after = [e for e in log if first < e["t"] < first + 2.0]
+    assert len(after) < len(before), (len(after), len(before))
 
 
 def _wait_for_crawl_state(path, proc, timeout: float = 60.0) -> None:
