@@ -6,11 +6,11 @@ malloc serves an array above its threshold (which adapts, up to 32 MB) from fres
 pages and gives them back on ``free``, and hands back the freed top of a thread's heap, so
 the next array of the same size faults in and zeroes every page again: the tiny benchmark
 (``perloc benchmark --tiny``) took 19 million page faults and 58 of its 268 CPU-seconds in
-the kernel. With the thresholds below, the
-same run took 1.1 million faults, 8 s in the kernel and 190 CPU-seconds in all, and wrote
-the same results (benchmarks/bench_allocator.py, docs/speed.md). The cost is memory held
-between arrays, at most the thresholds per process (the run's largest process: 960 MB,
-against 1,026 MB with glibc's defaults).
+the kernel. With the thresholds below, the same run took 1.0-1.2 million faults and
+8-12 s in the kernel, 1.40x less CPU in all (the median of three paired runs, 1.09x to
+1.41x), and wrote the same results (benchmarks/bench_allocator.py, docs/speed.md). The
+cost is memory held between arrays, at most the thresholds per process (the run's largest
+process: 960-1,075 MB, against 906-1,026 MB with glibc's defaults).
 
 Setting any of glibc's variables turns off its own adaptive threshold, so all three are
 set together, and none if the user set any of them. They are environment variables (read
