@@ -82,9 +82,11 @@ def pin_avx2_paths(environ: MutableMapping[str, str] | None = None) -> dict[str,
 # A library thread with nothing to do sleeps at once instead of spinning: OpenMP's (faiss)
 # and OpenBLAS' worker threads busy-wait for the next call by default (OpenBLAS 2^28
 # cycles, about 0.1 s), which is free on an idle many-core machine but takes a core from
-# perloc's Dask worker processes and render pool on a small one. The tiny benchmark took
-# 183 CPU-seconds with these against 190-195 without (docs/reliability.md); only the
-# waiting changes, not what is computed (the same results tables).
+# perloc's Dask worker processes and render pool on a small one: 1.1 CPU-seconds spun over
+# ten products each followed by a sleep, 0.001 with these. The tiny benchmark alone: 183
+# CPU-seconds against 190-195 without (one run, within the machine's noise); the test
+# suite: 29.9 CPU-minutes against 33.1 (docs/reliability.md). Only the waiting changes,
+# not what is computed (the same results tables).
 IDLE_THREADS_SLEEP = {"OMP_WAIT_POLICY": "PASSIVE", "OPENBLAS_THREAD_TIMEOUT": "4"}
 
 
