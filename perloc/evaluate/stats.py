@@ -14,7 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import binomtest
 
 
 def recall_intervals(first_rank: np.ndarray, ks=(1, 5, 10, 20), n: int = 2000, seed: int = 0,
@@ -49,6 +48,8 @@ def mcnemar(right_a: np.ndarray, right_b: np.ndarray) -> McNemar:
         raise ValueError("the two methods must be scored on the same queries")
     only_a, only_b = int((a & ~b).sum()), int((b & ~a).sum())
     n = only_a + only_b
+    from scipy.stats import binomtest  # (here: half a second of CPU to import)
+
     p = 1.0 if n == 0 else float(binomtest(only_a, n, 0.5).pvalue)
     return McNemar(only_a, only_b, p)
 

@@ -16,12 +16,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from sklearn.decomposition import PCA
-from sklearn.mixture import GaussianMixture
 from threadpoolctl import threadpool_limits
 
 from perloc.errors import PerlocError
 from perloc.parallel import FIT_THREADS
+
+# scikit-learn is imported where a model is fitted, not here: importing it (and the
+# scipy.stats it loads) takes about a second of CPU, which every perloc command and every
+# Dask worker would pay, and encoding with a fitted model does not use it
 
 
 class FisherError(PerlocError):
@@ -97,6 +99,9 @@ class FisherEncoder:
         if len(x) < max(self.n_components * 4, self.pca_dim):
             raise FisherError(f"Fisher vectors: {len(x)} descriptors are too few to learn "
                               f"{self.n_components} components")
+        from sklearn.decomposition import PCA  # (here, not at the top: see there)
+        from sklearn.mixture import GaussianMixture
+
         with threadpool_limits(FIT_THREADS):  # the same GMM on every machine
             self.pca_ = PCA(self.pca_dim, random_state=self.seed).fit(x)
             y = self.pca_.transform(x)
@@ -147,6 +152,8 @@ class FisherProjection:
     seed: int = 0
 
     def fit(self, vectors: np.ndarray) -> FisherProjection:
+        from sklearn.decomposition import PCA  # (here, not at the top: see there)
+
         dim = min(self.dim, vectors.shape[0], vectors.shape[1])
         pca = PCA(dim, random_state=self.seed, svd_solver="auto").fit(vectors)
         return self.set_arrays(pca.mean_, pca.components_)

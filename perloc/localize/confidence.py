@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from sklearn.linear_model import LogisticRegression, LogisticRegressionCV
 
 from perloc.errors import PerlocError
 from perloc.io import atomic_write_json
@@ -76,6 +75,9 @@ class ConfidenceMap:
         self.mean_ = X.mean(axis=0)
         self.scale_ = np.where(X.std(axis=0) > 1e-9, X.std(axis=0), 1.0)
         Z = (X - self.mean_) / self.scale_  # noqa: N806
+        # (scikit-learn imported here: a second of CPU that every perloc command would pay)
+        from sklearn.linear_model import LogisticRegression, LogisticRegressionCV
+
         if self.C is None:
             # the regularisation that predicts held-out tuning answers best (log-loss): a few
             # hundred answers and nine features overfit without it

@@ -1,0 +1,77 @@
+"""What a perloc process costs before it does any work: ``perloc --help``, and a Dask step's
+two worker processes loading perloc's features code.
+
+perloc imports scikit-learn (and the scipy.stats it loads) where a model is fitted, not when
+a module loads (perloc/features/fisher.py, perloc/localize/confidence.py,
+perloc/evaluate/stats.py). The peer is the same process with those imports made first, as
+perloc made them before: ``python -c "import sklearn.decomposition, ...; <the same>"``.
+Runs alternate; each case's CPU time (user + system, its worker processes included) and
+wall time, medians of ``--repeat`` runs, with the ratio.
+
+    python benchmarks/bench_startup.py [--repeat 7]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+
+EAGER = "sklearn.decomposition, sklearn.mixture, sklearn.linear_model, scipy.stats"
+
+# {eager}: the peer's imports before perloc's ("" for perloc itself)
+HELP = ("import sys{eager}\nimport perloc.cli\ntry:\n"
+        "    perloc.cli.main(['--help'])\nexcept SystemExit:\n    pass\n")
+
+# two Dask workers (a shared local cluster, as a pipeline step starts it), each loading the
+# features code a step's tasks unpickle (the worker's imports: what a task would cost first)
+DASK = ("import sys{eager}\n"
+        "def load():\n"
+        "    import sys{eager}\n"
+        "    import perloc.features.encode\n"
+        "if __name__ == '__main__':\n"
+        "    from perloc.parallel import Runner\n"
+        "    with Runner(n_workers=2) as runner:\n"
+        "        runner.client.run(load)\n")
+
+MEASURE = ("import json, resource, subprocess, sys, time\n"
+           "t = time.perf_counter()\n"
+           "rc = subprocess.run(sys.argv[1:], capture_output=True).returncode\n"
+           "r = resource.getrusage(resource.RUSAGE_CHILDREN)\n"
+           "print(json.dumps({'rc': rc, 'wall': time.perf_counter() - t,"
+           " 'cpu': r.ru_utime + r.ru_stime}))\n")
+
+
+def _run(code: str) -> dict:
+    """CPU and wall seconds of ``python -c CODE`` with every process it started."""
+    run = subprocess.run([sys.executable, "-c", MEASURE, sys.executable, "-c", code],
+                         capture_output=True, text=True, check=True)
+    result = json.loads(run.stdout.strip().splitlines()[-1])
+    if result["rc"] != 0:
+        sys.exit(f"bench_startup: the case failed:\n{code}")
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=7)
+    args = parser.parse_args(argv)
+    for name, code in (("perloc --help", HELP), ("a Dask step's 2 workers", DASK)):
+        runs: dict[str, list[dict]] = {"perloc": [], "eager imports (peer)": []}
+        for _ in range(args.repeat):
+            runs["perloc"].append(_run(code.format(eager="")))
+            runs["eager imports (peer)"].append(_run(code.format(eager=", " + EAGER)))
+        med = {k: {m: statistics.median(r[m] for r in v) for m in ("cpu", "wall")}
+               for k, v in runs.items()}
+        ours, peer = med["perloc"], med["eager imports (peer)"]
+        print(f"{name}: perloc {ours['cpu']:.2f} CPU-s, {ours['wall']:.2f} s wall; "
+              f"eager imports {peer['cpu']:.2f} CPU-s, {peer['wall']:.2f} s wall; "
+              f"{peer['cpu'] / ours['cpu']:.2f}x less CPU, "
+              f"{peer['wall'] / ours['wall']:.2f}x less wall (medians of {args.repeat})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
