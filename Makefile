@@ -1,5 +1,11 @@
 # Two commands do all setup on a fresh machine: `make demo` and `make test`.
-PYTHON ?= python3
+# The venv's interpreter: CPython 3.12 where the machine has one (on the PATH, or installed by
+# pyenv beside its default python3), else python3 (perloc runs on 3.11 and later). On 3.12
+# coverage.py measures through sys.monitoring, which cost the suite 1 minute against 3.11's
+# trace function's 5 (docs/reliability.md); the pinned results are the same on both.
+PYTHON312 := $(firstword $(foreach p,python3.12 $(wildcard $(HOME)/.pyenv/versions/3.12*/bin/python3.12),\
+    $(shell $(p) -c "" > /dev/null 2>&1 && echo $(p))))
+PYTHON ?= $(or $(PYTHON312),python3)
 VENV := .venv
 BIN := $(VENV)/bin
 DEMO_DIR ?= demo_output
@@ -46,11 +52,12 @@ browser:
 
 # the suite on 2 processes (pytest-xdist; a module's tests stay on one, so that its shared
 # fixtures are built once; the longest modules first, tests/conftest.py), with coverage.py's
-# report of perloc per module (docs/reliability.md)
+# report of perloc per module (docs/reliability.md), measured through sys.monitoring on 3.12+
 test: $(VENV)/.installed-test browser
 	$(BIN)/ruff check .
 	$(BIN)/python tools/numbers.py check
-	$(BIN)/python -m pytest -q -n 2 --dist loadscope --no-loadscope-reorder \
+	COVERAGE_CORE=$$($(BIN)/python -c 'import sys; print("sysmon" if sys.version_info >= (3, 12) else "ctrace")') \
+	    $(BIN)/python -m pytest -q -n 2 --dist loadscope --no-loadscope-reorder \
 	    --cov=perloc --cov-report=term
 
 # the fuzz tests (tests/*/test_fuzz.py) with FUZZ_EXAMPLES random examples each, instead of
