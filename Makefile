@@ -1,8 +1,9 @@
 # Two commands do all setup on a fresh machine: `make demo` and `make test`.
 # The venv's interpreter: CPython 3.12 where the machine has one (on the PATH, or installed by
 # pyenv beside its default python3), else python3 (perloc runs on 3.11 and later). On 3.12
-# coverage.py measures through sys.monitoring, which cost the suite 1 minute against 3.11's
-# trace function's 5 (docs/reliability.md); the pinned results are the same on both.
+# coverage.py measures through sys.monitoring: 5.5 CPU-s added to the parsers' fuzz tests
+# against 41 by 3.11's trace function, 3 of the suite's 16.9 minutes there
+# (docs/reliability.md); the pinned results are the same on both.
 PYTHON312 := $(firstword $(foreach p,python3.12 $(wildcard $(HOME)/.pyenv/versions/3.12*/bin/python3.12),\
     $(shell $(p) -c "" > /dev/null 2>&1 && echo $(p))))
 PYTHON ?= $(or $(PYTHON312),python3)
