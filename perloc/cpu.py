@@ -59,7 +59,13 @@ def avx2_paths(flags: set[str]) -> dict[str, str]:
     run AVX2 code)."""
     if not {"avx2", "fma"} <= flags:
         return {}
-    paths = {"OPENBLAS_CORETYPE": "Haswell", "FAISS_OPT_LEVEL": "AVX2"}
+    # faiss: FAISS_OPT_LEVEL picks one of an older wheel's per-level modules; faiss-cpu
+    # 1.16.1 (constraints.txt) is one library that dispatches at run time and reads
+    # FAISS_SIMD_LEVEL (with the old variable alone it ran its AVX512_VPOPCNT code on an
+    # AVX-512 CPU, and the session city's FV128 and BOW1K recalls differed from an AVX2
+    # CPU's: tests/pinned.json)
+    paths = {"OPENBLAS_CORETYPE": "Haswell", "FAISS_OPT_LEVEL": "AVX2",
+             "FAISS_SIMD_LEVEL": "AVX2"}
     numpy = [name for name, needs in _NUMPY_AVX512.items() if needs <= flags]
     if numpy:
         paths["NPY_DISABLE_CPU_FEATURES"] = " ".join(numpy)

@@ -26,6 +26,7 @@ def test_the_paths_follow_the_cpus_flags():
     assert avx2_paths({"sse2", "avx"}) == {}  # no AVX2: nothing to pin
     paths = avx2_paths(AVX2)
     assert paths["OPENBLAS_CORETYPE"] == "Haswell" and paths["FAISS_OPT_LEVEL"] == "AVX2"
+    assert paths["FAISS_SIMD_LEVEL"] == "AVX2"  # faiss' run-time dispatch (faiss-cpu 1.16)
     # numpy and OpenCV warn about a feature they are asked to disable that the CPU lacks
     assert "NPY_DISABLE_CPU_FEATURES" not in paths and "OPENCV_CPU_DISABLE" not in paths
     skylake = avx2_paths(SKYLAKE_X)
@@ -43,23 +44,27 @@ def test_a_variable_the_user_set_is_kept(monkeypatch):
     assert env["FAISS_OPT_LEVEL"] == "AVX2" == pinned["FAISS_OPT_LEVEL"]
 
 
-def test_import_perloc_puts_every_openblas_on_the_same_kernels():
+def test_import_perloc_puts_every_openblas_and_faiss_on_the_same_kernels():
     if platform.machine().lower() not in ("x86_64", "amd64") or \
             not {"avx2", "fma"} <= cpu_flags():
         pytest.skip("not an x86-64 CPU with AVX2 and FMA: perloc pins nothing here")
     env = {k: v for k, v in os.environ.items()
            if k not in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "FAISS_OPT_LEVEL",
-                        "OPENCV_CPU_DISABLE")}
+                        "FAISS_SIMD_LEVEL", "OPENCV_CPU_DISABLE")}
     code = ("import perloc, numpy, scipy.linalg, cv2, faiss, json\n"
             "from threadpoolctl import threadpool_info\n"
-            "print(json.dumps(sorted({i.get('architecture') for i in threadpool_info()"
-            " if i['internal_api'] == 'openblas'})))")
+            "simd = getattr(faiss, 'SIMDConfig', None)\n"
+            "print(json.dumps([sorted({i.get('architecture') for i in threadpool_info()"
+            " if i['internal_api'] == 'openblas'}),"
+            " simd.get_level_name() if simd else 'AVX2']))")
     run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                          text=True, timeout=120)
     assert run.returncode == 0 and run.stderr == "", run.stderr
     # numpy's, scipy's, OpenCV's and faiss' OpenBLAS copies, each on Haswell's kernels
     # (without the pin, they pick by the CPU: Zen, SkylakeX, ...)
-    assert json.loads(run.stdout) == ["Haswell"]
+    # faiss' run-time dispatch on its AVX2 code (without FAISS_SIMD_LEVEL: AVX512_VPOPCNT on
+    # an AVX-512 CPU; an older faiss that has no SIMDConfig is pinned by FAISS_OPT_LEVEL)
+    assert json.loads(run.stdout) == [["Haswell"], "AVX2"]
 
 
 # ten matrix products, each followed by 0.3 s of sleep: the CPU the process took while asleep
