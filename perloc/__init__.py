@@ -13,7 +13,7 @@ from perloc.cpu import idle_threads_sleep as _idle_threads_sleep
 from perloc.cpu import pin_avx2_paths as _pin_avx2_paths
 from perloc.watchdog import leave_interrupts_to_parent as _leave_interrupts_to_parent
 
-_pin_avx2_paths()  # before numpy loads: the same bits on every x86-64 CPU (perloc/cpu.py)
+_pin_avx2_paths()  # before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
 _idle_threads_sleep()  # library threads with no work sleep instead of spinning (perloc/cpu.py)
 _keep_freed_memory()  # freed arrays' pages kept for the next ones (perloc/allocator.py)
 _leave_interrupts_to_parent()  # in a worker process perloc spawned: the parent handles Ctrl-C

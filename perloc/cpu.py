@@ -1,4 +1,4 @@
-"""The same bits on every x86-64 CPU: the numeric libraries' code paths pinned to AVX2.
+"""The same kernels on every x86-64 CPU: the numeric libraries' code paths pinned to AVX2.
 
 OpenBLAS (numpy's, scipy's, OpenCV's and faiss' copies), numpy's own loops, faiss and
 OpenCV pick their code at load time by the CPU they find: on an AVX-512 machine other
@@ -8,7 +8,11 @@ encoders (PCA components and GMM means up to 0.2 apart) under OpenBLAS' Haswell,
 SandyBridge and Nehalem kernels on one machine, and no tolerance or fixed iteration count
 of the EM made them agree (docs/reliability.md). So perloc asks every library for its
 AVX2 path, which every x86-64 server CPU of the last decade has, before any of them
-loads; the same instructions give the same bits on any CPU that runs them.
+loads. The same instructions give the same bits on any CPU that runs them, except the few
+whose results the instruction set leaves to the CPU (``rsqrtps``, ``rcpps``: OpenCV and
+pycolmap have them): an AVX-512 machine (AMD Zen 5) with the pin still gave 4 of the 46
+pinned session-city numbers of an AVX2 one differently (docs/reliability.md), cause not
+shown.
 
 This must run before numpy is first imported (``perloc/__init__.py`` does it first, and
 the tests' conftest before any test module); the settings are environment variables, so
