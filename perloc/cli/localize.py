@@ -25,6 +25,14 @@ def add_localize(sub) -> None:
                         "database views within it are shortlisted, and an answer outside it "
                         "is 'unknown'; 'exif': each photo's own EXIF GPS fix, within 3x the "
                         "accuracy it states (at least 20 m; 50 m when it states none)")
+    p.add_argument("--matches", metavar="MATCHES.h5",
+                   help="verify with the matches an hloc matcher wrote (its matches.h5, from "
+                        "the pairs of 'perloc export --format hloc --shortlist') instead of "
+                        "perloc's own; needs --match-features (docs/exchange.md); the "
+                        "probability stays the confidence map's, fitted on perloc's matches")
+    p.add_argument("--match-features", metavar="FEATURES.h5",
+                   help="the features.h5 those matches index (perloc's export, or hloc's "
+                        "own extractor's)")
     add_localize_options(p)
     p.set_defaults(func=_cmd_localize)
 
@@ -38,12 +46,29 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         read_photo(photo)
     from perloc.localize.localizer import Prior
 
+    if bool(args.matches) != bool(args.match_features):
+        raise UsageError("--matches and --match-features go together: hloc's matches.h5 and "
+                         "the features.h5 its indices count")
+    correspondences = None
+    if args.matches:
+        from perloc.exchange.hloc import HlocMatches
+
+        correspondences = HlocMatches(args.matches, args.match_features)
+        for photo in args.photos:  # said before any photo is localized
+            if correspondences.name_of(photo) is None:
+                raise UsageError(f"{args.match_features}: no keypoints of photo {photo} (its "
+                                 "name there is a tail of its path, as hloc's image folder "
+                                 "lists it)")
+            if not correspondences.pairs_of(photo):
+                raise UsageError(f"{args.matches}: no pair of photo {photo} (was it matched "
+                                 "from the pairs.txt of 'perloc export --shortlist'?)")
     near = None
     if args.near == "exif":  # each photo its own fix; one without keeps no prior
         near = [Prior.from_exif(photo) for photo in args.photos]
     elif args.near:
         near = Prior.parse(args.near)
-    answers = localize_photos(localizer_of(args), args.photos, n_workers=args.workers,
+    loc = localizer_of(args).with_correspondences(correspondences)
+    answers = localize_photos(loc, args.photos, n_workers=args.workers,
                               progress=len(args.photos) > 1 and not args.json, near=near)
     if args.json:
         print(json.dumps([a.to_json() for a in answers], indent=1))

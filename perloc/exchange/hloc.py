@@ -11,11 +11,13 @@ first but not their response, so the score falls linearly with rank from 1) and
 settings. ``OUT/pairs.txt`` (``query database`` per line): each query's top K of a
 perloc model's shortlist, for hloc's ``match_features.main(conf, pairs, features,
 matches=...)``; what comes back is hloc's ``matches.h5`` (per pair ``matches0``, the
-index in the second image of each keypoint of the first, -1 for none).
+index in the second image of each keypoint of the first, -1 for none), which
+:class:`HlocMatches` reads for ``perloc localize --matches``.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -27,6 +29,7 @@ from perloc.features.sift import SiftConfig, extract
 from perloc.features.store import FeatureStore
 from perloc.io import TMP_SUFFIX, atomic_write_text
 from perloc.layout import FEATURES, HLOC_FEATURES, HLOC_IMAGES, HLOC_PAIRS
+from perloc.localize.localizer import LocalizeError
 from perloc.locks import writing
 
 
@@ -106,3 +109,109 @@ def export_hloc(dataset: str | Path, out: str | Path, queries_csv: str | Path | 
             atomic_write_text(out / HLOC_PAIRS, "".join(lines))
             pairs = len(lines)
     return {"database": len(names), "queries": len(rows), "pairs": pairs}
+
+
+class MatchesError(LocalizeError):
+    """hloc files that cannot give a photo's matches."""
+
+
+def _pair_keys(name0: str, name1: str) -> list[tuple[str, bool]]:
+    """Where hloc may have stored the pair: ``name0/name1`` with each name's ``/`` made
+    ``-`` (hloc's ``names_to_pair``), the other order (then its matches run from the
+    second to the first), and older hloc's ``_`` separator; each with "reversed"."""
+    a, b = name0.replace("/", "-"), name1.replace("/", "-")
+    return [(f"{a}/{b}", False), (f"{b}/{a}", True), (f"{a}_{b}", False), (f"{b}_{a}", True)]
+
+
+@dataclass(frozen=True)
+class HlocMatches:
+    """The correspondences an hloc matcher wrote, for ``perloc localize --matches``
+    (:class:`perloc.localize.localizer.Correspondences`).
+
+    ``matches``: hloc's ``matches.h5`` (per pair of image names a group with
+    ``matches0``: for each keypoint of the first image the index of its match in the
+    second, -1 for none). ``features``: the ``features.h5`` whose keypoints those indices
+    count (``perloc export --format hloc``'s, or hloc's own extractor's: SuperPoint, DISK,
+    ... with a learned matcher). A photo's name in them is the longest tail of its path
+    that names an image of ``features``: ``photos/q1.jpg`` is ``q1.jpg`` when that is how
+    hloc's image folder listed it. Holds paths only: it is pickled to Dask workers, and
+    each call opens the files (a few milliseconds per pair)."""
+
+    matches: Path
+    features: Path
+
+    def __post_init__(self) -> None:
+        for what, path in (("--matches", self.matches), ("--match-features", self.features)):
+            if not Path(path).is_file():
+                raise MatchesError(f"{path}: no such file ({what})")
+            if not h5py.is_hdf5(path):
+                raise MatchesError(f"{path}: not an HDF5 file ({what}: hloc writes HDF5)")
+
+    def name_of(self, photo: str | Path) -> str | None:
+        """The photo's image name in ``features`` (None: it has no keypoints there)."""
+        parts = Path(photo).parts
+        with h5py.File(self.features, "r") as f:
+            for i in range(len(parts)):
+                name = "/".join(parts[i:])
+                if name in f and "keypoints" in f[name]:
+                    return name
+        return None
+
+    def pairs_of(self, photo: str | Path) -> int:
+        """How many pairs ``matches`` holds for the photo (0 also when it has no name)."""
+        name = self.name_of(photo)
+        if name is None:
+            return 0
+        key = name.replace("/", "-")
+        count = 0
+        with h5py.File(self.matches, "r") as m:
+            for first, group in m.items():
+                if not isinstance(group, h5py.Group):
+                    continue
+                if first == key:
+                    count += len(group)
+                elif key in group:
+                    count += 1
+                elif first.startswith(key + "_") or first.endswith("_" + key):
+                    count += 1  # older hloc: one flat group per pair
+        return count
+
+    def _keypoints(self, f: h5py.File, name: str) -> np.ndarray:
+        if name not in f or "keypoints" not in f[name]:
+            raise MatchesError(f"{self.features}: no keypoints of {name!r}")
+        kp = np.asarray(f[name]["keypoints"], np.float32)
+        if kp.ndim != 2 or kp.shape[1] < 2:
+            raise MatchesError(f"{self.features}: {name}/keypoints has shape {kp.shape}, "
+                               "not N x 2")
+        return kp[:, :2]
+
+    def between(self, photo: str, view: str) -> tuple[np.ndarray, np.ndarray]:
+        """The photo's and the view's matched pixels, in the order of the photo's keypoints
+        whichever way the pair is stored (empty: no such pair, or no match)."""
+        none = np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
+        query = self.name_of(photo)
+        if query is None:
+            raise MatchesError(f"{self.features}: no keypoints of photo {photo}")
+        with h5py.File(self.matches, "r") as m:
+            found = next(((k, rev) for k, rev in _pair_keys(query, view)
+                          if k in m and "matches0" in m[k]), None)
+            if found is None:
+                return none
+            key, reverse = found
+            matches0 = np.asarray(m[key]["matches0"]).astype(np.int64).ravel()
+        with h5py.File(self.features, "r") as f:
+            first, second = ((self._keypoints(f, view), self._keypoints(f, query)) if reverse
+                             else (self._keypoints(f, query), self._keypoints(f, view)))
+        if len(matches0) != len(first):
+            raise MatchesError(f"{self.matches}: pair {key} has {len(matches0)} matches0 for "
+                               f"the {len(first)} keypoints of its first image in "
+                               f"{self.features} (matched with other features?)")
+        i = np.flatnonzero(matches0 >= 0)
+        j = matches0[i]
+        if len(j) and j.max() >= len(second):
+            raise MatchesError(f"{self.matches}: pair {key} matches keypoint {j.max()} of its "
+                               f"second image, which has {len(second)} in {self.features}")
+        if reverse:  # in the photo's keypoint order, as stored the other way: RANSAC
+            order = np.argsort(j, kind="stable")  # samples by position, so order counts
+            return second[j[order]], first[i[order]]
+        return first[i], second[j]

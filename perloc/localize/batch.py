@@ -22,6 +22,7 @@ from perloc.localize.confidence import (
 )
 from perloc.localize.localizer import (
     UNKNOWN,
+    Correspondences,
     GpsError,
     Localization,
     LocalizeConfig,
@@ -49,13 +50,15 @@ def read_photo(path: str | Path) -> np.ndarray:
 def _localize_chunk(model: str, dataset: str | None, confidence_json: str | None,
                     config_json: str, paths: list[str],
                     exclusions: list[list[int]] | None = None,
-                    near: list[Prior | None] | None = None) -> list[Localization]:
-    key = (model, dataset, confidence_json, config_json)
+                    near: list[Prior | None] | None = None,
+                    correspondences: Correspondences | None = None) -> list[Localization]:
+    key = (model, dataset, confidence_json, config_json, correspondences)
     loc = _WORKER_LOCALIZERS.get(key)
     if loc is None:  # one per worker process, reused by its later chunks
         confidence = (ConfidenceMap.from_json(json.loads(confidence_json))
                       if confidence_json else False)  # False: none, not the folder's
-        loc = Localizer(model, _config_from_json(config_json), dataset, confidence)
+        loc = Localizer(model, _config_from_json(config_json), dataset,
+                        confidence).with_correspondences(correspondences)
         _WORKER_LOCALIZERS.clear()
         _WORKER_LOCALIZERS[key] = loc
     return [_one(loc, p, ex, prior) for p, ex, prior in
@@ -114,7 +117,8 @@ def localize_photos(localizer: Localizer, paths: list[str | Path], runner: Runne
         conf = json.dumps(chosen.to_json()) if chosen is not None else None
         args = [(str(localizer.model.folder),
                  str(localizer.dataset), conf, _config_to_json(localizer.config),
-                 paths[i:i + chunk], exclusions[i:i + chunk], priors[i:i + chunk])
+                 paths[i:i + chunk], exclusions[i:i + chunk], priors[i:i + chunk],
+                 localizer.correspondences)
                 for i in range(0, len(paths), chunk)]
         results = []
         for part in runner.map(_localize_chunk, args, desc="localize", progress=progress):

@@ -25,6 +25,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Protocol
 
 import cv2
 import faiss
@@ -58,6 +59,17 @@ MIN_SIGMA = {"pose": 0.05, "view": 1.0}  # metres: below, the sigma is not to be
 
 class LocalizeError(PerlocError):
     """A model, dataset or setting that cannot localize photos."""
+
+
+class Correspondences(Protocol):
+    """Matches made outside perloc, used instead of its own in the verification: for a
+    photo (its path, as given to :meth:`Localizer.localize`) and a database view (its
+    dataset name), the matched pixels in each, (M, 2) arrays in the same order (empty for
+    a pair it has no matches of). :class:`perloc.exchange.hloc.HlocMatches` reads hloc's
+    ``matches.h5``. Dask workers get a pickled copy, and use it in a dictionary key:
+    hashable and small (paths, not open files)."""
+
+    def between(self, photo: str, view: str) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 @dataclass(frozen=True)
@@ -334,6 +346,7 @@ class Localizer:
             self._zone = _utm_of(float(lat), float(lng))
         else:
             self._zone = None
+        self.correspondences: Correspondences | None = None  # None: perloc's own matches
 
     def load_confidence(self, confidence) -> ConfidenceMap | None:
         """A map given, or the one at a path, or (None) the model folder's if it has one;
@@ -376,6 +389,13 @@ class Localizer:
                             if other.confidence is not None else None)
         return other
 
+    def with_correspondences(self, correspondences: Correspondences | None) -> Localizer:
+        """The same loaded model verifying with matches made elsewhere (None: its own).
+        The confidence map stays the one it has, fitted on the matches it was fitted on."""
+        other = copy.copy(self)
+        other.correspondences = correspondences
+        return other
+
     # -- the steps ----------------------------------------------------------------
 
     def _latlng_of(self, east: float, north: float) -> tuple[float, float]:
@@ -402,11 +422,12 @@ class Localizer:
         pairs = match_descriptors(dense_query[1], desc, self.config.match)
         return dense_query[0][pairs[:, 0], :2], kps[pairs[:, 1], :2]
 
-    def _candidate(self, index: int, rank: int, score: float, qxy: np.ndarray,
-                   qdesc: np.ndarray, origin: tuple[float, float, float],
-                   size: tuple[int, int],
-                   dense_query: tuple[np.ndarray, np.ndarray] | None = None) -> _Candidate:
-        name = self.model.database.names[index]
+    def _sparse_matches(self, photo: str, name: str, qxy: np.ndarray, qdesc: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """Query and database pixels of the photo's matches with view ``name``: its
+        rootSIFT matched to the view's stored features, or the correspondences given."""
+        if self.correspondences is not None:
+            return self.correspondences.between(photo, name)
         try:
             kps, desc = self.features.get(name)
         except FeatureStoreError:
@@ -414,14 +435,23 @@ class Localizer:
         m = self.config.database_features
         kps, desc = kps[:m], desc[:m]
         pairs = match_descriptors(qdesc, desc, self.config.match)
-        query_xy, database_xy = qxy[pairs[:, 0]], kps[pairs[:, 1], :2]
+        return qxy[pairs[:, 0]], kps[pairs[:, 1], :2]
+
+    def _candidate(self, index: int, rank: int, score: float, qxy: np.ndarray,
+                   qdesc: np.ndarray, origin: tuple[float, float, float],
+                   size: tuple[int, int],
+                   dense_query: tuple[np.ndarray, np.ndarray] | None = None,
+                   photo: str = "photo") -> _Candidate:
+        name = self.model.database.names[index]
+        query_xy, database_xy = self._sparse_matches(photo, name, qxy, qdesc)
+        sparse = len(query_xy)
         if dense_query is not None and rank <= self.config.dense_candidates:
             dq, dd = self._dense_matches(name, dense_query)
             query_xy = np.concatenate([query_xy, dq]).astype(np.float32)
             database_xy = np.concatenate([database_xy, dd]).astype(np.float32)
         cand = _Candidate(index, rank, score, name, query_xy, database_xy,
                           None, np.zeros(len(query_xy), bool), len(query_xy))
-        if len(pairs) < self.config.pose.min_inliers:
+        if sparse < self.config.pose.min_inliers:
             return cand
         world = (self.geometry.world_points(name, cand.database_xy, origin)
                  if self.has_depth else None)
@@ -528,8 +558,8 @@ class Localizer:
         qxy, qdesc = kps[: cfg.query_features, :2], desc[: cfg.query_features]
         size = (image.shape[1], image.shape[0])
         origin = self._origin(int(idx[0]))
-        cands = [self._candidate(int(j), r + 1, float(s), qxy, qdesc, origin, size, dense_query)
-                 for r, (j, s) in enumerate(zip(idx, scores, strict=True))]
+        cands = [self._candidate(int(j), r + 1, float(s), qxy, qdesc, origin, size, dense_query,
+                                 photo) for r, (j, s) in enumerate(zip(idx, scores, strict=True))]
         timings["verification"] = time.perf_counter() - t
         t = time.perf_counter()
         answer = self._answer(photo, cands, scores, origin, size)
