@@ -39,6 +39,23 @@ class PositiveConfig:
         return asdict(self)
 
 
+class VerifiedPairs:
+    """Verified match counts by pair of image names, kept per :class:`PositiveConfig`: what
+    :func:`perloc.learn.train.mine_positives` verified on one dataset's features. A pair's
+    count depends on its two images and the config only (``tests/learn/test_positives.py``),
+    so a pipeline that trains several encodings of a dataset, or one encoding several times,
+    hands one of these to each training and verifies each pair once. In memory, one per
+    dataset (its features unchanged while it lives)."""
+
+    def __init__(self) -> None:
+        self._counts: dict[tuple, dict[tuple[str, str], int]] = {}
+
+    def known(self, config: PositiveConfig) -> dict[tuple[str, str], int]:
+        """The counts verified with ``config`` so far (mine_positives' ``known``: it adds
+        to them)."""
+        return self._counts.setdefault(tuple(sorted(config.to_json().items())), {})
+
+
 def verified_matches(kp1: np.ndarray, d1: np.ndarray, kp2: np.ndarray, d2: np.ndarray,
                      config: PositiveConfig = PositiveConfig()) -> int:
     """Number of ratio-test matches that are RANSAC inliers of a fundamental matrix."""

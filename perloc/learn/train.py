@@ -66,6 +66,7 @@ from perloc.learn.negatives import (
 )
 from perloc.learn.positives import (
     PositiveConfig,
+    VerifiedPairs,
     candidate_pairs,
     graph_statistics,
     positives_from_graph,
@@ -325,7 +326,8 @@ def _check_negative_radius(db: Database, config: NegativeConfig) -> None:
 
 
 def _stored_positives(db: Database, out: Path, config: PositiveConfig, runner: Runner,
-                      progress: bool) -> tuple[list[list[int]], dict]:
+                      progress: bool, verified: VerifiedPairs | None = None
+                      ) -> tuple[list[list[int]], dict]:
     path, stamp_path = out / POSITIVES, out / "positives.json"
     stamp = {"config": config.to_json(), "encoding": db.checksum}
     if path.is_file() and stamp_path.is_file() and \
@@ -333,7 +335,8 @@ def _stored_positives(db: Database, out: Path, config: PositiveConfig, runner: R
         with np.load(path) as z:
             pairs, matches = z["pairs"], z["matches"]
     else:
-        pairs, matches = mine_positives(db, config, runner, progress)
+        pairs, matches = mine_positives(db, config, runner, progress,
+                                        verified.known(config) if verified else None)
         save_graph(path, pairs, matches)
         atomic_write_json(stamp_path, {"stamp": stamp,
                                        "statistics": graph_statistics(len(db), pairs, matches,
@@ -345,13 +348,16 @@ def _stored_positives(db: Database, out: Path, config: PositiveConfig, runner: R
 def train(encoding: str | Path | Encoding, out: str | Path | None = None,
           config: TrainConfig = TrainConfig(), positions_csv: str | Path | None = None,
           scheduler: str | None = None, n_workers: int | None = None,
-          select: Selector | None = None, progress: bool = True) -> Path:
+          select: Selector | None = None, progress: bool = True,
+          verified: VerifiedPairs | None = None) -> Path:
     """Train one encoding's classifiers into a model folder (default
     ``DATASET/models/<encoding>``) and return it.
 
     ``select(database, problems, config, runner) -> (config, record)`` may choose the
     parameters first (``perloc train --tune``: :func:`perloc.evaluate.tune.grid_search`);
-    its record goes into the manifest.
+    its record goes into the manifest. ``verified``: the extra positives' pairs verified
+    by earlier trainings on the same dataset (:class:`perloc.learn.positives.VerifiedPairs`),
+    not verified again, and added to.
     """
     config.validate()
     db = load_database(encoding, positions_csv)
@@ -374,7 +380,8 @@ def train(encoding: str | Path | Encoding, out: str | Path | None = None,
             extra, graph = None, None
             if use_pos:
                 t0 = time.perf_counter()
-                extra, graph = _stored_positives(db, out, config.positives, runner, progress)
+                extra, graph = _stored_positives(db, out, config.positives, runner, progress,
+                                                 verified)
                 timings["positives"] = time.perf_counter() - t0
             problems = build_problems(len(db), negatives, extra)
             tuning = None

@@ -30,6 +30,7 @@ from perloc.evaluate.stats import compare, conditions_markdown, intervals_markdo
 from perloc.features.encoding_folder import Encoding
 from perloc.io import atomic_write_json, atomic_write_text
 from perloc.layout import CONFIDENCE_FILE, FEATURES, MODELS, RANKS
+from perloc.learn.positives import VerifiedPairs
 from perloc.learn.train import training_step
 from perloc.locks import writing
 from perloc.sim.config import DEFAULT_CAPTURES
@@ -182,14 +183,16 @@ def prepare_city(out: Path, seed: int, config: BenchmarkConfig, n_queries: int,
 
 
 def choose_settings(dataset: Path, queries_csv: Path, config: BenchmarkConfig,
-                    progress: bool = True) -> FrozenSettings:
+                    progress: bool = True, verified: VerifiedPairs | None = None
+                    ) -> FrozenSettings:
     """The training settings with the best recall@1 on the tuning queries, per encoding
-    (see :func:`choose_training`)."""
+    (see :func:`choose_training`); ``verified``: the dataset's verified pairs so far."""
     from perloc.learn import load_database
     from perloc.parallel import Runner
 
     frozen = FrozenSettings(config.tuning_seed)
-    verified: dict = {}  # the extra positives' verified pairs, shared by the encodings
+    # the extra positives' verified pairs, shared by the encodings
+    verified = verified if verified is not None else VerifiedPairs()
     with Runner() as runner:
         for name in config.encodings:
             enc = Encoding.of(dataset, name)
@@ -202,13 +205,13 @@ def choose_settings(dataset: Path, queries_csv: Path, config: BenchmarkConfig,
 
 
 def choose_training(db, queries, config: BenchmarkConfig, runner, progress: bool = True,
-                    label: str = "", verified: dict | None = None):
+                    label: str = "", verified: VerifiedPairs | None = None):
     """(TrainConfig, record): first (number of negatives, C1, C2) on the full grid, then
     one at a time at that choice the negatives' radius, verified extra positives, and the
     p-value tables' K (scored with the p-value calibration, the one it changes). A later
     step keeps the earlier choice unless a candidate does strictly better. ``verified``:
-    the extra positives' verified pairs of earlier encodings of the same dataset
-    (:func:`perloc.learn.train.mine_positives`' ``known``), kept and added to."""
+    the extra positives' verified pairs of earlier encodings of the same dataset, kept and
+    added to."""
     from perloc.evaluate.tune import grid_search, held_out_recall
     from perloc.learn import (
         NegativeConfig,
@@ -260,7 +263,8 @@ def choose_training(db, queries, config: BenchmarkConfig, runner, progress: bool
                 r1, chosen = score, cfg
     extra = None
     if config.try_positives:
-        pairs, matches = mine_positives(db, PositiveConfig(), runner, progress, verified)
+        pairs, matches = mine_positives(db, PositiveConfig(), runner, progress,
+                                        verified.known(PositiveConfig()) if verified else None)
         candidate = positives_from_graph(len(db), pairs, matches, PositiveConfig())
         cfg = replace(chosen, use_positives=True)
         score = trial(cfg, candidate)
@@ -310,6 +314,8 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
 
     config = config.validate()
     out = Path(out)
+    # each city's extra positives verified once, whichever training needs them first
+    verified: dict[Path, VerifiedPairs] = {}
     # one writer per folder; the steps' Dask workers started once
     with writing(out, "perloc benchmark"), shared_cluster():
         imported = imported_worlds(out, config)  # a world that cannot be used: say so first
@@ -329,7 +335,8 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
             dataset, queries = prepare_city(out / f"tuning{config.tuning_seed}",
                                             config.tuning_seed, config, config.tuning_queries,
                                             progress)
-            frozen = choose_settings(dataset, queries, config, progress)
+            frozen = choose_settings(dataset, queries, config, progress,
+                                     verified.setdefault(dataset, VerifiedPairs()))
             frozen.save(settings_path)
         if frozen.localize_encoding is None and config.localize_encoding:
             # (settings frozen before the shortlist's encoding was a choice of their own)
@@ -341,7 +348,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
             raise BenchmarkError(f"{settings_path}: localization was frozen on "
                                  f"{localize_encoding}, not among the encodings "
                                  f"{', '.join(config.encodings)}; use another output folder")
-        confidence = (frozen_confidence(out, config, frozen, progress)
+        confidence = (frozen_confidence(out, config, frozen, progress, verified)
                       if localize_encoding else None)
         per_city: dict[int, tuple[list[MethodResult], list[str]]] = {}
         localization: dict[str, dict] = {}
@@ -349,10 +356,11 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
             city_dir = out / f"city{seed}"
             dataset, queries = prepare_city(city_dir, seed, config, config.queries, progress)
             models = {}
+            city_pairs = verified.setdefault(dataset, VerifiedPairs())
             for name in config.encodings:
                 models[name] = training_step(Encoding.of(dataset, name), dataset / MODELS / name,
                                              train_config(frozen.per_encoding[name]),
-                                             progress=progress)
+                                             progress=progress, verified=city_pairs)
             eval_dir = city_dir / "evaluation"
             if not (eval_dir / "results.csv").is_file():
                 evaluate_models(list(models.values()), queries, eval_dir,
@@ -369,7 +377,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
 
 
 def frozen_confidence(out: Path, config: BenchmarkConfig, frozen: FrozenSettings,
-                      progress: bool = True):
+                      progress: bool = True, verified: dict[Path, VerifiedPairs] | None = None):
     """The localization's confidence map, fitted on the tuning city's queries with its model
     of the frozen settings, stored in ``OUT/confidence.json``: later used unchanged on the
     test cities."""
@@ -383,8 +391,10 @@ def frozen_confidence(out: Path, config: BenchmarkConfig, frozen: FrozenSettings
     dataset, queries = prepare_city(out / f"tuning{config.tuning_seed}", config.tuning_seed,
                                     replace(config, encodings=(name,)),
                                     config.tuning_queries, progress)
+    city_pairs = verified.setdefault(dataset, VerifiedPairs()) if verified is not None else None
     model = training_step(Encoding.of(dataset, name), dataset / MODELS / name,
-                          train_config(frozen.per_encoding[name]), progress=progress)
+                          train_config(frozen.per_encoding[name]), progress=progress,
+                          verified=city_pairs)
     fitted = fit_confidence(Localizer(model), queries, n_workers=None, progress=progress,
                             save=False)
     fitted.fitted_on["tuning_seed"] = config.tuning_seed

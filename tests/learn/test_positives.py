@@ -52,3 +52,32 @@ def test_eight_matches_verify_nothing():
     desc = rng.random((60, 128), np.float32)
     kp = rng.random((60, 4)) * 300
     assert verified_matches(kp, desc, kp + 5.0, desc) == 60  # a pure shift: all inliers
+
+
+def test_a_training_takes_and_keeps_the_pairs_verified_before(city_dataset, tmp_path):
+    from dataclasses import replace
+
+    from perloc.learn.positives import VerifiedPairs
+    from perloc.learn.train import train
+    from tests.learn.conftest import SMALL_TRAIN
+
+    enc = Encoding.of(city_dataset, "bow1k")
+    db = load_database(enc)
+    config = PositiveConfig()
+    pairs = candidate_pairs(db.matrix, db.positions, config)
+    memo = VerifiedPairs()
+    # counts no verification gives, for every candidate pair but the first three: a
+    # training that verified them again would not see them
+    fake = config.min_matches + 17
+    memo.known(config).update({(db.names[a], db.names[b]): fake for a, b in pairs[3:]})
+    assert memo.known(replace(config, ransac_px=3.0)) == {}  # kept per setting
+    model = train(enc, tmp_path / "bow1k", replace(SMALL_TRAIN, pvalue=False,
+                                                   calibration="wnorm", use_positives=True),
+                  n_workers=0, progress=False, verified=memo)
+    with np.load(model / "positives.npz") as z:
+        np.testing.assert_array_equal(z["pairs"], pairs)
+        counts = z["matches"]
+    assert (counts[3:] == fake).all()
+    fresh = verify_batch(str(city_dataset / FEATURES), db.names, pairs[:3], config)
+    np.testing.assert_array_equal(counts[:3], fresh)
+    assert len(memo.known(config)) == len(pairs)  # the three new ones added
