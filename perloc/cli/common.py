@@ -135,6 +135,40 @@ def localizer_of(args: argparse.Namespace, confidence: bool | None = None):
     return Localizer(args.model, config, dataset=args.dataset, confidence=confidence)
 
 
+def add_matches_options(p, photos: str = "the photos") -> None:
+    p.add_argument("--matches", metavar="MATCHES.h5",
+                   help=f"verify {photos} with the matches an hloc matcher wrote (its "
+                        "matches.h5, from the pairs of 'perloc export --format hloc "
+                        "--shortlist') instead of perloc's own; needs --match-features "
+                        "(docs/exchange.md). The probability is the confidence map's: fit it "
+                        "with the same matches ('perloc fit-confidence MODEL TUNING.csv "
+                        "--matches ...') for its precision to hold")
+    p.add_argument("--match-features", metavar="FEATURES.h5",
+                   help="the features.h5 those matches index (perloc's export, or hloc's "
+                        "own extractor's)")
+
+
+def correspondences_of(args: argparse.Namespace, photos: list[str]):
+    """The hloc matches of ``--matches``/``--match-features`` (None without them), checked
+    for every photo before any is localized."""
+    if bool(args.matches) != bool(args.match_features):
+        raise UsageError("--matches and --match-features go together: hloc's matches.h5 and "
+                         "the features.h5 its indices count")
+    if not args.matches:
+        return None
+    from perloc.exchange.hloc import HlocMatches
+
+    source = HlocMatches(args.matches, args.match_features)
+    for photo in photos:
+        if source.name_of(photo) is None:
+            raise UsageError(f"{args.match_features}: no keypoints of photo {photo} (its name "
+                             "there is a tail of its path, as hloc's image folder lists it)")
+        if not source.pairs_of(photo):
+            raise UsageError(f"{args.matches}: no pair of photo {photo} (was it matched from "
+                             "the pairs.txt of 'perloc export --shortlist'?)")
+    return source
+
+
 def add_localize_options(p) -> None:
     p.add_argument("--shortlist", type=int, default=50, metavar="K",
                    help="database views verified (default 50)")

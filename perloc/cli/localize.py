@@ -8,6 +8,8 @@ from dataclasses import replace
 from perloc.cli.common import (
     UsageError,
     add_localize_options,
+    add_matches_options,
+    correspondences_of,
     localizer_of,
 )
 
@@ -25,14 +27,7 @@ def add_localize(sub) -> None:
                         "database views within it are shortlisted, and an answer outside it "
                         "is 'unknown'; 'exif': each photo's own EXIF GPS fix, within 3x the "
                         "accuracy it states (at least 20 m; 50 m when it states none)")
-    p.add_argument("--matches", metavar="MATCHES.h5",
-                   help="verify with the matches an hloc matcher wrote (its matches.h5, from "
-                        "the pairs of 'perloc export --format hloc --shortlist') instead of "
-                        "perloc's own; needs --match-features (docs/exchange.md); the "
-                        "probability stays the confidence map's, fitted on perloc's matches")
-    p.add_argument("--match-features", metavar="FEATURES.h5",
-                   help="the features.h5 those matches index (perloc's export, or hloc's "
-                        "own extractor's)")
+    add_matches_options(p)
     add_localize_options(p)
     p.set_defaults(func=_cmd_localize)
 
@@ -46,28 +41,20 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         read_photo(photo)
     from perloc.localize.localizer import Prior
 
-    if bool(args.matches) != bool(args.match_features):
-        raise UsageError("--matches and --match-features go together: hloc's matches.h5 and "
-                         "the features.h5 its indices count")
-    correspondences = None
-    if args.matches:
-        from perloc.exchange.hloc import HlocMatches
-
-        correspondences = HlocMatches(args.matches, args.match_features)
-        for photo in args.photos:  # said before any photo is localized
-            if correspondences.name_of(photo) is None:
-                raise UsageError(f"{args.match_features}: no keypoints of photo {photo} (its "
-                                 "name there is a tail of its path, as hloc's image folder "
-                                 "lists it)")
-            if not correspondences.pairs_of(photo):
-                raise UsageError(f"{args.matches}: no pair of photo {photo} (was it matched "
-                                 "from the pairs.txt of 'perloc export --shortlist'?)")
+    correspondences = correspondences_of(args, args.photos)
     near = None
     if args.near == "exif":  # each photo its own fix; one without keeps no prior
         near = [Prior.from_exif(photo) for photo in args.photos]
     elif args.near:
         near = Prior.parse(args.near)
     loc = localizer_of(args).with_correspondences(correspondences)
+    if correspondences is not None and loc.confidence is not None and \
+            loc.confidence.fitted_on.get("matches") != correspondences.to_json():
+        import sys
+
+        print("perloc: note: the confidence map was fitted on other matches (perloc's own, "
+              "unless it says otherwise): its threshold's precision is not promised for these; "
+              "fit it with the same --matches", file=sys.stderr)
     answers = localize_photos(loc, args.photos, n_workers=args.workers,
                               progress=len(args.photos) > 1 and not args.json, near=near)
     if args.json:
@@ -98,6 +85,7 @@ def add_fit_confidence(sub) -> None:
                         "around their position, so that the map knows what 'perloc localize "
                         "--near' changes (default 0.5 for photos cut from the dataset, 0 "
                         "with a CSV)")
+    add_matches_options(p, "the tuning photos (with a CSV)")
     add_localize_options(p)
     p.set_defaults(func=_cmd_fit_confidence)
 
@@ -108,6 +96,14 @@ def _cmd_fit_confidence(args: argparse.Namespace) -> int:
     from perloc.localize.localizer import GPS_ERROR
 
     loc = localizer_of(args, confidence=False)  # the stored map is what this replaces
+    if args.matches and args.queries is None:
+        raise UsageError("--matches needs the tuning photos as a CSV: the photos cut from the "
+                         "dataset are not in hloc's files")
+    if args.matches:
+        from perloc.localize.batch import read_query_table
+
+        photos = [r["path"] for r in read_query_table(args.queries)]
+        loc = loc.with_correspondences(correspondences_of(args, photos))
     share = args.priors if args.priors is not None else (
         GPS_ERROR.share if args.queries is None else 0.0)
     if not 0 <= share <= 1:

@@ -147,6 +147,10 @@ class HlocMatches:
             if not h5py.is_hdf5(path):
                 raise MatchesError(f"{path}: not an HDF5 file ({what}: hloc writes HDF5)")
 
+    def to_json(self) -> dict:
+        return {"format": "hloc", "matches": str(Path(self.matches).resolve()),
+                "features": str(Path(self.features).resolve())}
+
     def name_of(self, photo: str | Path) -> str | None:
         """The photo's image name in ``features`` (None: it has no keypoints there)."""
         parts = Path(photo).parts

@@ -176,8 +176,15 @@ def current_confidence_map(path: Path, localizer: Localizer, queries_csv: str | 
     wanted = {"queries_checksum": file_digest(queries_csv),
               "model_checksum": localizer.model_checksum,
               "config": json.loads(_config_to_json(localizer.config)),
-              "self_tuning": recipe, "priors": _priors_json(priors)}
+              "self_tuning": recipe, "priors": _priors_json(priors),
+              "matches": _matches_json(localizer)}
     return m if all(done.get(k) == v for k, v in wanted.items()) else None
+
+
+def _matches_json(localizer: Localizer) -> dict | None:
+    """Where the localizer's matches come from (None: perloc's own)."""
+    source = localizer.correspondences
+    return json.loads(json.dumps(source.to_json())) if source is not None else None
 
 
 def _priors_json(priors: GpsError | None) -> dict | None:
@@ -271,4 +278,6 @@ def fit_confidence(localizer: Localizer, queries_csv: str | Path, runner: Runner
         fitted_on["self_tuning"] = recipe
     if priors is not None:  # count: the answers, those with a prior included
         fitted_on["priors"] = _priors_json(priors)
+    if localizer.correspondences is not None:  # another matcher's inlier counts
+        fitted_on["matches"] = _matches_json(localizer)
     return ConfidenceMap(fitted_on=fitted_on, radius=radius, radius_scale=scale).fit(X, right)

@@ -71,6 +71,10 @@ class Correspondences(Protocol):
 
     def between(self, photo: str, view: str) -> tuple[np.ndarray, np.ndarray]: ...
 
+    def to_json(self) -> dict:
+        """Where the matches come from, as a confidence map records what it was fitted on."""
+        ...
+
 
 @dataclass(frozen=True)
 class LocalizeConfig:
@@ -391,7 +395,8 @@ class Localizer:
 
     def with_correspondences(self, correspondences: Correspondences | None) -> Localizer:
         """The same loaded model verifying with matches made elsewhere (None: its own).
-        The confidence map stays the one it has, fitted on the matches it was fitted on."""
+        The confidence map stays the one it has: its ``fitted_on["matches"]`` says which
+        matches it was fitted on (absent: perloc's own)."""
         other = copy.copy(self)
         other.correspondences = correspondences
         return other

@@ -144,3 +144,44 @@ def test_bad_hloc_files_are_one_line(model, photos, tmp_path, capsys):
     answer = localize_photos(loc.with_correspondences(HlocMatches(matches, features)),
                              photos[:1], n_workers=0)[0]
     assert answer.verdict == "unknown" and "matches0 for the" in answer.reason
+
+
+def test_a_map_fitted_on_hloc_matches_says_so(model, city_dataset, tmp_path, capsys):
+    table = city_dataset.parent / "city" / "queries.csv"
+    with open(table, newline="") as f:
+        rows = list(csv.DictReader(f))
+    loc = Localizer(model, confidence=False)
+    answers = localize_photos(loc, [str(table.parent / r["file"]) for r in rows], n_workers=0)
+    # tuning photos that get a shortlist (the pairs perloc export would list for them)
+    kept = [(r, a) for r, a in zip(rows, answers, strict=True) if a.shortlist][:12]
+    tuning = tmp_path / "tuning.csv"
+    with open(tuning, "w", newline="") as f:
+        w = csv.DictWriter(f, list(rows[0]))
+        w.writeheader()
+        for r, _ in kept:
+            w.writerow({**r, "file": str(table.parent / r["file"])})
+    photos = [str(table.parent / r["file"]) for r, _ in kept]
+    features, matches = write_hloc_files(loc, photos, [a for _, a in kept], tmp_path)
+    hloc = ["--matches", str(matches), "--match-features", str(features)]
+    stored = model / "confidence.json"
+
+    assert main(["fit-confidence", str(model), str(tuning)]) == 0
+    own = json.loads(stored.read_text())
+    assert "matches" not in own["fitted_on"]
+    capsys.readouterr()
+    # localizing with other matches than the map's: a note says so
+    assert main(["localize", str(model), photos[0], *hloc]) == 0
+    assert "fitted on other matches" in capsys.readouterr().err
+    assert main(["fit-confidence", str(model), str(tuning), *hloc]) == 0
+    fitted = json.loads(stored.read_text())
+    assert fitted["fitted_on"].pop("matches") == HlocMatches(matches, features).to_json()
+    assert fitted == own  # the same answers, so the same map
+    stamp = stored.stat().st_mtime_ns
+    assert main(["fit-confidence", str(model), str(tuning), *hloc]) == 0
+    assert stored.stat().st_mtime_ns == stamp  # fitted on these inputs already: kept
+    capsys.readouterr()
+    assert main(["localize", str(model), photos[0], *hloc]) == 0  # the map's own matches
+    assert "note" not in capsys.readouterr().err
+    # the photos cut from the dataset are in no hloc file
+    assert main(["fit-confidence", str(model), *hloc]) == 2
+    assert "needs the tuning photos as a CSV" in capsys.readouterr().err
