@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 
 from perloc.errors import PerlocError
 
@@ -123,15 +124,17 @@ def views_of(args: argparse.Namespace):
 
 
 def localizer_of(args: argparse.Namespace, confidence: bool | None = None):
-    from perloc.features.matching import MatchConfig
     from perloc.localize.localizer import LocalizeConfig, Localizer
-    from perloc.localize.pose import PoseConfig
 
-    config = LocalizeConfig(shortlist=args.shortlist, calibration=args.calibration,
-                            precision=getattr(args, "precision", 0.95),
-                            match=MatchConfig(ratio=args.ratio),
-                            dense_candidates=getattr(args, "dense_candidates", 0),
-                            pose=PoseConfig(fov=args.fov)).validate()
+    # the options left unset keep LocalizeConfig's defaults: it is their one owner
+    given = {"shortlist": args.shortlist, "calibration": args.calibration,
+             "precision": getattr(args, "precision", None),
+             "dense_candidates": getattr(args, "dense_candidates", None)}
+    default = LocalizeConfig()
+    config = replace(default, **{k: v for k, v in given.items() if v is not None},
+                     match=(replace(default.match, ratio=args.ratio) if args.ratio is not None
+                            else default.match),
+                     pose=replace(default.pose, fov=args.fov)).validate()
     return Localizer(args.model, config, dataset=args.dataset, confidence=confidence)
 
 
@@ -170,16 +173,18 @@ def correspondences_of(args: argparse.Namespace, photos: list[str]):
 
 
 def add_localize_options(p) -> None:
-    p.add_argument("--shortlist", type=int, default=50, metavar="K",
-                   help="database views verified (default 50)")
+    p.add_argument("--shortlist", type=int, metavar="K",
+                   help="database views verified (default 50, LocalizeConfig's)")
     p.add_argument("--calibration", choices=calibration_names(),
                    help="the shortlist's calibration (default: the model's)")
     p.add_argument("--fov", type=float, metavar="DEG",
                    help="the photos' horizontal field of view (default: estimated)")
-    p.add_argument("--ratio", type=float, default=0.85, help="Lowe's ratio test (default 0.85)")
-    p.add_argument("--dense-candidates", type=int, default=0, metavar="N",
-                   help="also verify the first N shortlisted views with dense grid matches "
-                        "(default 0; measured no better on the synthetic city)")
+    p.add_argument("--ratio", type=float, help="Lowe's ratio test (default 0.85)")
+    p.add_argument("--dense-candidates", type=int, metavar="N",
+                   help="verify the first N shortlisted views with dense grid matches, the "
+                        "others with rootSIFT (default 0: rootSIFT only). On real night "
+                        "photos '--shortlist 30 --dense-candidates 30' is right 1.6x as often "
+                        "(docs/localize.md), at 3x the CPU")
     p.add_argument("--dataset", help="the dataset with the features and depth (default: the "
                                      "model's own)")
     p.add_argument("--workers", type=int, default=0,

@@ -34,6 +34,12 @@ def add_evaluate(sub) -> None:
                         "'perloc fit-confidence' on other queries)")
     p.add_argument("--unknown", metavar="CSV",
                    help="with --localize: photos of places not in the database (file column)")
+    p.add_argument("--dense-candidates", type=int, metavar="N",
+                   help="with --localize: shortlisted views verified with dense grid matches "
+                        "(default: perloc localize's; 0: rootSIFT only)")
+    p.add_argument("--shortlist", type=int, metavar="K",
+                   help="with --localize: shortlisted views verified (default: perloc "
+                        "localize's)")
     p.add_argument("-o", "--output", help="folder for the results (default MODEL/evaluation)")
     p.set_defaults(func=_cmd_evaluate)
 
@@ -53,7 +59,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                               lda=not args.no_lda, confusers=not args.no_confusers,
                               per_panorama=args.best_per_panorama,
                               streets=args.streets, localize=args.localize,
-                              unknown=args.unknown).validate()
+                              unknown=args.unknown,
+                              localize_settings=tuple(
+                                  (k, v) for k, v in (("dense_candidates", args.dense_candidates),
+                                                      ("shortlist", args.shortlist))
+                                  if v is not None)).validate()
     results = evaluate_models(models, queries, out, options)
     print(results_markdown(results, options.ks), end="")
     missing = results[0].unanswerable

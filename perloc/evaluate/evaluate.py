@@ -70,6 +70,9 @@ class EvaluateOptions:
                                        # (None: the synthetic city's beside the queries)
     localize: bool = False  # a "+ verification" row per model and the localization report
     unknown: str | Path | None = None  # photos of places not in the database (CSV)
+    # with localize: LocalizeConfig's settings to change (e.g. dense_candidates=0 for the
+    # rootSIFT verification alone); the others are its defaults
+    localize_settings: tuple[tuple[str, object], ...] = ()
 
     def validate(self) -> EvaluateOptions:
         ks = tuple(sorted(set(int(k) for k in self.ks)))
@@ -338,7 +341,8 @@ def localize_model(folder: str | Path, queries_csv: str | Path, out: Path,
     from perloc.evaluate.localization import evaluate_localization
     from perloc.localize import LocalizeConfig, Localizer
 
-    loc = Localizer(folder, LocalizeConfig(correct_radius=options.threshold))
+    loc = Localizer(folder, replace(LocalizeConfig(), correct_radius=options.threshold,
+                                    **dict(options.localize_settings)))
     where = out / Path(folder).name if several else out
     return evaluate_localization(loc, queries_csv, where, unknown_csv=options.unknown,
                                  ks=options.ks, n_workers=None)

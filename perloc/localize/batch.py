@@ -70,12 +70,14 @@ def _config_to_json(config: LocalizeConfig) -> str:
 
 
 def _config_from_json(text: str) -> LocalizeConfig:
+    from perloc.features.dense import DenseConfig
     from perloc.features.matching import MatchConfig
     from perloc.localize.pose import PoseConfig
 
     d = json.loads(text)
     return LocalizeConfig(**{**d, "match": MatchConfig(**d["match"]),
-                             "pose": PoseConfig(**d["pose"])})
+                             "pose": PoseConfig(**d["pose"]),
+                             "dense": DenseConfig.from_json(d["dense"])})
 
 
 def localize_photos(localizer: Localizer, paths: list[str | Path], runner: Runner | None = None,

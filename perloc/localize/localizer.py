@@ -38,6 +38,7 @@ from perloc.features.matching import MatchConfig, match_descriptors
 from perloc.features.sift import SiftConfig, extract
 from perloc.features.store import FeatureStore, FeatureStoreError
 from perloc.geo.naming import from_utm, to_utm, utm_zone
+from perloc.geo.scale import WorldScale
 from perloc.io import file_digest
 from perloc.layout import FEATURES, MANIFEST
 from perloc.learn.model import Model, load_model
@@ -78,7 +79,11 @@ class Correspondences(Protocol):
 
 @dataclass(frozen=True)
 class LocalizeConfig:
-    shortlist: int = 50  # top database views verified
+    # top database views verified. Real frames (Gardens Point night 000-049 and day_left,
+    # experiments/gardens_point.py) chose 30, all of them dense (below): each rootSIFT-
+    # verified view cost recall there. Not yet the default: 3x the CPU a photo of today's
+    # rootSIFT 50, which the pipelines' tuning photos (build, benchmark, demo) multiply
+    shortlist: int = 50
     calibration: str | None = None  # the model's default
     query_features: int = 2000  # strongest query keypoints matched
     database_features: int = 1000  # strongest keypoints of each candidate matched
@@ -89,15 +94,23 @@ class LocalizeConfig:
     verification: str = "fundamental"
     verify_error: float = 3.0  # pixels, the 2D-2D threshold
     pose: PoseConfig = PoseConfig()
-    place_radius: float = 25.0  # verified views this close to the best one are one place
+    # verified views this close to the best one are one place (None: the world's,
+    # perloc.geo.scale: 25 m in a street-level world, two spacings in a sequence)
+    place_radius: float | None = None
     pooled_views: int = 8  # at most this many views pool their matches into the pose
     places: int = 3  # the best places (by 2D-2D inliers) that get a pose to compare
-    # dense grid matches (perloc.features.dense, matched like the sparse ones) added to the
-    # sparse ones for the first ``dense_candidates`` views of the shortlist (0: none): a grid
-    # does not move in the dark, where DoG keypoints do (Torii et al. 2015, Fig. 2)
+    # the first ``dense_candidates`` views of the shortlist are verified with dense grid
+    # matches (perloc.features.dense, matched like the sparse ones; 0: none): a grid does
+    # not move in the dark, where DoG keypoints do (Torii et al. 2015, Fig. 2). On real
+    # night photos (Gardens Point, docs/night.md) the DoG matches only add wrong inliers:
+    # a dense candidate is verified by its dense matches alone unless ``dense_with_sparse``
     dense_candidates: int = 0
+    dense_with_sparse: bool = False
     dense: DenseConfig = DenseConfig(sizes=(8,), step=8)
-    correct_radius: float = 20.0  # what the probability is about
+    # the views' dense descriptors kept in memory (float16) after their first use: a
+    # view shortlisted again (the next photo of the same street) costs no second grid
+    dense_cache_mb: int = 512
+    correct_radius: float | None = None  # what the probability is about (None: the world's)
     precision: float = 0.95  # the target precision of "known" answers
     min_features: int = 20  # fewer query keypoints: "unknown" without trying
 
@@ -116,7 +129,18 @@ class LocalizeConfig:
             raise ConfigError("ratio", self.match.ratio, "must be in (0, 1]")
         if self.dense_candidates < 0:
             raise ConfigError("dense_candidates", self.dense_candidates, "must be 0 or more")
+        for name in ("place_radius", "correct_radius"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ConfigError(name, value, "must be a positive distance")
         return self
+
+    def in_world(self, scale: WorldScale) -> LocalizeConfig:
+        """These settings with the distances left to the world (None) read from its scale."""
+        return replace(self, place_radius=self.place_radius if self.place_radius is not None
+                       else scale.place,
+                       correct_radius=self.correct_radius if self.correct_radius is not None
+                       else scale.right)
 
 
 # a phone's EXIF GPS fix as a prior: its stated horizontal error is about one sigma, and in
@@ -222,8 +246,10 @@ class Support:
     score: float  # calibrated retrieval score
     matches: int  # tentative matches
     inliers: int  # geometrically verified matches
-    lat: float
+    lat: float  # NaN (null in JSON) in a world without geography
     lng: float
+    x: float = float("nan")  # the view's position in the world's units
+    y: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -249,13 +275,14 @@ class Localization:
     lng: float | None = None
     heading: float | None = None  # degrees clockwise from north
     pitch: float | None = None
-    error_radius: float | None = None  # metres
+    error_radius: float | None = None  # in ``units``
     probability: float | None = None  # P(within correct_radius); None without a map
     position_source: str = "none"  # "pose", "view" or "none"
     best_view: str | None = None
     focal: float | None = None  # pixels, estimated or given
-    east: float | None = None  # UTM metres
-    north: float | None = None
+    east: float | None = None  # the database positions' coordinates: UTM metres, or the
+    north: float | None = None  # world's own (``units``)
+    units: str = "m"  # of east, north and error_radius: "m", or a world's own ("frames")
     evidence: dict[str, float] = field(default_factory=dict)
     supports: list[Support] = field(default_factory=list)  # verified views, best first
     ranking: list[int] = field(default_factory=list)  # database indices after verification
@@ -266,20 +293,48 @@ class Localization:
     inlier_database_xy: list = field(default_factory=list)
 
     def to_json(self) -> dict:
+        """The answer as strict JSON: what is not known (a heading without depth, lat/lng
+        of a world without geography) is null, never NaN, which JSON does not have
+        (``JSON.parse``, ``jq`` and strict parsers refuse it). ``x``, ``y`` are the
+        database positions' coordinates (UTM metres, or the world's own units: metres,
+        frames), ``units`` says which; ``error_radius`` is in the same units."""
         d = asdict(self)
         for internal in ("ranking", "shortlist", "east", "north", "inlier_query_xy",
                          "inlier_database_xy"):
             d.pop(internal)
-        return d
+        d["x"], d["y"] = self.east, self.north
+        return _finite_or_null(d)
 
     def line(self) -> str:
         """One line: position, heading, radius, probability, verdict, best view."""
         p = "-" if self.probability is None else f"{self.probability:.3f}"
-        if self.lat is None:
+        if self.east is None:
             return f"{self.photo}  {self.verdict}  p={p}  ({self.reason})"
-        return (f"{self.photo}  {self.lat:.7f},{self.lng:.7f}  heading {self.heading:.1f}  "
-                f"±{self.error_radius:.1f} m  p={p}  {self.verdict}  {self.best_view}"
+        unit = _UNIT_SYMBOL.get(self.units, f" {self.units}")
+        where = (f"{self.lat:.7f},{self.lng:.7f}" if _finite(self.lat) and _finite(self.lng)
+                 else f"x={self.east:g},y={self.north:g} {self.units}")
+        heading = f"heading {self.heading:.1f}" if _finite(self.heading) else "heading -"
+        return (f"{self.photo}  {where}  {heading}  ±{self.error_radius:.1f}{unit}  p={p}  "
+                f"{self.verdict}  {self.best_view}"
                 + ("" if self.verdict == KNOWN else f"  ({self.reason})"))
+
+
+_UNIT_SYMBOL = {"m": " m"}
+
+
+def _finite(v: float | None) -> bool:
+    return v is not None and bool(np.isfinite(v))
+
+
+def _finite_or_null(value):
+    """``value`` with every non-finite float (NaN, inf) made None, in dicts and lists."""
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite_or_null(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
 
 
 @dataclass
@@ -314,7 +369,6 @@ class Localizer:
     def __init__(self, model: Model | str | Path, config: LocalizeConfig = LocalizeConfig(),
                  dataset: str | Path | None = None,
                  confidence: ConfidenceMap | str | Path | bool | None = None) -> None:
-        self.config = config.validate()
         self.model = model if isinstance(model, Model) else load_model(model)
         db = self.model.database
         if db.kind == "import":
@@ -341,10 +395,12 @@ class Localizer:
         self.has_depth = self.geometry is not None and self.geometry.has_depth
         self.latlng = self.model.latlng(np.arange(len(db)))
         self.positions = np.asarray(db.positions, np.float64)
+        finite = np.isfinite(self.latlng).all(axis=1)
+        self.scale = WorldScale.of(self.positions, geographic=bool(finite.any()))
+        self.config = config.validate().in_world(self.scale)
         self.confidence = self.load_confidence(confidence)
         self._threshold = (self.confidence.threshold(self.config.precision)
                            if self.confidence is not None else None)
-        finite = np.isfinite(self.latlng).all(axis=1)
         if finite.any():
             lat, lng = self.latlng[np.flatnonzero(finite)[0]]
             self._zone = _utm_of(float(lat), float(lng))
@@ -379,7 +435,7 @@ class Localizer:
     def with_config(self, **changes) -> Localizer:
         """The same loaded model with other settings (``precision``, ``shortlist``...)."""
         other = copy.copy(self)  # the loaded model, features and depth are shared
-        other.config = replace(self.config, **changes).validate()
+        other.config = replace(self.config, **changes).validate().in_world(self.scale)
         return other.with_confidence(self.confidence)
 
     def with_confidence(self, confidence: ConfidenceMap | str | Path | bool | None
@@ -394,7 +450,8 @@ class Localizer:
         return other
 
     def with_correspondences(self, correspondences: Correspondences | None) -> Localizer:
-        """The same loaded model verifying with matches made elsewhere (None: its own).
+        """The same loaded model verifying with matches made elsewhere (None: its own),
+        which replace all of its own, the dense grid's too.
         The confidence map stays the one it has: its ``fitted_on["matches"]`` says which
         matches it was fitted on (absent: perloc's own)."""
         other = copy.copy(self)
@@ -403,9 +460,10 @@ class Localizer:
 
     # -- the steps ----------------------------------------------------------------
 
-    def _latlng_of(self, east: float, north: float) -> tuple[float, float]:
+    def _latlng_of(self, east: float, north: float) -> tuple[float | None, float | None]:
+        """The lat/lng of a position, None in a world without geography."""
         if self._zone is None:
-            return float("nan"), float("nan")
+            return None, None
         return from_utm(east, north, *self._zone)
 
     def _origin(self, index: int) -> tuple[float, float, float]:
@@ -418,14 +476,36 @@ class Localizer:
 
     def _dense_matches(self, name: str, dense_query: tuple[np.ndarray, np.ndarray]
                        ) -> tuple[np.ndarray, np.ndarray]:
-        """Query and database pixels of the dense grid matches with view ``name`` (its
-        descriptors computed from its image now: they are not stored)."""
+        """Query and database pixels of the dense grid matches with view ``name``."""
+        xy, desc = self._view_dense(name)
+        pairs = match_descriptors(dense_query[1], desc, self.config.match)
+        return dense_query[0][pairs[:, 0], :2], xy[pairs[:, 1]]
+
+    def _view_dense(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """A view's dense grid (pixels, descriptors), from its image on first use, then
+        from memory while the cache holds it (oldest dropped first)."""
+        cache = self.__dict__.setdefault("_dense_cache", {})
+        key = (name, self.config.dense)
+        if key in cache:
+            cache[key] = cache.pop(key)  # the most recently used last
+            return cache[key]
         image = cv2.imread(str(self.dataset / name), cv2.IMREAD_GRAYSCALE)
         if image is None:
-            return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
+            return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float16)
         kps, desc = dense_sift(image, self.config.dense)
-        pairs = match_descriptors(dense_query[1], desc, self.config.match)
-        return dense_query[0][pairs[:, 0], :2], kps[pairs[:, 1], :2]
+        budget = self.config.dense_cache_mb * 2 ** 20
+        if budget <= 0:  # no cache: the grid's own float32 descriptors
+            return np.ascontiguousarray(kps[:, :2], np.float32), desc
+        # float16 halves the cache; a rootSIFT entry in [0, 1] keeps 3 decimal digits, and
+        # the same best views (tests/localize/test_frame_worlds.py)
+        entry = (np.ascontiguousarray(kps[:, :2], np.float32), desc.astype(np.float16))
+        size = sum(a.nbytes + b.nbytes for a, b in cache.values())
+        while cache and size + entry[1].nbytes > budget:
+            old = cache.pop(next(iter(cache)))
+            size -= old[0].nbytes + old[1].nbytes
+        if entry[1].nbytes <= budget:
+            cache[key] = entry
+        return entry
 
     def _sparse_matches(self, photo: str, name: str, qxy: np.ndarray, qdesc: np.ndarray
                         ) -> tuple[np.ndarray, np.ndarray]:
@@ -448,15 +528,20 @@ class Localizer:
                    dense_query: tuple[np.ndarray, np.ndarray] | None = None,
                    photo: str = "photo") -> _Candidate:
         name = self.model.database.names[index]
-        query_xy, database_xy = self._sparse_matches(photo, name, qxy, qdesc)
-        sparse = len(query_xy)
-        if dense_query is not None and rank <= self.config.dense_candidates:
-            dq, dd = self._dense_matches(name, dense_query)
-            query_xy = np.concatenate([query_xy, dq]).astype(np.float32)
-            database_xy = np.concatenate([database_xy, dd]).astype(np.float32)
+        dense = dense_query is not None and rank <= self.config.dense_candidates
+        if dense and not self.config.dense_with_sparse:
+            query_xy, database_xy = self._dense_matches(name, dense_query)
+        else:
+            query_xy, database_xy = self._sparse_matches(photo, name, qxy, qdesc)
+            if dense:
+                dq, dd = self._dense_matches(name, dense_query)
+                query_xy = np.concatenate([query_xy, dq])
+                database_xy = np.concatenate([database_xy, dd])
+        query_xy = np.asarray(query_xy, np.float32)
+        database_xy = np.asarray(database_xy, np.float32)
         cand = _Candidate(index, rank, score, name, query_xy, database_xy,
                           None, np.zeros(len(query_xy), bool), len(query_xy))
-        if sparse < self.config.pose.min_inliers:
+        if len(query_xy) < self.config.pose.min_inliers:
             return cand
         world = (self.geometry.world_points(name, cand.database_xy, origin)
                  if self.has_depth else None)
@@ -543,7 +628,9 @@ class Localizer:
         timings: dict[str, float] = {}
         t = time.perf_counter()
         kps, desc = extract(image, self.sift)
-        dense_query = dense_sift(image, cfg.dense) if cfg.dense_candidates > 0 else None
+        # matches given from elsewhere (hloc's) replace perloc's own, its dense ones too
+        dense_query = (dense_sift(image, cfg.dense) if cfg.dense_candidates > 0 and
+                       self.correspondences is None else None)
         timings["features"] = time.perf_counter() - t
         # a dense shortlist and dense matches need no keypoints; the others do
         dense_only = self.encoder.pixels and dense_query is not None
@@ -611,8 +698,8 @@ class Localizer:
         evidence.update(self._spread(cands, centre))
         sigma = self._position_sigma(fix.source, pose, group, centre)
         evidence["position_sigma"] = sigma
-        scale = self.confidence.radius_scale.get(fix.source) if self.confidence is not None \
-            else None
+        radius_scale = (self.confidence.radius_scale.get(fix.source)
+                        if self.confidence is not None else None)
         lat, lng = self._latlng_of(fix.east, fix.north)
         reason = (f"pose from {int(evidence['pose_inliers'])} inliers of {len(group)} views"
                   if fix.source == "pose" else
@@ -621,11 +708,13 @@ class Localizer:
         answer = Localization(
             photo=photo, verdict=KNOWN, reason=reason, lat=lat, lng=lng,
             heading=float(fix.heading), pitch=float(fix.pitch),
-            error_radius=float((scale or GAUSSIAN_90) * sigma), position_source=fix.source,
-            best_view=best.name, focal=fix.focal, east=fix.east, north=fix.north,
+            error_radius=float((radius_scale or GAUSSIAN_90) * sigma),
+            position_source=fix.source, best_view=best.name, focal=fix.focal, east=fix.east,
+            north=fix.north, units=self.scale.units,
             evidence=evidence,
             supports=[Support(c.name, c.rank, c.score, c.matches, c.n_inliers,
-                              float(self.latlng[c.index, 0]), float(self.latlng[c.index, 1]))
+                              float(self.latlng[c.index, 0]), float(self.latlng[c.index, 1]),
+                              *(float(v) for v in self.positions[c.index]))
                       for c in verified],
             ranking=[c.index for c in place] + [c.index for c in others] + unverified,
             shortlist=shortlist,
@@ -707,7 +796,10 @@ class Localizer:
     def _decide(self, answer: Localization) -> Localization:
         if self.confidence is None:
             if answer.verdict == KNOWN:
-                answer.reason += "; no confidence map (run 'perloc fit-confidence')"
+                answer.reason += (
+                    f"; no confidence map: known because {answer.evidence['best_inliers']:.0f} "
+                    f"matches verified the best view (at least {self.config.pose.min_inliers} "
+                    "needed), not a probability (run 'perloc fit-confidence')")
             return answer
         p = float(self.confidence.predict_proba(evidence_vector(answer.evidence))[0])
         answer.probability = p

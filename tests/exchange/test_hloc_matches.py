@@ -17,7 +17,7 @@ from perloc.cli import main
 from perloc.exchange.hloc import HlocMatches, MatchesError
 from perloc.features.matching import match_descriptors
 from perloc.features.sift import extract
-from perloc.localize import Localizer
+from perloc.localize import LocalizeConfig, Localizer
 from perloc.localize.batch import localize_photos
 from tests.conftest import fv128_copy, textured_photos
 
@@ -78,7 +78,8 @@ def write_hloc_files(loc: Localizer, photos: list[str], answers, out: Path) -> t
 
 
 def test_hloc_matches_give_perlocs_own_answers(model, photos, tmp_path, capsys):
-    loc = Localizer(model)
+    # perloc's own rootSIFT matches (given matches replace perloc's matching, dense included)
+    loc = Localizer(model, LocalizeConfig(dense_candidates=0))
     plain = localize_photos(loc, photos, n_workers=0)
     assert any(a.supports for a in plain)  # verified views: the matches are used
     features, matches = write_hloc_files(loc, photos, plain, tmp_path)
@@ -150,7 +151,7 @@ def test_a_map_fitted_on_hloc_matches_says_so(model, city_dataset, tmp_path, cap
     table = city_dataset.parent / "city" / "queries.csv"
     with open(table, newline="") as f:
         rows = list(csv.DictReader(f))
-    loc = Localizer(model, confidence=False)
+    loc = Localizer(model, LocalizeConfig(dense_candidates=0), confidence=False)
     answers = localize_photos(loc, [str(table.parent / r["file"]) for r in rows], n_workers=0)
     # tuning photos that get a shortlist (the pairs perloc export would list for them)
     kept = [(r, a) for r, a in zip(rows, answers, strict=True) if a.shortlist][:12]
@@ -162,10 +163,13 @@ def test_a_map_fitted_on_hloc_matches_says_so(model, city_dataset, tmp_path, cap
             w.writerow({**r, "file": str(table.parent / r["file"])})
     photos = [str(table.parent / r["file"]) for r, _ in kept]
     features, matches = write_hloc_files(loc, photos, [a for _, a in kept], tmp_path)
-    hloc = ["--matches", str(matches), "--match-features", str(features)]
+    # the settings the map records are the same: only the matches differ
+    hloc = ["--matches", str(matches), "--match-features", str(features),
+            "--dense-candidates", "0"]
     stored = model / "confidence.json"
 
-    assert main(["fit-confidence", str(model), str(tuning)]) == 0
+    # perloc's own rootSIFT matches, as written to the hloc files above
+    assert main(["fit-confidence", str(model), str(tuning), "--dense-candidates", "0"]) == 0
     own = json.loads(stored.read_text())
     assert "matches" not in own["fitted_on"]
     capsys.readouterr()

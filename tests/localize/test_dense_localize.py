@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from perloc.features.dense import DenseConfig
+from perloc.features.dense import DenseConfig, dense_sift
 from perloc.features.encode import encode_dataset
 from perloc.features.methods import DenseVladImageEncoder, FusedImageEncoder, parse_method
 from perloc.learn.train import train
@@ -73,9 +73,10 @@ def test_a_dense_model_shortlists_from_the_photos_pixels(dense_model):
 
 def test_a_night_photo_is_found_and_verified_with_dense_matches(sparse_model, city_dataset):
     dataset = city_dataset
-    loc = Localizer(sparse_model, LocalizeConfig(dense_candidates=5))
+    loc = Localizer(sparse_model, LocalizeConfig(dense_candidates=5, dense_with_sparse=True))
     sparse = loc.with_config(dense_candidates=0)
-    verified = added = 0
+    dense_only = loc.with_config(dense_with_sparse=False)
+    verified = added = replaced = 0
     for photo, truth in _night_photos(city_dataset, dataset, 16):
         answer = loc.localize(photo)
         if not answer.supports:
@@ -88,6 +89,13 @@ def test_a_night_photo_is_found_and_verified_with_dense_matches(sparse_model, ci
         if best.image in alone and best.retrieval_rank <= 5:
             assert best.matches > alone[best.image]
             added += 1
+        # without the sparse ones (the default), a dense candidate's matches are the grid's
+        grid = dense_sift(photo, dense_only.config.dense)
+        for s in dense_only.localize(photo).supports:
+            if s.retrieval_rank <= 5:
+                assert s.matches == len(dense_only._dense_matches(s.image, grid)[0])
+                replaced += 1
+    assert replaced >= 1, replaced
     # found within 20 m and verified there (3 of these 16 on 2026-12-22; 2 of the first 8 on
     # 2026-12-18, none on 12-21, not traced: dense matches on the city's repeated textures
     # verify wrong places too, docs/night.md)

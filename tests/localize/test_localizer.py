@@ -21,6 +21,10 @@ from perloc.sim.city import City, CityConfig
 from tests.conftest import fv128_copy, textured_photos
 from tests.pinned import check_pinned
 
+# the rootSIFT verification the pinned results were measured with (the default verifies
+# densely since real night frames chose it: tests/localize/test_dense_localize.py)
+SPARSE = LocalizeConfig(shortlist=50, dense_candidates=0)
+
 
 @pytest.fixture(scope="module")
 def model(fv128_source):
@@ -93,7 +97,7 @@ def test_a_new_view_of_a_database_panorama_gives_its_pose(model, city_dataset):
 
 def test_confidence_map_is_fitted_stored_and_used(model, queries, tmp_path):
     path, rows = queries
-    loc = Localizer(model)
+    loc = Localizer(model, SPARSE)  # the map the pinned test reads (its verification)
     m = fit_confidence(loc, path, n_workers=0)
     assert (model / CONFIDENCE_FILE).is_file()
     assert m.fitted_on["count"] == len(rows) and m.fitted_on["model_checksum"]
@@ -179,22 +183,28 @@ def test_a_dataset_without_depth_falls_back_to_the_view_position(model, queries,
     assert any(close)
 
 
-def test_settings_are_checked():
-    with pytest.raises(Exception, match="shortlist"):
-        LocalizeConfig(shortlist=0).validate()
-    with pytest.raises(LocalizeError):
-        Localizer.__init__  # noqa: B018 - the class exists; the error type is public
-        raise LocalizeError("x")
+def test_settings_are_checked(model, tmp_path):
+    for bad, name in ((dict(shortlist=0), "shortlist"), (dict(precision=1.5), "precision"),
+                      (dict(dense_candidates=-1), "dense_candidates"),
+                      (dict(place_radius=0.0), "place_radius"),
+                      (dict(correct_radius=-2.0), "correct_radius")):
+        with pytest.raises(Exception, match=name):
+            LocalizeConfig(**bad).validate()
+    # a model whose dataset holds no local features cannot verify: LocalizeError says so
+    with pytest.raises(LocalizeError, match="no local features"):
+        Localizer(model, dataset=tmp_path)
 
 
 def test_evaluate_localize_adds_a_verified_row_and_the_localization_report(model, queries,
                                                                           tmp_path, capsys):
     path, rows = queries
     if not (model / CONFIDENCE_FILE).is_file():
-        fit_confidence(Localizer(model), path, n_workers=0)
+        fit_confidence(Localizer(model, SPARSE), path, n_workers=0)
     out = tmp_path / "eval"
+    # the rootSIFT verification of the pins (dense grid verification is the default since
+    # it was chosen on real frames; its own tests are in test_dense_localize.py)
     assert main(["evaluate", str(model), str(path), "--localize", "--no-lda", "--no-confusers",
-                 "-o", str(out)]) == 0
+                 "--dense-candidates", "0", "--shortlist", "50", "-o", str(out)]) == 0
     table = (out / "results.md").read_text()
     assert "+ verification |" in table
     summary = json.loads((out / "localization" / "summary.json").read_text())

@@ -1,0 +1,117 @@
+"""Gardens Point Walking (real phone frames of one walk, ../shared): perloc localize's
+verification settings on real night and viewpoint-change photos.
+
+The database is day_right (200 frames), positions by frame number; a DenseVLAD model
+trained on it (negatives farther than 10 frames, 50 of them). Each setting localizes:
+
+- the tuning frames, on which the defaults were chosen: night_right 000-049 and
+  day_left 000-198, even frames (the sideways shift of the viewpoint);
+- the reported frames, never used to choose: night_right 050-099.
+
+Right within 2 frames (the VPR-Bench and AnyLoc protocol). Writes ``OUT/results.md``
+and ``OUT/results.json`` with the command and commit.
+
+    python experiments/gardens_point.py ../shared/data/gardens_point_walking -o gp_out
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from perloc.cli import main as perloc
+from perloc.evaluate.answers import bootstrap_interval
+from perloc.io import atomic_write_json, atomic_write_text
+from perloc.localize import LocalizeConfig, Localizer
+
+SETTINGS = {
+    "rootSIFT verification (the default: 50 views)": {},
+    "dense verification of 30 views": dict(shortlist=30, dense_candidates=30),
+}
+SPLITS = {  # name -> (folder, frames, role)
+    "night 000-049": ("night_right", range(0, 50), "tuning"),
+    "day_left 000-198, even": ("day_left", range(0, 200, 2), "tuning"),
+    "night 050-099": ("night_right", range(50, 100), "reported"),
+}
+
+
+def prepare(source: Path, out: Path) -> Path:
+    """The day_right database, its features, DenseVLAD and the model (each step skips
+    what is done)."""
+    db = out / "db"
+    db.mkdir(parents=True, exist_ok=True)
+    for frame in sorted((source / "day_right").glob("Image*.jpg")):
+        if not (db / frame.name).exists():
+            (db / frame.name).symlink_to(frame.resolve())
+    positions = out / "positions" / "positions.csv"
+    if not positions.is_file():
+        perloc(["import-positions", "sequence", str(db), "-o", str(positions.parent)])
+    perloc(["features", str(db)])
+    model = db / "models" / "densevlad4096"
+    if not (db / "encodings" / "densevlad4096").is_dir():
+        perloc(["encode", str(db), "--method", "densevlad"])
+    if not (model / "manifest.json").is_file():
+        perloc(["train", str(db), "--encoding", "densevlad4096", "--positions",
+                str(positions), "--negative-radius", "10", "--negatives", "50"])
+    return model
+
+
+def run(loc: Localizer, folder: Path, frames) -> dict:
+    raw, right, seconds = [], [], []
+    for frame in frames:
+        photo = folder / f"Image{frame:03d}.jpg"
+        image = cv2.imread(str(photo))
+        t = time.perf_counter()
+        answer = loc.localize(image, str(photo))
+        seconds.append(time.perf_counter() - t)
+        raw.append(bool(answer.shortlist) and
+                   abs(loc.positions[answer.shortlist[0], 0] - frame) <= 2)
+        right.append(answer.east is not None and abs(answer.east - frame) <= 2)
+    raw, right = np.array(raw, float), np.array(right, float)
+    return {"photos": len(frames), "raw_recall1": 100 * raw.mean(),
+            "recall1": 100 * right.mean(),
+            "recall1_ci": [100 * v for v in bootstrap_interval(np.mean, right)],
+            "median_seconds": float(np.median(seconds)), "right": right.astype(int).tolist()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("source", type=Path, help="gardens_point_walking/ (day_right, ...)")
+    ap.add_argument("-o", "--output", type=Path, required=True)
+    args = ap.parse_args(argv)
+    model = prepare(args.source, args.output)
+    base = Localizer(model, LocalizeConfig())
+    results = {}
+    for name, changes in SETTINGS.items():
+        loc = base.with_config(**changes)
+        for split, (folder, frames, role) in SPLITS.items():
+            print(f"{name}: {split}", file=sys.stderr, flush=True)
+            results[f"{name} | {split}"] = {"setting": name, "split": split, "role": role,
+                                            **run(loc, args.source / folder, frames)}
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True, cwd=Path(__file__).parent).stdout.strip()
+    command = "python experiments/gardens_point.py " + " ".join(argv or sys.argv[1:])
+    lines = [f"Gardens Point Walking, day_right database (200 frames), right within 2 "
+             f"frames; `{command}`, commit {commit}, {time.strftime('%Y-%m-%d')}", "",
+             "| verification | frames | role | photos | raw DenseVLAD r@1 | localize r@1 "
+             "[95% CI] | median s a photo |", "|---|---|---|---|---|---|---|"]
+    for r in results.values():
+        lo, hi = r["recall1_ci"]
+        lines.append(f"| {r['setting']} | {r['split']} | {r['role']} | {r['photos']} | "
+                     f"{r['raw_recall1']:.1f} | {r['recall1']:.1f} [{lo:.1f}, {hi:.1f}] | "
+                     f"{r['median_seconds']:.2f} |")
+    atomic_write_text(args.output / "results.md", "\n".join(lines) + "\n")
+    atomic_write_json(args.output / "results.json", {"command": command, "commit": commit,
+                                                     "results": results})
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,88 @@
+"""A world of frames, not of streets: real night photos of a walk (Gardens Point, in
+../shared) localized against its day frames, the answers in frames, strict JSON."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import pytest
+
+from perloc.cli import main
+from perloc.localize import LocalizeConfig, Localizer
+
+FRAMES = range(0, 60)  # the database: day_right frames 000-059
+NIGHT = (6, 18, 30, 42, 54)  # the photos: night_right frames within them
+
+
+def _strict(text: str):
+    """JSON as a strict parser reads it: NaN and Infinity refused."""
+    def refuse(constant):
+        raise ValueError(f"not JSON: {constant}")
+    return json.loads(text, parse_constant=refuse)
+
+
+@pytest.fixture(scope="module")
+def walk(tmp_path_factory):
+    from tests.conftest import shared_dir
+
+    source = shared_dir() / "data" / "gardens_point_walking"
+    root = tmp_path_factory.mktemp("walk")
+    db = root / "db"
+    db.mkdir()
+    for i in FRAMES:
+        (db / f"Image{i:03d}.jpg").symlink_to(source / "day_right" / f"Image{i:03d}.jpg")
+    assert main(["import-positions", "sequence", str(db), "-o", str(root / "pos")]) == 0
+    assert main(["features", str(db), "--workers", "0"]) == 0
+    assert main(["encode", str(db), "--method", "densevlad", "--workers", "0"]) == 0
+    model = root / "model"
+    assert main(["train", str(db), "--encoding", "densevlad4096", "--positions",
+                 str(root / "pos" / "positions.csv"), "--negative-radius", "10",
+                 "--negatives", "20", "--workers", "0", "-o", str(model)]) == 0
+    return model, [str(source / "night_right" / f"Image{i:03d}.jpg") for i in NIGHT]
+
+
+def test_night_photos_of_a_walk_are_answered_in_frames_as_strict_json(walk, capsys):
+    model, photos = walk
+    capsys.readouterr()
+    dense = ["--shortlist", "30", "--dense-candidates", "30"]  # what the real frames chose
+    assert main(["localize", str(model), *photos, "--json", *dense]) == 0
+    answers = _strict(capsys.readouterr().out)
+    assert len(answers) == len(photos)
+    right = 0
+    for photo, a in zip(photos, answers, strict=True):
+        frame = int(Path(photo).stem[-3:])
+        assert a["units"] == "frames" and a["lat"] is None and a["heading"] is None
+        if a["x"] is not None:
+            assert a["y"] == 0 and a["error_radius"] > 0
+            right += abs(a["x"] - frame) <= 2  # the protocol's "within 2 frames"
+            assert all(s["lat"] is None and s["x"] is not None for s in a["supports"])
+        # without a confidence map, "known" says what it rests on
+        assert a["verdict"] == "unknown" or "matches verified the best view" in a["reason"]
+    # 3 of 5 on 2026-12-24 (the dense verification; rootSIFT alone: 1 of 5)
+    assert right >= 3, answers
+    assert main(["localize", str(model), photos[2]]) == 0
+    line = capsys.readouterr().out
+    assert "frames" in line and "nan" not in line, line
+
+
+def test_the_cached_dense_grid_finds_the_same_best_views(walk):
+    model, photos = walk
+    cached = Localizer(model, LocalizeConfig(shortlist=30, dense_candidates=30))
+    fresh = cached.with_config(dense_cache_mb=0)  # each view's grid from its image, float32
+    for photo in photos:
+        image = cv2.imread(photo)
+        cached.localize(image, photo)  # the views' grids now in memory
+        warm, cold = cached.localize(image, photo), fresh.localize(image, photo)
+        assert warm.best_view == cold.best_view
+        # the same views verified (near ties may swap places in their order)
+        assert {s.image for s in warm.supports} == {s.image for s in cold.supports}
+        # float16 moves a match or two of hundreds (RANSAC's inliers then by up to 15%:
+        # 194 against 208 of 241 matches on 2026-12-24)
+        by_image = {c.image: c for c in cold.supports}
+        for w in warm.supports:
+            c = by_image[w.image]
+            assert abs(w.matches - c.matches) <= max(2, c.matches // 50), (w, c)
+            assert abs(w.inliers - c.inliers) <= 3 + 0.15 * c.inliers, (w, c)
+    assert cached.__dict__["_dense_cache"]  # the cache was used
