@@ -29,10 +29,12 @@ from perloc.cli import main as perloc
 from perloc.evaluate.answers import bootstrap_interval
 from perloc.io import atomic_write_json, atomic_write_text
 from perloc.localize import LocalizeConfig, Localizer
+from perloc.localize.pose import verify_2d
 
 SETTINGS = {
-    "rootSIFT verification (the default: 50 views)": {},
-    "dense verification of 30 views": dict(shortlist=30, dense_candidates=30),
+    "rootSIFT verification of 50 views (the old default)": dict(shortlist=50,
+                                                                 dense_candidates=0),
+    "dense verification of 30 views (the default)": {},
 }
 SPLITS = {  # name -> (folder, frames, role)
     "night 000-049": ("night_right", range(0, 50), "tuning"),
@@ -80,6 +82,46 @@ def run(loc: Localizer, folder: Path, frames) -> dict:
             "median_seconds": float(np.median(seconds)), "right": right.astype(int).tolist()}
 
 
+def inlier_shares(loc: Localizer, folder: Path, frames, wrong: int = 5, seed: int = 0) -> dict:
+    """What decides verification, per kind of match (rootSIFT, dense grid): for the right
+    pair (the photo and the database frame of its number) and ``wrong`` pairs with frames
+    more than 10 away, the median inlier share (F-matrix inliers over matches) and the
+    share of pairs with at least ``min_inliers`` (what verifies a view)."""
+    from perloc.features.dense import dense_sift
+    from perloc.features.sift import extract
+
+    rng = np.random.default_rng(seed)
+    need = loc.config.pose.min_inliers
+    out = {kind: {"right": [], "wrong": []} for kind in ("sparse", "dense")}
+    names = loc.model.database.names
+    for frame in frames:
+        image = cv2.imread(str(folder / f"Image{frame:03d}.jpg"))
+        kps, desc = extract(image, loc.sift)
+        grid = dense_sift(image, loc.config.dense)
+        far = [j for j in range(len(names)) if abs(loc.positions[j, 0] - frame) > 10]
+        pairs = [("right", int(np.flatnonzero(loc.positions[:, 0] == frame)[0]))] + \
+            [("wrong", int(j)) for j in rng.choice(far, wrong, replace=False)]
+        for label, j in pairs:
+            for kind in ("sparse", "dense"):
+                q, d = (loc._dense_matches(names[j], grid) if kind == "dense" else
+                        loc._sparse_matches("photo", names[j], kps[:loc.config.query_features,
+                                                                    :2],
+                                            desc[:loc.config.query_features]))
+                inl = verify_2d(np.asarray(q, np.float32), np.asarray(d, np.float32),
+                                max_error=loc.config.verify_error, min_inliers=need)
+                n = 0 if inl is None else int(inl.sum())
+                out[kind][label].append((len(q), n))
+    table = {}
+    for kind, by_label in out.items():
+        for label, rows in by_label.items():
+            m = np.array(rows, float)
+            table[f"{kind} {label}"] = {
+                "pairs": len(m), "median_matches": float(np.median(m[:, 0])),
+                "median_inlier_share": float(np.median(m[:, 1] / np.maximum(m[:, 0], 1))),
+                "verified_share": float(np.mean(m[:, 1] >= need))}
+    return table
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("source", type=Path, help="gardens_point_walking/ (day_right, ...)")
@@ -94,6 +136,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name}: {split}", file=sys.stderr, flush=True)
             results[f"{name} | {split}"] = {"setting": name, "split": split, "role": role,
                                             **run(loc, args.source / folder, frames)}
+    shares = {split: inlier_shares(base, args.source / folder, frames)
+              for split, (folder, frames, _) in SPLITS.items()}
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True, cwd=Path(__file__).parent).stdout.strip()
     command = "python experiments/gardens_point.py " + " ".join(argv or sys.argv[1:])
@@ -106,9 +150,21 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {r['setting']} | {r['split']} | {r['role']} | {r['photos']} | "
                      f"{r['raw_recall1']:.1f} | {r['recall1']:.1f} [{lo:.1f}, {hi:.1f}] | "
                      f"{r['median_seconds']:.2f} |")
+    lines += ["", "Inlier shares (F-matrix inliers over matches, median) and the share of "
+              "pairs verified (at least the pose's minimum of inliers): the right pair "
+              "against 5 pairs more than 10 frames away, per photo", "",
+              "| frames | matches | pair | pairs | median matches | median inlier share | "
+              "verified |", "|---|---|---|---|---|---|---|"]
+    for split, table in shares.items():
+        for key, r in table.items():
+            kind, label = key.split()
+            lines.append(f"| {split} | {'rootSIFT' if kind == 'sparse' else 'dense grid'} | "
+                         f"{label} | {r['pairs']} | {r['median_matches']:.0f} | "
+                         f"{r['median_inlier_share']:.2f} | {100 * r['verified_share']:.0f}% |")
     atomic_write_text(args.output / "results.md", "\n".join(lines) + "\n")
     atomic_write_json(args.output / "results.json", {"command": command, "commit": commit,
-                                                     "results": results})
+                                                     "results": results,
+                                                     "inlier_shares": shares})
     print("\n".join(lines))
     return 0
 

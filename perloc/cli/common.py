@@ -174,7 +174,7 @@ def correspondences_of(args: argparse.Namespace, photos: list[str]):
 
 def add_localize_options(p) -> None:
     p.add_argument("--shortlist", type=int, metavar="K",
-                   help="database views verified (default 50, LocalizeConfig's)")
+                   help="database views verified (default 30)")
     p.add_argument("--calibration", choices=calibration_names(),
                    help="the shortlist's calibration (default: the model's)")
     p.add_argument("--fov", type=float, metavar="DEG",
@@ -182,9 +182,8 @@ def add_localize_options(p) -> None:
     p.add_argument("--ratio", type=float, help="Lowe's ratio test (default 0.85)")
     p.add_argument("--dense-candidates", type=int, metavar="N",
                    help="verify the first N shortlisted views with dense grid matches, the "
-                        "others with rootSIFT (default 0: rootSIFT only). On real night "
-                        "photos '--shortlist 30 --dense-candidates 30' is right 1.6x as often "
-                        "(docs/localize.md), at 3x the CPU")
+                        "others with rootSIFT (default: all 30, chosen on real night and "
+                        "viewpoint-change frames, docs/localize.md; 0: rootSIFT only)")
     p.add_argument("--dataset", help="the dataset with the features and depth (default: the "
                                      "model's own)")
     p.add_argument("--workers", type=int, default=0,

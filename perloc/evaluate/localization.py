@@ -53,15 +53,14 @@ def first_ranks(answers: list[Localization], rows: list[dict], localizer: Locali
                 radius: float, verified: bool) -> np.ndarray:
     """1-based rank of the first database view within ``radius`` of each query, in the
     shortlist (``verified`` False) or after verification; 0 when none."""
-    from perloc.geo.naming import to_utm
+    from perloc.geo.positions import row_position
 
     depth = max([len(a.shortlist) for a in answers] + [1])
     ranked = np.full((len(answers), depth), -1, np.int64)
     for i, a in enumerate(answers):
         order = a.ranking if verified else a.shortlist
         ranked[i, :len(order)] = order
-    truth = np.array([(u.easting, u.northing) for u in
-                      (to_utm(float(r["lat"]), float(r["lng"])) for r in rows)]).reshape(-1, 2)
+    truth = np.array([row_position(r) for r in rows], np.float64).reshape(-1, 2)
     return first_correct_rank(ranked, localizer.positions, truth, radius)
 
 

@@ -56,6 +56,23 @@ def _positions_of_rows(rows: list[dict], source: Path) -> dict[str, tuple[float,
     return out
 
 
+def row_position(row: dict) -> tuple[float, float]:
+    """A table row's metric position: ``utm_east``/``utm_north``, else ``lat``/``lng`` in
+    UTM metres, else ``x``/``y`` in the world's own units (frames, local metres; ``y``
+    0 when absent). ValueError for a row with none of them, or not numbers."""
+    if row.get("utm_east"):
+        return float(row["utm_east"]), float(row["utm_north"])
+    if row.get("lat"):
+        utm = to_utm(float(row["lat"]), float(row["lng"]))
+        return utm.easting, utm.northing
+    if row.get("x") not in (None, ""):
+        return float(row["x"]), float(row.get("y") or 0.0)
+    raise ValueError("no utm_east/utm_north, lat/lng or x/y")
+
+
+POSITION_COLUMNS = (("lat", "lng"), ("utm_east", "utm_north"), ("x",))
+
+
 def positions_from_csv(path: str | Path) -> dict[str, tuple[float, float]]:
     """name -> metric position from a CSV with ``file`` and utm_east/utm_north, x/y or lat/lng."""
     path = Path(path)

@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from perloc.geo.naming import to_utm
+from perloc.geo.positions import POSITION_COLUMNS, row_position
 from perloc.geo.views import read_views
 from perloc.io import file_digest
 from perloc.localize.confidence import (
@@ -140,29 +140,33 @@ def _one(localizer: Localizer, path: str, exclude=(), near: Prior | None = None
 
 
 def read_query_table(queries_csv: str | Path, positions: bool = True) -> list[dict]:
-    """Rows of a queries CSV (``file`` relative to it, ``lat``, ``lng`` unless not
+    """Rows of a queries CSV (``file`` relative to it; its position as ``lat``/``lng``,
+    ``utm_east``/``utm_north`` or, in a world without geography, ``x``/``y``, unless not
     ``positions``; optionally ``yaw``, ``pitch``, ``condition``), with absolute photo paths."""
     path = Path(queries_csv)
     if not path.is_file():
         raise LocalizeError(f"{path}: no such queries file")
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
-    needed = {"file", "lat", "lng"} if positions else {"file"}
-    if not rows or not needed <= set(rows[0]):
-        raise LocalizeError(f"{path}: needs rows with {', '.join(sorted(needed))} columns")
+    columns = set(rows[0]) if rows else set()
+    if not rows or "file" not in columns or (positions and not any(
+            set(c) <= columns for c in POSITION_COLUMNS)):
+        raise LocalizeError(f"{path}: needs rows with file and lat, lng (or x, y) columns"
+                            if positions else f"{path}: needs rows with a file column")
     for r in rows:
         r["path"] = str(path.parent / r["file"])
     return rows
 
 
 def position_errors(answers: list[Localization], rows: list[dict]) -> np.ndarray:
-    """Metres between each answer's position and the row's true position (inf: none)."""
+    """The distance (the world's units) from each answer to the row's true position (inf:
+    none)."""
     out = np.full(len(answers), np.inf)
     for i, (a, r) in enumerate(zip(answers, rows, strict=True)):
         if a.east is None:
             continue
-        truth = to_utm(float(r["lat"]), float(r["lng"]))
-        out[i] = float(np.hypot(a.east - truth.easting, a.north - truth.northing))
+        x, y = row_position(r)
+        out[i] = float(np.hypot(a.east - x, a.north - y))
     return out
 
 
@@ -214,9 +218,8 @@ def panorama_exclusions(localizer: Localizer, rows: list[dict]) -> list[list[int
         left = set(of_pano.get(r.get("pano_id") or "", []))
         radius = float(r.get("left_out") or 0.0)
         if radius > 0:
-            at = to_utm(float(r["lat"]), float(r["lng"]))
-            d = np.hypot(localizer.positions[:, 0] - at.easting,
-                         localizer.positions[:, 1] - at.northing)
+            x, y = row_position(r)
+            d = np.hypot(localizer.positions[:, 0] - x, localizer.positions[:, 1] - y)
             left.update(np.flatnonzero(d <= radius).tolist())
         out.append(sorted(left))
     return out

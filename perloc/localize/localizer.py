@@ -79,11 +79,11 @@ class Correspondences(Protocol):
 
 @dataclass(frozen=True)
 class LocalizeConfig:
-    # top database views verified. Real frames (Gardens Point night 000-049 and day_left,
-    # experiments/gardens_point.py) chose 30, all of them dense (below): each rootSIFT-
-    # verified view cost recall there. Not yet the default: 3x the CPU a photo of today's
-    # rootSIFT 50, which the pipelines' tuning photos (build, benchmark, demo) multiply
-    shortlist: int = 50
+    # top database views verified: 30, all of them with dense matches (below), chosen on
+    # real frames (Gardens Point night 000-049 and day_left, experiments/gardens_point.py),
+    # where each rootSIFT-verified view cost recall; the synthetic city's 50 rootSIFT
+    # views are --shortlist 50 --dense-candidates 0 (docs/localize.md)
+    shortlist: int = 30
     calibration: str | None = None  # the model's default
     query_features: int = 2000  # strongest query keypoints matched
     database_features: int = 1000  # strongest keypoints of each candidate matched
@@ -104,7 +104,7 @@ class LocalizeConfig:
     # not move in the dark, where DoG keypoints do (Torii et al. 2015, Fig. 2). On real
     # night photos (Gardens Point, docs/night.md) the DoG matches only add wrong inliers:
     # a dense candidate is verified by its dense matches alone unless ``dense_with_sparse``
-    dense_candidates: int = 0
+    dense_candidates: int = 30
     dense_with_sparse: bool = False
     dense: DenseConfig = DenseConfig(sizes=(8,), step=8)
     # the views' dense descriptors kept in memory (float16) after their first use: a

@@ -81,19 +81,27 @@
     const p = document.createElement("p");
     const prob = answer.probability === null ? "no probability" :
       "probability " + answer.probability.toFixed(2);
+    // a heading is null where the dataset has no depth; lat/lng where the world has no
+    // geography (frames of a sequence): then x, y in its units
+    const heading = answer.heading === null ? "" : ", heading " + answer.heading.toFixed(0) + "°";
     if (answer.lat !== null) {
       p.textContent = answer.verdict + " (" + prob + "): " + answer.lat.toFixed(6) + ", " +
-        answer.lng.toFixed(6) + ", heading " + answer.heading.toFixed(0) + "°, ±" +
-        answer.error_radius.toFixed(1) + " m";
+        answer.lng.toFixed(6) + heading + ", ±" + answer.error_radius.toFixed(1) + " m";
       const marker = L.marker([answer.lat, answer.lng], { title: file.name })
         .bindPopup(file.name + ": " + answer.verdict + ", " + prob);
       answersLayer.addLayer(marker);
       answersLayer.addLayer(L.circle([answer.lat, answer.lng],
         { radius: answer.error_radius, color: answer.verdict === "known" ? "#0a58ca" : "#c80" }));
-      answersLayer.addLayer(L.polyline([[answer.lat, answer.lng],
-        ahead(answer.lat, answer.lng, answer.heading, Math.max(8, 2 * answer.error_radius))],
-        { color: "#0a58ca", weight: 3 }));
+      if (answer.heading !== null) {
+        answersLayer.addLayer(L.polyline([[answer.lat, answer.lng],
+          ahead(answer.lat, answer.lng, answer.heading, Math.max(8, 2 * answer.error_radius))],
+          { color: "#0a58ca", weight: 3 }));
+      }
       map.panTo([answer.lat, answer.lng]);
+    } else if (answer.x !== null && answer.x !== undefined) {
+      p.textContent = answer.verdict + " (" + prob + "): x " + answer.x + ", y " + answer.y +
+        " " + answer.units + heading + ", ±" + answer.error_radius.toFixed(1) + " " +
+        answer.units + " (" + answer.best_view + ")";
     } else {
       p.textContent = "unknown (" + prob + "): " + answer.reason;
     }
