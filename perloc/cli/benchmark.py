@@ -20,6 +20,9 @@ def add_benchmark(sub) -> None:
     p.add_argument("--queries", type=int, help="query photos per test city (default 480)")
     p.add_argument("--nordland", metavar="DIR",
                    help="real data: a folder with Nordland's summer/ and winter/ frames")
+    p.add_argument("--gardens-point", metavar="DIR",
+                   help="real data: Gardens Point Walking's folder (day_right/, day_left/, "
+                        "night_right/): its night and viewpoint worlds, localized")
     p.add_argument("--imported", metavar="DIR", action="append",
                    help="an imported world (world.json, database/, queries/ and their CSVs); "
                         "repeatable")
@@ -49,6 +52,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
         "tuning_seed": args.tuning_seed,
         "test_seeds": tuple(int(s) for s in args.seeds) if args.seeds else None,
         "blocks": args.blocks, "queries": args.queries, "nordland": args.nordland,
+        "gardens_point": args.gardens_point,
         "imported": tuple(args.imported) if args.imported else None,
         "encodings": tuple(args.encodings.split(",")) if args.encodings else None,
         "localize_encoding": False if args.no_localize else args.localize_encoding,

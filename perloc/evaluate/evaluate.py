@@ -10,6 +10,7 @@ correct rank and top matches) and ``recall.png``.
 
 from __future__ import annotations
 
+import csv
 import json
 import time
 from dataclasses import asdict, dataclass, replace
@@ -327,7 +328,12 @@ def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str 
             raise EvaluateError("no model to evaluate")
         summaries = [localize_model(folder, queries_csv, out, options, len(models) > 1)
                      for folder in models] if options.localize else []
-        results += [verified_result(s, results[0].unanswerable, options.ks) for s in summaries]
+        verified = [verified_result(s, results[0].unanswerable, options.ks) for s in summaries]
+        for r in verified:  # their first ranks too, for paired tests (perloc benchmark)
+            write_ranks(out / RANKS / f"{slug(r.method)}.csv", _query_files(queries_csv),
+                        [], replace(r, ranked=np.zeros((len(r.first_rank), 0), np.int64)),
+                        keep=0)
+        results += verified
         atomic_write_text(out / RESULTS_TABLE, results_markdown(results, options.ks))
         atomic_write_text(out / RESULTS_CSV, results_csv(results, options.ks))
         atomic_write_text(out / RESULTS_INTERVALS, intervals_markdown(results, options.ks))
@@ -346,6 +352,11 @@ def localize_model(folder: str | Path, queries_csv: str | Path, out: Path,
     where = out / Path(folder).name if several else out
     return evaluate_localization(loc, queries_csv, where, unknown_csv=options.unknown,
                                  ks=options.ks, n_workers=None)
+
+
+def _query_files(queries_csv: str | Path) -> list[str]:
+    with open(queries_csv, newline="") as f:
+        return [r["file"] for r in csv.DictReader(f)]
 
 
 def verified_result(summary: dict, unanswerable: int, ks) -> MethodResult:

@@ -38,6 +38,9 @@ class ImportedWorld:
     sift: dict = field(default_factory=dict)  # SiftConfig fields ({}: the defaults)
     sample_images: int = 800
     per_image: int = 200
+    # the localization's "+ verification" row (perloc localize, no confidence map): for a
+    # world whose images localize (frames of a few hundred pixels, not Nordland's 64x32)
+    localize: bool = False
 
     @property
     def database(self) -> Path:
@@ -68,7 +71,7 @@ class ImportedWorld:
             return cls(folder, str(d["name"]), float(d["threshold"]),
                        float(d["negative_radius"]), tuple(d.get("encodings", ["fv128"])),
                        dict(d.get("sift", {})), int(d.get("sample_images", 800)),
-                       int(d.get("per_image", 200)))
+                       int(d.get("per_image", 200)), bool(d.get("localize", False)))
         except (KeyError, TypeError, ValueError) as exc:
             raise WorldError(f"{path}: {exc}") from None
 
@@ -79,12 +82,15 @@ class ImportedWorld:
         return atomic_write_json(self.folder / WORLD_FILE, d)
 
 
-def _link_frames(source: Path, dest: Path, frames: int) -> None:
+def _link_frames(source: Path, dest: Path, frames: int | range,
+                 pattern: str = "images-*.png") -> None:
     dest.mkdir(parents=True, exist_ok=True)
-    for name in sorted(p.name for p in source.glob("images-*.png"))[:frames]:
+    names = sorted(p.name for p in source.glob(pattern))
+    for name in (names[:frames] if isinstance(frames, int) else
+                 [names[i] for i in frames if i < len(names)]):
         link = dest / name
         if not link.exists():
-            link.symlink_to(source / name)
+            link.symlink_to(source.resolve() / name)
 
 
 def prepare_nordland(source: str | Path, out: str | Path, frames: int = 2400) -> ImportedWorld:
@@ -108,3 +114,44 @@ def prepare_nordland(source: str | Path, out: str | Path, frames: int = 2400) ->
                           ("fv128",), sift)
     world.save()
     return world
+
+
+# Gardens Point Walking's worlds: (query folder, its frames, what the benchmark does with
+# them). The localize defaults were chosen on night 000-049 and on day_left
+# (experiments/gardens_point.py): those worlds are tuning worlds, night 050-099 is reported
+GARDENS_POINT = {
+    "night": ("night_right", range(50, 100), "night_right 050-099 vs day_right, reported"),
+    "night-tuning": ("night_right", range(0, 50),
+                     "night_right 000-049 vs day_right, chose the localize defaults"),
+    "day_left": ("day_left", range(0, 200),
+                 "day_left vs day_right (viewpoint), chose the localize defaults"),
+}
+
+
+def prepare_gardens_point(source: str | Path, out: str | Path, world: str = "night",
+                          frames: int | None = None,
+                          encodings: tuple[str, ...] = ("fv128", "densevlad4096")
+                          ) -> ImportedWorld:
+    """One of Gardens Point Walking's worlds (``GARDENS_POINT``): its queries against the
+    200 day_right frames (``frames``: for a short run, only the first that many queries,
+    against the day frames they span and 5 more on each side), the same frame number the
+    same place, right within 2 frames, negatives farther than 10 frames; localized."""
+    from perloc.evaluate import importers
+
+    folder, queries, what = GARDENS_POINT[world]
+    source, out = Path(source), Path(out)
+    for part in ("day_right", folder):
+        if not any((source / part).glob("Image*.jpg")):
+            raise WorldError(f"{source / part}: no Gardens Point frames (ImageNNN.jpg)")
+    database = range(200)
+    if frames is not None:
+        queries = list(queries)[:frames]
+        database = range(max(0, queries[0] - 5), min(200, queries[-1] + 6))
+    _link_frames(source / "day_right", out / "database", database, "Image*.jpg")
+    _link_frames(source / folder, out / "queries", queries, "Image*.jpg")
+    importers.write_positions(importers.sequence(out / "database"), out / "database.csv")
+    importers.write_positions(importers.sequence(out / "queries"), out / "queries.csv")
+    gp = ImportedWorld(out, f"Gardens Point ({what})", 2.0, 10.0, tuple(encodings), {},
+                       sample_images=200, per_image=300, localize=True)
+    gp.save()
+    return gp

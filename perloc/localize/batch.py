@@ -14,6 +14,7 @@ import numpy as np
 from perloc.geo.positions import POSITION_COLUMNS, row_position
 from perloc.geo.views import read_views
 from perloc.io import file_digest
+from perloc.layout import QUERIES
 from perloc.localize.confidence import (
     CONFIDENCE_FILE,
     ConfidenceError,
@@ -140,8 +141,9 @@ def _one(localizer: Localizer, path: str, exclude=(), near: Prior | None = None
 
 
 def read_query_table(queries_csv: str | Path, positions: bool = True) -> list[dict]:
-    """Rows of a queries CSV (``file`` relative to it; its position as ``lat``/``lng``,
-    ``utm_east``/``utm_north`` or, in a world without geography, ``x``/``y``, unless not
+    """Rows of a queries CSV (``file`` relative to it or to its ``queries/``; its position
+    as ``lat``/``lng``, ``utm_east``/``utm_north`` or, in a world without geography,
+    ``x``/``y``, unless not
     ``positions``; optionally ``yaw``, ``pitch``, ``condition``), with absolute photo paths."""
     path = Path(queries_csv)
     if not path.is_file():
@@ -154,7 +156,12 @@ def read_query_table(queries_csv: str | Path, positions: bool = True) -> list[di
         raise LocalizeError(f"{path}: needs rows with file and lat, lng (or x, y) columns"
                             if positions else f"{path}: needs rows with a file column")
     for r in rows:
-        r["path"] = str(path.parent / r["file"])
+        # relative to the table, or to the queries/ folder beside it (an imported world's
+        # layout, perloc.evaluate.worlds: queries.csv names the photos in queries/)
+        photo = path.parent / r["file"]
+        if not photo.exists() and (path.parent / QUERIES / r["file"]).exists():
+            photo = path.parent / QUERIES / r["file"]
+        r["path"] = str(photo)
     return rows
 
 

@@ -81,6 +81,11 @@ class BenchmarkConfig:
     imported: tuple[str, ...] = ()  # folders of imported worlds (perloc.evaluate.worlds)
     nordland: str | None = None  # a folder with Nordland's summer/ and winter/ frames
     nordland_frames: int = 2400
+    # a folder with Gardens Point Walking's day_right/, day_left/, night_right/ frames: its
+    # worlds (perloc.evaluate.worlds.GARDENS_POINT) beside the cities, localized
+    gardens_point: str | None = None
+    gardens_point_worlds: tuple[str, ...] = ("night", "night-tuning", "day_left")
+    gardens_point_frames: int | None = None  # None: all; a short run's first queries
     # a settings file frozen by an earlier run on the same tuning city (perloc benchmark
     # --settings): its choices are used instead of choosing them again
     settings: str | None = None
@@ -438,9 +443,13 @@ def _verified_result(summary: dict, order: list[str]) -> MethodResult:
 
 
 def imported_worlds(out: Path, config: BenchmarkConfig) -> list:
-    from perloc.evaluate.worlds import ImportedWorld, prepare_nordland
+    from perloc.evaluate.worlds import ImportedWorld, prepare_gardens_point, prepare_nordland
 
     worlds = [ImportedWorld.load(folder) for folder in config.imported]
+    if config.gardens_point:
+        worlds[:0] = [prepare_gardens_point(config.gardens_point, out / f"gardens_point_{w}",
+                                            w, config.gardens_point_frames, config.encodings)
+                      for w in config.gardens_point_worlds]
     if config.nordland:
         worlds.insert(0, prepare_nordland(config.nordland, out / "nordland",
                                           config.nordland_frames))
@@ -483,7 +492,8 @@ def run_world(world, frozen: FrozenSettings, progress: bool = True) -> list[Meth
     eval_dir = world.folder / "evaluation"
     if not (eval_dir / "results.csv").is_file():
         evaluate_models(models, world.queries_csv, eval_dir,
-                        EvaluateOptions(ks=KS, threshold=world.threshold))
+                        EvaluateOptions(ks=KS, threshold=world.threshold,
+                                        localize=world.localize))
     return load_results(eval_dir)
 
 
@@ -625,4 +635,5 @@ def tiny(config: BenchmarkConfig = BenchmarkConfig()) -> BenchmarkConfig:
                    negative_radius=25.0, negative_radii=(25.0, 40.0), negative_counts=(20,),
                    grid_c1=(1.0,), grid_c2=(0.1,), pvalue_k=50, pvalue_ks=(20, 50),
                    sample_images=100, per_image=100, dense_step=4, unknown_photos=6,
-                   nordland_frames=60)
+                   nordland_frames=60, gardens_point_worlds=("night",),
+                   gardens_point_frames=12)

@@ -102,6 +102,24 @@ def test_tiny_benchmark_with_nordland(tiny_run, shared, capsys):
     assert link.is_symlink() and link.resolve().is_relative_to(source.resolve())
 
 
+@pytest.mark.shared
+def test_tiny_benchmark_with_gardens_point_localizes_real_night_frames(tiny_run, shared):
+    source = shared / "data/gardens_point_walking"
+    assert main(["benchmark", "--tiny", "--gardens-point", str(source), "-o",
+                 str(tiny_run)]) == 0
+    text = (tiny_run / "benchmark.md").read_text()
+    assert "## Gardens Point (night_right 050-099 vs day_right, reported)" in text
+    with open(tiny_run / "benchmark.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["city"].startswith("Gardens Point")]
+    methods = {r["method"] for r in rows}
+    assert {"FV128 raw", "FV128 w-norm"} <= methods
+    # perloc localize on the world's frames: its '+ verification' rows, in frames
+    assert any(m.endswith("+ verification") for m in methods), methods
+    world = tiny_run / "gardens_point_night"
+    assert sorted(p.name for p in (world / "queries").iterdir())[0] == "Image050.jpg"
+    assert (world / "queries" / "Image050.jpg").resolve().is_relative_to(source.resolve())
+
+
 def test_an_imported_world_names_what_it_lacks(tmp_path, capsys):
     (tmp_path / "world").mkdir()
     assert main(["benchmark", "--tiny", "--imported", str(tmp_path / "world"),
