@@ -106,6 +106,11 @@ class LocalizeConfig:
     # a dense candidate is verified by its dense matches alone unless ``dense_with_sparse``
     dense_candidates: int = 30
     dense_with_sparse: bool = False
+    # past the first dense candidate with this many inliers only the views of its place
+    # (within place_radius) are verified (0: all): a wrong view's dense matches rarely
+    # verify at all (7-10% reach min_inliers on Gardens Point), and a photo whose place is
+    # that sure needs no 30 views, only the best of its place's
+    dense_sure_inliers: int = 60
     dense: DenseConfig = DenseConfig(sizes=(8,), step=8)
     # the views' dense descriptors kept in memory (float16) after their first use: a
     # view shortlisted again (the next photo of the same street) costs no second grid
@@ -129,6 +134,9 @@ class LocalizeConfig:
             raise ConfigError("ratio", self.match.ratio, "must be in (0, 1]")
         if self.dense_candidates < 0:
             raise ConfigError("dense_candidates", self.dense_candidates, "must be 0 or more")
+        if self.dense_sure_inliers < 0:
+            raise ConfigError("dense_sure_inliers", self.dense_sure_inliers,
+                              "must be 0 (never stop) or more")
         for name in ("place_radius", "correct_radius"):
             value = getattr(self, name)
             if value is not None and not value > 0:
@@ -522,6 +530,11 @@ class Localizer:
         pairs = match_descriptors(qdesc, desc, self.config.match)
         return qxy[pairs[:, 0]], kps[pairs[:, 1], :2]
 
+    def _unverified(self, index: int, rank: int, score: float) -> _Candidate:
+        empty = np.zeros((0, 2), np.float32)
+        return _Candidate(index, rank, score, self.model.database.names[index], empty, empty,
+                          None, np.zeros(0, bool))
+
     def _candidate(self, index: int, rank: int, score: float, qxy: np.ndarray,
                    qdesc: np.ndarray, origin: tuple[float, float, float],
                    size: tuple[int, int],
@@ -650,8 +663,20 @@ class Localizer:
         qxy, qdesc = kps[: cfg.query_features, :2], desc[: cfg.query_features]
         size = (image.shape[1], image.shape[0])
         origin = self._origin(int(idx[0]))
-        cands = [self._candidate(int(j), r + 1, float(s), qxy, qdesc, origin, size, dense_query,
-                                 photo) for r, (j, s) in enumerate(zip(idx, scores, strict=True))]
+        cands: list[_Candidate] = []
+        sure = None  # the position of a view verified beyond doubt, once there is one
+        for r, (j, s) in enumerate(zip(idx, scores, strict=True)):
+            if sure is not None and np.hypot(*(self.positions[j] - sure)) > cfg.place_radius:
+                # past a sure view only its own place's views are verified (which of them is
+                # the best); the rest of the shortlist stays in it, unverified
+                cands.append(self._unverified(int(j), r + 1, float(s)))
+                continue
+            cands.append(self._candidate(int(j), r + 1, float(s), qxy, qdesc, origin, size,
+                                         dense_query, photo))
+            if (sure is None and cfg.dense_sure_inliers > 0 and dense_query is not None and
+                    r + 1 <= cfg.dense_candidates and
+                    cands[-1].n_inliers >= cfg.dense_sure_inliers):
+                sure = self.positions[j]
         timings["verification"] = time.perf_counter() - t
         t = time.perf_counter()
         answer = self._answer(photo, cands, scores, origin, size)

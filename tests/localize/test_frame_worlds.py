@@ -86,3 +86,22 @@ def test_the_cached_dense_grid_finds_the_same_best_views(walk):
             assert abs(w.matches - c.matches) <= max(2, c.matches // 50), (w, c)
             assert abs(w.inliers - c.inliers) <= 3 + 0.15 * c.inliers, (w, c)
     assert cached.__dict__["_dense_cache"]  # the cache was used
+
+
+def test_a_sure_dense_view_ends_the_verification(walk):
+    model, photos = walk
+    day = str(Path(photos[0]).parents[1] / "day_left" / "Image030.jpg")  # a viewpoint shift
+    full = Localizer(model, LocalizeConfig(dense_sure_inliers=0))
+    stopped = full.with_config(dense_sure_inliers=60)
+    fewer = 0
+    for photo in (day, *photos):
+        image = cv2.imread(photo)
+        a, b = full.localize(image, photo), stopped.localize(image, photo)
+        assert b.shortlist == a.shortlist  # the views not verified stay in the shortlist
+        assert sorted(b.ranking) == sorted(a.ranking)
+        if len(b.supports) < len(a.supports):
+            fewer += 1
+            # it stopped at a view of at least 60 inliers, and answers with the best one
+            assert max(s.inliers for s in b.supports) >= 60
+            assert b.supports[0].inliers >= 60
+    assert fewer >= 1  # the day photo's first views are that sure (2026-12-24: 1 of 30)

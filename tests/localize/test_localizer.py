@@ -186,6 +186,7 @@ def test_a_dataset_without_depth_falls_back_to_the_view_position(model, queries,
 def test_settings_are_checked(model, tmp_path):
     for bad, name in ((dict(shortlist=0), "shortlist"), (dict(precision=1.5), "precision"),
                       (dict(dense_candidates=-1), "dense_candidates"),
+                      (dict(dense_sure_inliers=-1), "dense_sure_inliers"),
                       (dict(place_radius=0.0), "place_radius"),
                       (dict(correct_radius=-2.0), "correct_radius")):
         with pytest.raises(Exception, match=name):
