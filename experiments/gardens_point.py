@@ -34,8 +34,9 @@ from perloc.localize.pose import verify_2d
 SETTINGS = {
     "rootSIFT verification of 50 views (the old default)": dict(shortlist=50,
                                                                  dense_candidates=0),
-    "dense verification of 30 views, all verified": dict(dense_sure_inliers=0),
-    "dense verification of 30 views, past a view of 60 inliers only its place's (the default)": {},
+    "dense verification of 30 views, all verified (the default)": {},
+    "dense verification of 30 views, past a view of 60 inliers only its place's":
+        dict(dense_sure_inliers=60),
 }
 SPLITS = {  # name -> (folder, frames, role)
     "night 000-049": ("night_right", range(0, 50), "tuning"),

@@ -107,10 +107,12 @@ class LocalizeConfig:
     dense_candidates: int = 30
     dense_with_sparse: bool = False
     # past the first dense candidate with this many inliers only the views of its place
-    # (within place_radius) are verified (0: all): a wrong view's dense matches rarely
-    # verify at all (7-10% reach min_inliers on Gardens Point), and a photo whose place is
-    # that sure needs no 30 views, only the best of its place's
-    dense_sure_inliers: int = 60
+    # (within place_radius) are verified (0: all). A wrong view's dense matches rarely
+    # verify (7-10% reach min_inliers on Gardens Point): at 60, recall@1 there is the same
+    # and a day photo takes half the time, but on the synthetic demo city the confidence
+    # map, which reads the other places' inliers, lost its 95% precision (89.4%): not the
+    # default (docs/localize.md)
+    dense_sure_inliers: int = 0
     dense: DenseConfig = DenseConfig(sizes=(8,), step=8)
     # the views' dense descriptors kept in memory (float16) after their first use: a
     # view shortlisted again (the next photo of the same street) costs no second grid
