@@ -22,6 +22,8 @@
       dataset/                    the DATASET above, with its encodings and models
       check/                      the self-check's photos and check.json (its result)
       build.json  build.html      each step's time, the sizes, the check
+      dataset/positions.csv       a build from images (``--images``): links to them and
+                                  their positions (:mod:`perloc.pipeline.build_images`)
 """
 
 from __future__ import annotations
@@ -78,6 +80,7 @@ CACHE = "cache"
 DATASET = "dataset"  # also the demo's and the benchmark's cities' dataset folder
 CHECK_FOLDER = "check"
 CHECK_RECORD = "check.json"
+POSITIONS_TABLE = "positions.csv"  # a build from images: their positions (file, x, y, lat, lng)
 BUILD_RECORD = "build.json"
 BUILD_PAGE = "build.html"
 

@@ -25,7 +25,7 @@ import numpy as np
 from perloc.errors import PerlocError
 from perloc.features.images import list_images
 from perloc.geo.naming import parse_file_name
-from perloc.io import atomic_write_text
+from perloc.io import atomic_write_csv, atomic_write_text
 
 Rows = list[tuple[str, float, float]]
 
@@ -142,3 +142,88 @@ def sequence(folder: str | Path, pattern: str = r"(\d+)", step: float | None = N
     if not all(math.isfinite(x) for _, x, _ in rows):
         raise BenchmarkFormatError(f"{folder}: frame numbers / step {step} are too large")
     return rows
+
+
+def exif_gps(folder: str | Path) -> list[tuple[str, float, float]]:
+    """Rows ``(file, lat, lng)`` of a folder of photos from their EXIF GPS fixes (a phone's
+    photos); a photo without one is named."""
+    from perloc.geo.exif import read_gps
+
+    root, names = list_images(folder)
+    rows = []
+    for n in names:
+        fix = read_gps(root / n)
+        if fix is None:
+            raise BenchmarkFormatError(f"{_shown(root / n)}: no EXIF GPS position (give "
+                                       "--positions CSV or --sequence)")
+        rows.append((n, fix.lat, fix.lng))
+    return rows
+
+
+# where a folder's positions come from (perloc build --images): the first that applies
+POSITION_SOURCES = ("csv", "utm-names", "exif", "sequence")
+
+
+def folder_positions(folder: str | Path, source: str | None = None,
+                     csv_file: str | Path | None = None, step: float | None = None
+                     ) -> tuple[list[dict], str]:
+    """Rows ``{file, x, y, lat, lng}`` of every image in ``folder`` (``lat``/``lng`` "" where
+    the world is not geographic) and the source used: ``csv`` (a CSV with ``file`` and
+    lat/lng, utm_east/utm_north or x/y), ``utm-names`` (``@UTM_east@UTM_north@`` names, a
+    VPR-methods-evaluation folder), ``exif`` or ``sequence`` (frame numbers in the names).
+    ``source`` None: the CSV when given, else @UTM@ names, else EXIF when every photo has it;
+    a sequence is asked for, never guessed (any name holds a number)."""
+    from perloc.geo.naming import to_utm
+    from perloc.geo.positions import positions_from_csv
+
+    if source is None:
+        source = "csv" if csv_file is not None else None
+    _, names = list_images(folder)
+    if source is None:
+        for candidate, reader in (("utm-names", utm_names), ("exif", exif_gps)):
+            try:
+                reader(Path(folder))
+            except BenchmarkFormatError:
+                continue
+            source = candidate
+            break
+        else:
+            raise BenchmarkFormatError(
+                f"{folder}: no positions in the file names (@UTM_east@UTM_north@) nor in EXIF; "
+                "give --positions CSV, or --sequence for frames of a route")
+    if source not in POSITION_SOURCES:
+        raise BenchmarkFormatError(f"{source}: not a position source "
+                                   f"({', '.join(POSITION_SOURCES)})")
+    if source == "csv":
+        if csv_file is None:
+            raise BenchmarkFormatError("positions from a CSV need the CSV (--positions)")
+        table = positions_from_csv(csv_file)
+        with open(csv_file, newline="") as f:
+            given = {r.get("file") or r.get("image") or r.get("name"): r
+                     for r in csv.DictReader(f)}
+        missing = [n for n in names if n not in table]
+        if missing:
+            raise BenchmarkFormatError(f"{_shown(missing[0])}: in {folder} but not in {csv_file} "
+                                       f"({len(missing)} images have no position)")
+        out = []
+        for n in names:
+            r = given[n]
+            lat, lng = (r.get("lat") or "", r.get("lng") or "")
+            out.append({"file": n, "x": table[n][0], "y": table[n][1], "lat": lat, "lng": lng})
+        return out, source
+    if source == "exif":
+        out = []
+        for n, lat, lng in exif_gps(folder):
+            utm = to_utm(lat, lng)
+            out.append({"file": n, "x": utm.easting, "y": utm.northing, "lat": f"{lat:.8f}",
+                        "lng": f"{lng:.8f}"})
+        return out, source
+    rows = utm_names(Path(folder)) if source == "utm-names" else sequence(folder, step=step)
+    return [{"file": n, "x": x, "y": y, "lat": "", "lng": ""} for n, x, y in rows], source
+
+
+def write_position_table(rows: list[dict], path: str | Path) -> Path:
+    """The rows of :func:`folder_positions` as a positions CSV (file, x, y, lat, lng)."""
+    return atomic_write_csv(path, [{**r, "x": f"{float(r['x']):.3f}",
+                                     "y": f"{float(r['y']):.3f}"} for r in rows],
+                            ["file", "x", "y", "lat", "lng"])

@@ -11,6 +11,11 @@ from pathlib import Path
 
 from perloc.errors import PerlocError
 from perloc.geo.views import is_dataset, read_views
+from perloc.layout import ENCODINGS, MODELS
+
+# what perloc writes beside a folder's images (a model's tuning photos, an encoding's
+# queries) is not one of them
+_WRITTEN = {ENCODINGS, MODELS}
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 
@@ -39,7 +44,8 @@ def list_images(source: str | Path, csv_file: str | Path | None = None) -> tuple
     else:
         names = sorted(str(p.relative_to(root)) for p in root.rglob("*")
                        if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
-                       and "_depth" not in p.stem and not p.name.endswith("depth@.npy"))
+                       and "_depth" not in p.stem and not p.name.endswith("depth@.npy")
+                       and p.relative_to(root).parts[0] not in _WRITTEN)
     if not names:
         raise ImageSourceError(f"{root}: no images found")
     return root, names

@@ -121,10 +121,20 @@ def _by_name(names: list[str], table: dict[str, tuple[float, float]],
     return out
 
 
-def image_latlng(root: str | Path, names: list[str]) -> np.ndarray:
-    """(N, 2) lat/lng of ``names`` where known (views.csv or @UTM@ names), NaN elsewhere."""
+def image_latlng(root: str | Path, names: list[str], csv_file: str | Path | None = None
+                 ) -> np.ndarray:
+    """(N, 2) lat/lng of ``names`` where known (the ``lat``/``lng`` columns of the positions
+    CSV, views.csv or @UTM@ names), NaN elsewhere."""
     table = {}
-    for r in read_views(root) or []:
+    rows = read_views(root) or []
+    if csv_file is not None:
+        try:
+            with open(csv_file, newline="") as f:
+                rows = list(csv.DictReader(f))
+        except (OSError, UnicodeDecodeError, csv.Error) as exc:
+            raise PositionsError(f"{csv_file}: cannot read ({exc})") from None
+    for r in rows:
+        r = {**r, "file": r.get("file") or r.get("image") or r.get("name")}
         try:
             table[r["file"]] = (float(r["lat"]), float(r["lng"]))
         except (KeyError, TypeError, ValueError):

@@ -22,6 +22,9 @@ STREET_PLACE = 25.0
 # wrong answers, which on a walk of 200 frames pools 50 frames into one "place")
 RIGHT_SPACINGS = 2.0
 PLACE_SPACINGS = 2.0
+# hard negatives of such a world: images farther than 10 spacings (Gardens Point's
+# protocol, "farther than 10 frames"; 5 times what is right, as the streets' 40 m is twice)
+NEGATIVE_SPACINGS = 10.0
 
 
 @dataclass(frozen=True)

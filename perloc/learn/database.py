@@ -34,6 +34,7 @@ class Database:
     kind: str  # "bow", "fv" or "import"
     checksum: str
     source: Encoding | None = None
+    positions_csv: Path | None = None  # where the positions came from (None: the dataset)
 
     @property
     def name(self) -> str:
@@ -56,7 +57,7 @@ class Database:
         """(n, 2) lat/lng of the images (all, or ``indices``), NaN where unknown."""
         names = self.names if indices is None else [self.names[i] for i in indices]
         root = self.dataset if self.dataset is not None else self.encoding.folder
-        return image_latlng(root, names)
+        return image_latlng(root, names, self.positions_csv)
 
 
 def load_database(encoding: str | Path | Encoding, positions_csv: str | Path | None = None
@@ -67,4 +68,5 @@ def load_database(encoding: str | Path | Encoding, positions_csv: str | Path | N
     matrix, names = read_rows(enc.folder)
     positions = image_positions(enc.dataset, names,
                                 Path(positions_csv) if positions_csv else None)
-    return Database(enc, matrix, names, positions, kind, enc.checksum(), source=enc)
+    return Database(enc, matrix, names, positions, kind, enc.checksum(), source=enc,
+                    positions_csv=Path(positions_csv) if positions_csv else None)

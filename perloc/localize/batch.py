@@ -210,7 +210,7 @@ def panorama_exclusions(localizer: Localizer, rows: list[dict]) -> list[list[int
     the panorama's views, and of views synthesized from it, and with a ``left_out`` radius
     (a photo of a place the model must not know) of every view within that many metres of
     the row's position; None when no row names one."""
-    if not any(r.get("pano_id") for r in rows):
+    if not any(r.get("pano_id") or float(r.get("left_out") or 0.0) > 0 for r in rows):
         return None
     index = {name: i for i, name in enumerate(localizer.model.database.names)}
     of_pano: dict[str, list[int]] = {}

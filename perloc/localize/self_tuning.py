@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import csv
 import hashlib
-import io
 import json
 import math
 from dataclasses import asdict, dataclass
@@ -37,7 +36,7 @@ import numpy as np
 from perloc.collect.cutouts import CutoutPlan, View
 from perloc.errors import ConfigError, PerlocError
 from perloc.geo.naming import from_utm
-from perloc.io import atomic_write_json, atomic_write_text, write_image
+from perloc.io import atomic_write_csv, atomic_write_json, write_image
 from perloc.layout import PANORAMAS_TABLE, SELF_TUNING
 from perloc.localize.localizer import GPS_ERROR, GpsError
 from perloc.sim.camera import expose, linear_to_srgb, srgb_to_linear
@@ -129,14 +128,10 @@ def _panoramas(dataset: Path) -> list[dict]:
     return rows
 
 
-def _plan(i: int, panos: list[dict], config: SelfTuningConfig) -> _Plan:
-    rng = np.random.default_rng([config.seed, i])
-    pano = panos[int(rng.integers(len(panos)))]
-    width = int(rng.choice(config.widths))
-    height = max(16, int(round(width / float(rng.choice(config.aspects)))))
-    view = View(float(rng.uniform(0, 360)), float(rng.uniform(*config.pitch)),
-                float(rng.uniform(*config.fov)), width, height,
-                float(rng.uniform(-config.roll, config.roll)))
+def draw_light(rng: np.random.Generator, config, width: int, height: int) -> tuple:
+    """A photo's light and occluder, drawn: ``(condition, stops, gains, occluder)`` for
+    :func:`relight` (``config``: the shares and ranges of :class:`SelfTuningConfig`, which
+    the tuning photos of a folder of images share)."""
     u = rng.random()
     condition = "night" if u < config.night else "dusk" if u < config.night + config.dusk \
         else "day"
@@ -150,6 +145,18 @@ def _plan(i: int, panos: list[dict], config: SelfTuningConfig) -> _Plan:
         h = min(1.0, area / w)
         occluder = (float(rng.uniform(0, 1 - w)), float(rng.uniform(0, 1 - h)), w, h,
                     tuple(int(c) for c in rng.integers(0, 256, 3)))
+    return condition, stops, gains, occluder
+
+
+def _plan(i: int, panos: list[dict], config: SelfTuningConfig) -> _Plan:
+    rng = np.random.default_rng([config.seed, i])
+    pano = panos[int(rng.integers(len(panos)))]
+    width = int(rng.choice(config.widths))
+    height = max(16, int(round(width / float(rng.choice(config.aspects)))))
+    view = View(float(rng.uniform(0, 360)), float(rng.uniform(*config.pitch)),
+                float(rng.uniform(*config.fov)), width, height,
+                float(rng.uniform(-config.roll, config.roll)))
+    condition, stops, gains, occluder = draw_light(rng, config, width, height)
     r, a = float(rng.uniform(*config.offset)), float(rng.uniform(0, 2 * math.pi))
     # a stream of its own: the photos themselves do not depend on which are unknown places
     unknown = np.random.default_rng([config.seed, i, 3]).random() < config.unknown
@@ -213,21 +220,50 @@ def _photo(panorama: np.ndarray, caster, offset: tuple[float, float], plan: _Pla
            config: SelfTuningConfig) -> np.ndarray:
     """The tuning photo of one plan: the view, its light, its occluder (BGR uint8)."""
     image = _view_from(panorama, caster, float(plan.pano["heading"]), offset, plan.view)
-    linear = srgb_to_linear(image.astype(np.float32) / 255.0) * np.float32(plan.gains)
-    if plan.condition == "day":
-        linear *= np.float32(2.0 ** plan.stops)
+    return relight(image, (plan.condition, plan.stops, plan.gains, plan.occluder),
+                   [config.seed, plan.index])
+
+
+def relight(image: np.ndarray, light: tuple, seed: list[int]) -> np.ndarray:
+    """A daylight image under a drawn light (:func:`draw_light`): its exposure and colour
+    gains, its occluder, and at dusk or night the phone camera's low light (BGR uint8)."""
+    condition, stops, gains, occluder = light
+    linear = srgb_to_linear(image.astype(np.float32) / 255.0) * np.float32(gains)
+    if condition == "day":
+        linear *= np.float32(2.0 ** stops)
     image = np.clip(np.rint(linear_to_srgb(linear) * 255.0), 0, 255).astype(np.uint8)
-    if plan.occluder is not None:
-        x, y, w, h, bgr = plan.occluder
+    if occluder is not None:
+        x, y, w, h, bgr = occluder
         H, W = image.shape[:2]  # noqa: N806
         x0, y0 = int(x * W), int(y * H)
         x1, y1 = max(x0 + 1, int((x + w) * W)), max(y0 + 1, int((y + h) * H))
-        rng = np.random.default_rng([config.seed, plan.index, 1])
+        rng = np.random.default_rng([*seed, 1])
         shade = rng.normal(0.0, 12.0, (y1 - y0, x1 - x0, 1))  # not a flat, featureless patch
         image[y0:y1, x0:x1] = np.clip(np.float32(bgr) + shade, 0, 255).astype(np.uint8)
-    if plan.condition != "day":
-        image, _ = expose(image, plan.condition, [config.seed, plan.index, 2])
+    if condition != "day":
+        image, _ = expose(image, condition, [*seed, 2])
     return image
+
+
+def tuning_folder(out: Path, recipe: dict, photos: int) -> bool:
+    """Whether ``out`` holds all ``photos`` tuning photos of ``recipe`` (the same
+    ``digest``) already; if not, it is readied for them: another recipe's photos removed
+    (the photos on disk of this one are kept, written one by one) and the recipe written."""
+    table, written = out / TUNING_TABLE, out / RECIPE_FILE
+    try:
+        same = json.loads(written.read_text()).get("digest") == recipe["digest"]
+    except (OSError, ValueError):
+        same = False
+    if same and table.is_file() and sum(1 for _ in open(table)) - 1 == photos:
+        return True
+    folder = out / "photos"
+    if not same:  # another recipe's photos (or none): not these
+        table.unlink(missing_ok=True)
+        for p in folder.glob("*.jpg") if folder.is_dir() else []:
+            p.unlink()
+        folder.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(written, recipe)
+    return False
 
 
 def make_tuning_photos(dataset: str | Path, out: str | Path,
@@ -243,20 +279,9 @@ def make_tuning_photos(dataset: str | Path, out: str | Path,
     panos = _panoramas(dataset)
     recipe = {"format": "perloc-self-tuning", "version": 1, "digest": config.digest(),
               "dataset": str(dataset.resolve()), "panoramas": len(panos), **asdict(config)}
-    table, written = out / TUNING_TABLE, out / RECIPE_FILE
-    try:
-        same = json.loads(written.read_text()).get("digest") == recipe["digest"]
-    except (OSError, ValueError):
-        same = False
-    if same and table.is_file() and sum(1 for _ in open(table)) - 1 == config.photos:
+    table = out / TUNING_TABLE
+    if tuning_folder(out, recipe, config.photos):
         return table
-    photos = out / "photos"
-    if not same:  # another recipe's photos (or none): not these
-        table.unlink(missing_ok=True)
-        for p in photos.glob("*.jpg") if photos.is_dir() else []:
-            p.unlink()
-        photos.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(written, recipe)
     plans = [_plan(i, panos, config) for i in range(config.photos)]
     rows = []
     by_pano: dict[str, list[_Plan]] = {}
@@ -294,12 +319,7 @@ def make_tuning_photos(dataset: str | Path, out: str | Path,
                              "left_out": f"{p.left_out:g}", "_i": p.index})
                 bar.update()
     rows.sort(key=lambda r: r.pop("_i"))
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=PHOTO_FIELDS, lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write_text(table, buf.getvalue())
-    return table
+    return atomic_write_csv(table, rows, PHOTO_FIELDS)
 
 
 def fit_self_confidence(localizer, config: SelfTuningConfig = SelfTuningConfig(),

@@ -123,15 +123,11 @@ def check_step(localizer, dataset: Path, out: Path, config: BuildConfig,
 
     table = make_tuning_photos(dataset, out, SelfTuningConfig(photos=config.check_photos,
                                                               seed=config.seed + 1), progress)
-    record = out / CHECK_RECORD
     inputs = {"photos": file_digest(table), "model": localizer.model_checksum,
               "confidence": localizer.confidence.to_json()}
-    try:
-        done = json.loads(record.read_text())
-        if done["inputs"] == json.loads(json.dumps(inputs)):
-            return done["result"]
-    except (OSError, ValueError, KeyError, TypeError):
-        pass  # not checked yet, or with other inputs
+    done = checked(out, inputs)
+    if done is not None:
+        return done
     rows = read_query_table(table)
     answers = localize_photos(localizer, [r["path"] for r in rows], n_workers=config.workers,
                               progress=progress, exclusions=panorama_exclusions(localizer, rows))
@@ -143,11 +139,22 @@ def check_step(localizer, dataset: Path, out: Path, config: BuildConfig,
               "precision": float(right[known].mean()) if known.any() else None,
               "precision_target": localizer.config.precision,
               "ece": float(expected_calibration_error(prob, right))}
-    atomic_write_json(record, {"inputs": inputs, "result": result})
+    atomic_write_json(out / CHECK_RECORD, {"inputs": inputs, "result": result})
     return result
 
 
-def _size(path: Path) -> int:
+def checked(out: Path, inputs: dict) -> dict | None:
+    """The check's result kept in ``out`` when it was made from these inputs, else None."""
+    try:
+        done = json.loads((out / CHECK_RECORD).read_text())
+        if done["inputs"] == json.loads(json.dumps(inputs)):
+            return done["result"]
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # not checked yet, or with other inputs
+    return None
+
+
+def folder_size(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.exists() else 0
 
 
@@ -167,14 +174,7 @@ def run_build(config: BuildConfig, out: str | Path, progress: bool = True) -> di
     record: dict = {"format": "perloc-build", "version": 1, "encoding": name,
                     "dataset": DATASET, "steps": []}
 
-    def step(label: str, what):
-        t0 = time.perf_counter()
-        if progress:
-            print(f"[{STEPS.index(label) + 1}/{len(STEPS)}] {label}", flush=True)
-        result = what()
-        record["steps"].append({"step": label, "seconds": round(time.perf_counter() - t0, 1)})
-        return result
-
+    step = StepRunner(record, STEPS, progress)
     # one writer per folder; the steps' Dask workers started once
     with writing(out, "perloc build"), shared_cluster(config.workers):
         summary = step("collect", lambda: collect_step(config, dataset))
@@ -200,15 +200,46 @@ def run_build(config: BuildConfig, out: str | Path, progress: bool = True) -> di
         localizer = localizer.with_confidence(fitted)
         check = step("check", lambda: check_step(localizer, dataset, out / CHECK_FOLDER,
                                                  config, progress))
+        check["what"] = (f"{check['photos']} photos cut from the crawl's own panoramas "
+                         "(another seed than the tuning photos), each localized without its "
+                         "panorama's views")
+        check["right_radius"], check["units"] = localizer.config.correct_radius, "m"
         record["check"] = check
-        record["model"] = str(model.relative_to(out))
-        record["sizes"] = {"dataset": _size(dataset), "model": _size(model),
-                           "features": _size(dataset / FEATURES),
-                           "encoding": _size(enc.folder)}
-        record["threshold"] = fitted.threshold(localizer.config.precision)
-        record["config"] = json.loads(json.dumps(asdict(config), default=str))
-        atomic_write_json(out / BUILD_RECORD, record)
-        atomic_write_text(out / BUILD_PAGE, build_html(record))
+        return finish_record(record, out, config, model, enc, fitted.threshold(
+            localizer.config.precision))
+
+
+@dataclass
+class StepRunner:
+    """Runs a build's steps in order, saying which, and records each one's time."""
+
+    record: dict
+    steps: tuple[str, ...]
+    progress: bool = True
+
+    def __call__(self, label: str, what):
+        t0 = time.perf_counter()
+        if self.progress:
+            print(f"[{self.steps.index(label) + 1}/{len(self.steps)}] {label}", flush=True)
+        result = what()
+        self.record["steps"].append({"step": label,
+                                     "seconds": round(time.perf_counter() - t0, 1)})
+        return result
+
+
+def finish_record(record: dict, out: Path, config, model: Path, enc, threshold: float
+                  ) -> dict:
+    """The build's record completed (the model, the sizes, the threshold, the config) and
+    written with its page."""
+    dataset = out / DATASET
+    record["model"] = str(model.relative_to(out))
+    record["sizes"] = {"dataset": folder_size(dataset), "model": folder_size(model),
+                       "features": folder_size(dataset / FEATURES),
+                       "encoding": folder_size(enc.folder)}
+    record["threshold"] = threshold
+    record["config"] = json.loads(json.dumps(asdict(config), default=str))
+    atomic_write_json(out / BUILD_RECORD, record)
+    atomic_write_text(out / BUILD_PAGE, build_html(record))
     return record
 
 
@@ -216,23 +247,43 @@ def _mb(n: int) -> str:
     return f"{n / 1e6:.1f} MB"
 
 
+def _check_line(c: dict) -> str:
+    precision = "-" if c["precision"] is None else f"{100 * c['precision']:.1f}%"
+    return (f"{c['what']}: {100 * c['right']:.1f}% right within {c['right_radius']:g} "
+            f"{c['units']}; at the {100 * c['precision_target']:.0f}% threshold "
+            f"{100 * c['answered']:.1f}% answered, {precision} of them right; "
+            f"ECE {c['ece']:.3f}")
+
+
 def summary_text(record: dict, out: Path) -> str:
     """The lines ``perloc build`` prints at the end."""
     c = record["check"]
-    precision = "-" if c["precision"] is None else f"{100 * c['precision']:.1f}%"
     times = ", ".join(f"{s['step']} {s['seconds']:.0f} s" for s in record["steps"])
     sizes = record["sizes"]
-    return "\n".join([
+    lines = [
         f"built:   {out / record['model']}  ({record['encoding']}; dataset "
         f"{_mb(sizes['dataset'])}, model {_mb(sizes['model'])})",
         f"steps:   {times}",
-        f"check:   {c['photos']} photos cut from the crawl's own panoramas (each without its "
-        f"panorama): {100 * c['right']:.1f}% right within 20 m; at the "
-        f"{100 * c['precision_target']:.0f}% threshold {100 * c['answered']:.1f}% answered, "
-        f"{precision} of them right; ECE {c['ece']:.3f}",
-        f"page:    {out / BUILD_PAGE}",
-        f"serve:   perloc serve {out / record['model']}",
-    ])
+        f"check:   {_check_line(c)}",
+    ]
+    if "queries" in c:
+        lines.append(f"queries: {_check_line(c['queries'])}")
+    if "scale" in record:
+        s = record["scale"]
+        lines.append(f"world:   {s['units']}; right within {s['right']:g} "
+                     f"({s['sources']['right']}), negatives farther than "
+                     f"{s['negative_radius']:g} ({s['sources']['negative_radius']})")
+    return "\n".join([*lines, f"page:    {out / BUILD_PAGE}",
+                      f"serve:   perloc serve {out / record['model']}"])
+
+
+def _check_table(c: dict) -> str:
+    precision = "-" if c["precision"] is None else f"{100 * c['precision']:.1f}%"
+    return (f"<p>{c['what']}.</p><table><tr><th>right within {c['right_radius']:g} "
+            f"{c['units']}</th><th>answered at the threshold</th>"
+            "<th>precision of answers</th><th>ECE</th></tr>"
+            f"<tr><td>{100 * c['right']:.1f}%</td><td>{100 * c['answered']:.1f}%</td>"
+            f"<td>{precision}</td><td>{c['ece']:.3f}</td></tr></table>")
 
 
 def build_html(record: dict) -> str:
@@ -246,18 +297,21 @@ def build_html(record: dict) -> str:
                    for s in record["steps"])
     sizes = "".join(f"<tr><td>{escape(k)}</td><td>{_mb(v)}</td></tr>"
                     for k, v in record["sizes"].items())
-    precision = "-" if c["precision"] is None else f"{100 * c['precision']:.1f}%"
     body = [
         "<h1>perloc build</h1>",
         f"<p>Model <code>{escape(record['model'])}</code> ({escape(record['encoding'])}); "
         f"serve it with <code>perloc serve {escape(record['model'])}</code>.</p>",
-        "<h2>Self-check</h2>",
-        f"<p>{c['photos']} photos cut from the crawl's own panoramas (another seed than the "
-        "tuning photos), each localized without its panorama's views.</p>",
-        "<table><tr><th>right within 20 m</th><th>answered at the threshold</th>"
-        "<th>precision of answers</th><th>ECE</th></tr>"
-        f"<tr><td>{100 * c['right']:.1f}%</td><td>{100 * c['answered']:.1f}%</td>"
-        f"<td>{precision}</td><td>{c['ece']:.3f}</td></tr></table>",
+        "<h2>Self-check</h2>", _check_table(c),
+    ]
+    if "queries" in c:
+        body += ["<h2>Labelled queries</h2>", _check_table(c["queries"])]
+    if "scale" in record:
+        s = record["scale"]
+        body.append(f"<h2>World</h2><p>Units: {escape(s['units'])}; right within "
+                    f"{s['right']:g} ({escape(s['sources']['right'])}); hard negatives "
+                    f"farther than {s['negative_radius']:g} "
+                    f"({escape(s['sources']['negative_radius'])}).</p>")
+    body += [
         "<h2>Steps</h2><table><tr><th>step</th><th>seconds</th></tr>" + rows + "</table>",
         "<h2>Sizes</h2><table><tr><th>what</th><th>size</th></tr>" + sizes + "</table>",
     ]
