@@ -3,16 +3,15 @@
 A person's own images (a robot's frames, a dashcam's, phone photos) come without
 panoramas to cut new views from (:mod:`perloc.localize.self_tuning`), but every image's
 position is known. Each tuning photo is one database image made to look less like it: a
-crop of 60-95% of its width around a random centre (a photo taken nearer, or zoomed), a
+crop of 80-100% of its width around a random centre (a photo taken nearer, or zoomed), a
 small roll, another size, the light of :func:`~perloc.localize.self_tuning.draw_light`
 (exposure, white balance, for some photos the phone camera's night or dusk, an
 occluder) and a JPEG. It is localized with its own neighbourhood left out of the
-shortlist (every view within ``neighbourhood`` spacings of its position: the image itself,
-and in a sequence its next frames), so that it must be answered by the views beside it,
-as a new photo of the place is; a share of the photos (``unknown``) is localized with a
-whole stretch of the world left out (every view within the right radius plus one place's
-width), a photo of a place the model does not know, so the map learns what an answer
-looks like then.
+shortlist (every view within ``neighbourhood`` spacings of its position: the image
+itself), so that it must be answered by the views beside it, as a new photo of the place
+is; a share of the photos (``unknown``) is localized with a whole stretch of the world
+left out (every view within the right radius plus one place's width), a photo of a place
+the model does not know, so the map learns what an answer looks like then.
 
 The photos are a pure function of the images, the config and each photo's index, written
 one by one, atomically; a rerun keeps those on disk.
@@ -51,7 +50,13 @@ class ImageTuningError(PerlocError):
 class ImageTuningConfig:
     photos: int = 300
     seed: int = 0
-    crop: tuple[float, float] = (0.6, 0.95)  # share of the image's width kept
+    # share of the image's width kept (a photo nearer, or zoomed). The recipe was chosen on
+    # Gardens Point's tuning nights (night_right 000-049 against a build of day_right,
+    # experiments/image_tuning.py): with crops of 60-95% and the next frames left out too,
+    # the map answered 12% of them at the 95% threshold; with crops of 80-100% and the
+    # image alone left out, 62% (97% of them right); wider unknown stretches answered
+    # more, below 95% precision
+    crop: tuple[float, float] = (0.8, 1.0)
     roll: float = 3.0  # degrees either way
     widths: tuple[int, ...] = (480, 640, 800)
     # the light (perloc.localize.self_tuning.draw_light): the same shares as there, but
@@ -64,7 +69,11 @@ class ImageTuningConfig:
     occluder_area: tuple[float, float] = (0.05, 0.3)
     jpeg_quality: int = 90
     unknown: float = 0.25  # share of photos whose stretch of the world is left out
-    neighbourhood: float = 1.0  # spacings around a known photo left out (it and its next)
+    # spacings around a known photo left out: its own image (and any at its position)
+    neighbourhood: float = 0.5
+    # spacings around an unknown photo left out (None: the right radius and a place's width,
+    # the least that leaves no right view nor a place reaching one)
+    stretch: float | None = None
 
     def validate(self) -> ImageTuningConfig:
         if self.photos < 10:
@@ -89,7 +98,8 @@ def left_out_radii(config: ImageTuningConfig, scale: WorldScale, positions: np.n
     (its neighbourhood, in spacings of the images' positions) and around an unknown one (no
     view left that is right, nor of the place of one that is)."""
     spacing = scale.spacing or median_spacing(positions)
-    return config.neighbourhood * spacing, scale.right + scale.place
+    least = scale.right + scale.place
+    return config.neighbourhood * spacing, max(least, (config.stretch or 0.0) * spacing)
 
 
 def _photo(image: np.ndarray, i: int, config: ImageTuningConfig) -> tuple[np.ndarray, dict]:
