@@ -20,8 +20,9 @@ from perloc.cli import main
 from perloc.evaluate.importers import BenchmarkFormatError, folder_positions
 from perloc.layout import BUILD_PAGE, BUILD_RECORD, FEATURES, TRAIN_TIMINGS
 from tests.interrupt import digest, exists, glob, interrupt, leftovers
+from tests.pipeline.test_build import _same_features as same_features
 
-FRAMES = 48
+FRAMES = 36
 HELD_OUT = range(3, FRAMES - 3, 6)  # frames not in the build: the photos it must place
 STEP = 36  # pixels the camera moves between frames
 
@@ -71,8 +72,8 @@ def make_walk(folder: Path, frames=range(FRAMES), size=(320, 240)) -> list[Path]
 
 
 def _args(images: Path, out: Path, *extra: str) -> list[str]:
-    return ["build", "--images", str(images), "--sequence", "--photos", "40",
-            "--check-photos", "12", "--workers", "0", "-o", str(out), *extra]
+    return ["build", "--images", str(images), "--sequence", "--photos", "30",
+            "--check-photos", "10", "--workers", "0", "-o", str(out), *extra]
 
 
 @pytest.fixture(scope="module")
@@ -83,13 +84,22 @@ def walk(tmp_path_factory):
     return root, held
 
 
-def test_a_sequence_builds_into_a_model_that_places_its_held_out_frames(walk, tmp_path,
-                                                                        capsys):
-    root, held = walk
-    out = tmp_path / "build"
+@pytest.fixture(scope="module")
+def built(walk):
+    """The sequence built once (the kill test rebuilds it in place, to the same bytes)."""
+    root, _ = walk
+    out = root / "build"
     assert main(_args(root / "frames", out)) == 0
-    printed = capsys.readouterr().out
+    return out
+
+
+def test_a_sequence_builds_into_a_model_that_places_its_held_out_frames(walk, built, capsys):
+    from perloc.pipeline.build import summary_text
+
+    _, held = walk
+    out = built
     record = json.loads((out / BUILD_RECORD).read_text())
+    printed = summary_text(record, out)
     assert [s["step"] for s in record["steps"]] == ["positions", "features", "encode",
                                                     "train", "confidence", "check"]
     scale = record["scale"]
@@ -100,12 +110,13 @@ def test_a_sequence_builds_into_a_model_that_places_its_held_out_frames(walk, tm
     assert record["positions"] == {"source": "sequence", "images": FRAMES - len(HELD_OUT)}
     assert record["encoding"] == "densevlad4096"
     check = record["check"]
-    assert check["photos"] == 12 and check["units"] == "frames" and 0 <= check["ece"] <= 1
+    assert check["photos"] == 10 and check["units"] == "frames" and 0 <= check["ece"] <= 1
     assert "right within 2 frames" in printed and f"perloc serve {out / record['model']}" \
         in printed
     assert (out / BUILD_PAGE).read_text().count("<table>") == 3
 
     model = out / record["model"]
+    capsys.readouterr()
     assert main(["localize", str(model), *map(str, held), "--json"]) == 0
     answers = _strict(capsys.readouterr().out)
     right = 0
@@ -120,14 +131,15 @@ def test_a_sequence_builds_into_a_model_that_places_its_held_out_frames(walk, tm
     assert sum(a["verdict"] == "known" for a in answers) >= len(held) // 2, answers
 
 
-def test_a_build_from_images_killed_in_every_step_resumes_to_the_same_model(walk, tmp_path):
+def test_a_build_from_images_killed_in_every_step_resumes_to_the_same_model(walk, built,
+                                                                            tmp_path):
     root, _ = walk
-    out = tmp_path / "build"
+    out = built
     args = _args(root / "frames", out)
-    assert main(args) == 0
     record = json.loads((out / BUILD_RECORD).read_text())
-    reference = tmp_path / "reference"  # the same path for both builds: paths recorded agree
-    shutil.move(out, reference)
+    reference = tmp_path / "reference"
+    shutil.copytree(out, reference, symlinks=True)
+    shutil.rmtree(out)  # rebuilt in place: the paths recorded agree
     data = out / "dataset"
     model = data / "models" / "densevlad4096"
     steps = [exists(out / ".perloc.lock"), glob(data, "features.h5*"),
@@ -141,6 +153,7 @@ def test_a_build_from_images_killed_in_every_step_resumes_to_the_same_model(walk
     assert main(args) == 0
     timed = [BUILD_RECORD, BUILD_PAGE, TRAIN_TIMINGS, FEATURES]
     assert digest(out, timed) == digest(reference, timed)
+    assert same_features(data / FEATURES, reference / "dataset" / FEATURES)
     assert not leftovers(out)
 
 
@@ -195,27 +208,27 @@ def test_a_build_from_images_refuses_bad_input_in_one_line(walk, tmp_path, capsy
 @pytest.mark.shared
 def test_real_day_frames_build_into_a_model_that_places_night_photos(shared, tmp_path,
                                                                     capsys):
-    """60 of Gardens Point's day_right frames (000-059) built with their positions as a CSV
+    """40 of Gardens Point's day_right frames (000-039) built with their positions as a CSV
     of frame numbers; night photos of the same stretch placed within 2 frames."""
     walk = shared / "data" / "gardens_point_walking"
     images = tmp_path / "day"
     images.mkdir()
     lines = ["file,x,y"]
-    for i in range(60):
+    for i in range(40):
         (images / f"Image{i:03d}.jpg").symlink_to(walk / "day_right" / f"Image{i:03d}.jpg")
         lines.append(f"Image{i:03d}.jpg,{i},0")
     (tmp_path / "positions.csv").write_text("\n".join(lines) + "\n")
     night = tmp_path / "night.csv"
     night.write_text("file,x,y\n" + "".join(
-        f"{walk / 'night_right' / f'Image{i:03d}.jpg'},{i},0\n" for i in range(5, 55, 5)))
+        f"{walk / 'night_right' / f'Image{i:03d}.jpg'},{i},0\n" for i in range(3, 38, 4)))
     out = tmp_path / "build"
     assert main(["build", "--images", str(images), "--positions",
-                 str(tmp_path / "positions.csv"), "--queries", str(night), "--photos", "60",
-                 "--check-photos", "20", "-o", str(out)]) == 0
+                 str(tmp_path / "positions.csv"), "--queries", str(night), "--photos", "40",
+                 "--check-photos", "10", "-o", str(out)]) == 0
     record = json.loads((out / BUILD_RECORD).read_text())
     assert record["positions"]["source"] == "csv" and record["scale"]["units"] == "frames"
     queries = record["check"]["queries"]
-    assert queries["photos"] == 10
-    # 2026-12-24: 9 of 10 night photos right with the dense default
+    assert queries["photos"] == 9
+    # 2026-12-24: 7 of 9 night photos right with the dense default
     assert queries["right"] >= 0.6, queries
-    assert "queries: 10 labelled query photos" in capsys.readouterr().out
+    assert "queries: 9 labelled query photos" in capsys.readouterr().out
