@@ -14,7 +14,8 @@ mutual) that one fundamental matrix (USAC MAGSAC++, 3 px) keeps, and the same of
 grid matches (perloc's dense verification); the DoG repeatability (the share of the day
 photo's keypoints that, moved by the homography of the sparse inliers, land within 3 px of
 a night keypoint; pairs with fewer than 15 inliers left out). Medians and quartiles over
-pairs, written to OUT/results.md and results.json with the command and commit.
+pairs, written to OUT/results.md and results.json with the command and commit; each
+pair's statistics are kept in OUT/real/ and OUT/cityN/, so that a rerun skips them.
 
 The synthetic city's tuning seed (100) is the one the benchmark's settings are chosen
 on: calibrating its night against these statistics chooses nothing on reported frames.
@@ -94,16 +95,16 @@ def pair_statistics(day: np.ndarray, night: np.ndarray, sift: cv2.SIFT) -> dict:
     return out
 
 
-def real_pairs(source: Path, frames: range):
-    for i in frames:
-        day = cv2.imread(str(source / "day_right" / f"Image{i:03d}.jpg"))
-        night = cv2.imread(str(source / "night_right" / f"Image{i:03d}.jpg"))
-        if day is not None and night is not None:
-            yield day, night
+def real_pairs(source: Path, frames: range) -> list:
+    """One maker per frame of its day and night photos."""
+    def make(i: int):
+        return (cv2.imread(str(source / "day_right" / f"Image{i:03d}.jpg")),
+                cv2.imread(str(source / "night_right" / f"Image{i:03d}.jpg")))
+    return [(f"frame{i:03d}", lambda i=i: make(i)) for i in frames]
 
 
-def synthetic_pairs(seed: int, n: int, size=(640, 480)):
-    """The simulator's query photos of ``seed``'s city at "morning" and at "night", the
+def synthetic_pairs(seed: int, n: int, size=(640, 480)) -> list:
+    """One maker per query of ``seed``'s city: its photo at "morning" and at "night", the
     same camera (position, direction, lens, occluder) for both."""
     from dataclasses import replace
 
@@ -111,14 +112,12 @@ def synthetic_pairs(seed: int, n: int, size=(640, 480)):
     from perloc.sim.city import City, CityConfig
 
     city = City(CityConfig(seed=seed, blocks=(1, 1)))
-    for spec in city.query_specs(n):
-        day_spec, night_spec = replace(spec, condition="morning"), replace(spec,
-                                                                           condition="night")
-        day = expose(city.query_light(day_spec, size), "morning",
-                     [seed, 4000, *spec.name.encode()])[0]
-        night = expose(city.query_light(night_spec, size), "night",
-                       [seed, 4000, *spec.name.encode()])[0]
-        yield day, night
+
+    def make(spec):
+        key = [seed, 4000, *spec.name.encode()]
+        return tuple(expose(city.query_light(replace(spec, condition=c), size), c, key)[0]
+                     for c in ("morning", "night"))
+    return [(spec.name, lambda spec=spec: make(spec)) for spec in city.query_specs(n)]
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -130,14 +129,27 @@ def summarise(rows: list[dict]) -> dict:
     return out
 
 
-def measure(pairs) -> dict:
+def measure(pairs: list, folder: Path) -> dict:
+    """The statistics of each pair (kept in ``folder``, one file per pair: a rerun skips
+    the pairs done) and their quartiles."""
     sift = cv2.SIFT_create()
+    folder.mkdir(parents=True, exist_ok=True)
     day_rows, night_rows, pair_rows = [], [], []
-    for day, night in pairs:
-        day_rows.append(image_statistics(day, sift))
-        night_rows.append(image_statistics(night, sift))
-        pair_rows.append(pair_statistics(day, night, sift))
-        print(f"pair {len(pair_rows)}: {pair_rows[-1]}", flush=True)
+    for name, make in pairs:
+        done = folder / f"{name}.json"
+        if done.is_file():
+            row = json.loads(done.read_text())
+        else:
+            day, night = make()
+            if day is None or night is None:
+                continue
+            row = {"day": image_statistics(day, sift), "night": image_statistics(night, sift),
+                   "pair": pair_statistics(day, night, sift)}
+            done.write_text(json.dumps(row, default=float))
+            print(f"{name}: {row['pair']}", flush=True)
+        day_rows.append(row["day"])
+        night_rows.append(row["night"])
+        pair_rows.append(row["pair"])
     return {"pairs": len(pair_rows), "day": summarise(day_rows),
             "night": summarise(night_rows), "pair": summarise(pair_rows)}
 
@@ -151,9 +163,11 @@ def main() -> int:
     ap.add_argument("-o", "--output", required=True)
     args = ap.parse_args()
     a, b = (int(v) for v in args.frames.split(":"))
-    worlds = {"real (Gardens Point)": measure(real_pairs(Path(args.gardens_point), range(a, b))),
-              f"synthetic (city {args.sim_seed})": measure(synthetic_pairs(args.sim_seed,
-                                                                          args.sim_pairs))}
+    out = Path(args.output)
+    worlds = {"real (Gardens Point)": measure(real_pairs(Path(args.gardens_point), range(a, b)),
+                                              out / "real"),
+              f"synthetic (city {args.sim_seed})": measure(
+                  synthetic_pairs(args.sim_seed, args.sim_pairs), out / f"city{args.sim_seed}")}
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True, cwd=Path(__file__).parent).stdout.strip()
     command = "python " + " ".join(sys.argv)
@@ -176,8 +190,6 @@ def main() -> int:
     lines += ["", "Medians [quartiles] over pairs: " + ", ".join(
         f"{n} {worlds[n]['pairs']}" for n in names) + ".", "",
         f"command: `{command}`", f"commit: {commit}"]
-    out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
     (out / "results.md").write_text("\n".join(lines) + "\n")
     (out / "results.json").write_text(json.dumps({"command": command, "commit": commit,
                                                   "worlds": worlds}, indent=2))
