@@ -50,9 +50,10 @@ def image_statistics(bgr: np.ndarray, sift: cv2.SIFT) -> dict:
 
 
 def pair_statistics(day: np.ndarray, night: np.ndarray, sift: cv2.SIFT) -> dict:
-    from perloc.features.dense import DenseConfig, dense_sift
+    from perloc.features.dense import dense_sift
     from perloc.features.matching import MatchConfig, match_descriptors
     from perloc.features.sift import SiftConfig, extract
+    from perloc.localize import LocalizeConfig
     from perloc.localize.pose import verify_2d
 
     out = {}
@@ -63,7 +64,7 @@ def pair_statistics(day: np.ndarray, night: np.ndarray, sift: cv2.SIFT) -> dict:
         if len(pairs) > 8 else None
     out["sparse_matches"] = len(pairs)
     out["sparse_inlier_share"] = float(inliers.mean()) if inliers is not None else 0.0
-    config = DenseConfig()
+    config = LocalizeConfig().dense  # the dense verification's grid
     xd, ed = dense_sift(day, config)
     xn, en = dense_sift(night, config)
     dense = match_descriptors(en, ed, MatchConfig())
