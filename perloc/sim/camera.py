@@ -3,7 +3,7 @@ JPEG.
 
 The renderer draws display values (0-255 for a white surface in full light). A user's photo is
 not that: the phone meters the scene and picks an exposure time and a gain, the sensor counts
-photons (Poisson) and adds read noise (Gaussian), a hand-held shutter of 1/15 s smears the
+photons (Poisson) and adds read noise (Gaussian), a hand-held video frame of 1/30 s smears the
 image, bright lamps and lit windows clip and spread veiling glare, and the result is gamma
 encoded and written as a JPEG. At night this lifts the scene out of the lowest 8-bit levels and
 brings the noise up with it, which is what distinguishes a night photo from a dimmed day one.
@@ -14,20 +14,23 @@ The model, per photo (all of it seeded by the photo's name, so a photo is determ
    white surface in full light has the condition's ``white_luminance`` (cd/m^2).
 2. Exposure: the phone meters the frame's mean luminance and chooses time ``t`` (up to
    ``max_exposure``) and then gain ``g`` (up to ``max_gain``) to put it at ``target_grey`` of
-   full scale; what the limits do not reach stays dark, as in a real night photo.
+   full scale; once ``t`` is at its longest, the frame's median decides the gain (low-light
+   metering); what the limits do not reach stays dark.
 3. Sensor (Foi et al. 2008, Poissonian-Gaussian): electrons per output pixel from the camera
    equation, Poisson shot noise on them, Gaussian read noise whose level follows the fit
    of Brooks et al. 2019 between shot and read noise of real phone and DSLR sensors; then the
-   gain and clipping at full scale.
+   gain and clipping at full scale. The noise is one for the three channels (demosaicked
+   frames), and the colour is denoised away as the gain rises.
 4. Shake: a linear motion blur of ``omega * t * f`` pixels in a random direction, ``omega``
    drawn up to the angular rate the reciprocal rule allows.
 5. Glare: a share ``veiling_glare`` of the light spread wide, and the light above full scale
    bled into a narrow halo (bloom around lamps and lit windows).
 6. sRGB encoding and a JPEG round trip at ``jpeg_quality``.
 
-The parameters and their sources are in docs/sim.md, "A phone camera's night";
-they were fixed before any dense method was measured on the new night, and the world is not
-tuned afterwards to favour a method.
+The parameters and their sources are in docs/sim.md, "A phone camera's night". They were
+fixed on 2026-12-18 from the sources there, then calibrated on 2026-12-24 against the real
+night's statistics (docs/night.md: tolerances stated before any method was measured on the
+calibrated night), never against a method's recall.
 """
 
 from __future__ import annotations
@@ -49,20 +52,33 @@ WHITE_LUMINANCE = {"morning": 20000.0 / math.pi, "dusk": 480.0, "night": 68.0}
 
 @dataclass(frozen=True)
 class PhoneCamera:
-    """A phone's main camera (the numbers are a Google Pixel 3-class module: Sony IMX363,
-    12.2 MP, 1.4 um pixels, f/1.8, 28 mm-equivalent), seen at the photo's resolution."""
+    """A phone's main camera filming video, seen at the photo's resolution. Calibrated on
+    2026-12-24 to the real night of Gardens Point Walking (a 2014 phone's video; docs/night.md,
+    "The synthetic night against the real one"): a module of that generation (1.12 um pixels,
+    f/2.2, 13 MP: Samsung Galaxy S4 / Sony IMX135 class), video's 1/30 s, the low-light
+    metering and the colour and noise of demosaicked, chroma-denoised frames. Until then it
+    was a Pixel 3-class photo camera (1.4 um, f/1.8, 1/15 s), whose night was darker, kept its
+    colour and carried less noise than its day: the real night is the opposite."""
 
-    sensor_width: int = 4032  # pixels of the full-resolution sensor (4032 x 3024)
-    pixel_um: float = 1.4
-    f_number: float = 1.8
+    sensor_width: int = 4128  # pixels of the full-resolution sensor (4128 x 3096)
+    pixel_um: float = 1.12
+    f_number: float = 2.2
     quantum_efficiency: float = 0.5  # green channel, with the colour filter's ~1/3 share below
     filter_share: float = 0.33
     lens_transmission: float = 0.9
-    full_well: float = 5000.0  # electrons of one 1.4 um sensor pixel at base gain
-    max_exposure: float = 1 / 15  # s: hand-held limit of a 28 mm-equivalent lens in auto mode
+    full_well: float = 3200.0  # electrons of one 1.12 um sensor pixel at base gain (5,000 at 1.4)
+    max_exposure: float = 1 / 30  # s: one video frame at 30 frames a second
     min_exposure: float = 1 / 8000
     max_gain: float = 64.0  # ISO 3200 over base ISO 50
     target_grey: float = 0.18  # of full scale, for the metered mean (middle grey)
+    # in low light (the longest exposure reached) the phone meters this percentile of the
+    # frame, not its mean: lamps and lit windows no longer hold the street down in the dark
+    # (the real night's median is 128 of 255, brighter than its day's 59)
+    low_light_percentile: float = 50.0
+    # the colour left after the ISP's chroma denoising: min(1, chroma_gain / gain), all of it
+    # up to ISO 300, half at ISO 600 (dusk's median), 9% at ISO 3200 (the night's): the real
+    # night is grey, the day keeps its colour
+    chroma_gain: float = 6.0
     shake_rate: float = 1.7  # deg/s: the most the reciprocal rule (blur 1/1443 of the diagonal
     #                          at t = 1/f) allows; each photo draws its rate uniformly below it
     veiling_glare: float = 0.02  # share of all light spread wide (phone lenses: 1-3%)
@@ -102,7 +118,7 @@ class Exposure:
     gain: float
     shake_px: float
     shake_angle: float
-    mean_luminance: float  # metered, cd/m^2
+    mean_luminance: float  # metered (the mean, or the low-light percentile), cd/m^2
 
 
 def srgb_to_linear(v: np.ndarray) -> np.ndarray:
@@ -116,7 +132,9 @@ def linear_to_srgb(v: np.ndarray) -> np.ndarray:
 
 def meter(radiance: np.ndarray, camera: PhoneCamera, rng: np.random.Generator
           ) -> Exposure:
-    """Exposure time and gain for a linear ``radiance`` image (cd/m^2), and the shake."""
+    """Exposure time and gain for a linear ``radiance`` image (cd/m^2), and the shake.
+    The frame's mean is metered; once that needs the longest exposure, the
+    ``low_light_percentile`` of the frame decides the gain instead."""
     h, w = radiance.shape[:2]
     mean = float(radiance.mean())
     # normalised signal of the metered mean = mean * k * t * g / full well of an output pixel
@@ -124,11 +142,15 @@ def meter(radiance: np.ndarray, camera: PhoneCamera, rng: np.random.Generator
     full = camera.full_well * (camera.sensor_width / w) ** 2
     tg = camera.target_grey * full / max(mean * k, 1e-12)
     t = float(np.clip(tg, camera.min_exposure, camera.max_exposure))
+    metered = mean
+    if t >= camera.max_exposure and camera.low_light_percentile is not None:
+        metered = float(np.percentile(radiance, camera.low_light_percentile))
+        tg = camera.target_grey * full / max(metered * k, 1e-12)
     g = float(np.clip(tg / t, 1.0, camera.max_gain))
     focal_px = (w / 2) / math.tan(math.radians(34.0))  # ~68 deg horizontal at the sensor
     rate = float(rng.uniform(0.0, camera.shake_rate))
     shake = math.radians(rate) * t * focal_px
-    return Exposure(t, g, shake, float(rng.uniform(0, math.pi)), mean)
+    return Exposure(t, g, shake, float(rng.uniform(0, math.pi)), metered)
 
 
 def _motion_kernel(length: float, angle: float) -> np.ndarray | None:
@@ -194,7 +216,15 @@ def expose(rendered: np.ndarray, condition: str, seed: list[int],
     over = np.maximum(signal * np.float32(exposure.gain) - 1.0, 0.0) / np.float32(exposure.gain)
     halo = cv2.GaussianBlur(over, (0, 0), camera.bloom_sigma, borderType=cv2.BORDER_REFLECT)
     signal = (1 - camera.veiling_glare) * signal + camera.veiling_glare * wide + halo
-    noisy = add_sensor_noise(signal * np.float32(exposure.gain), camera, exposure.gain, rng)
+    signal = signal * np.float32(exposure.gain)
+    # one noise for the three channels: demosaicking interpolates each output pixel's colours
+    # from the same photosites, and chroma denoising removes what differs between them
+    luma = signal.mean(axis=2, keepdims=True)
+    noisy = signal + (add_sensor_noise(luma, camera, exposure.gain, rng) - luma)
+    keep = min(1.0, camera.chroma_gain / exposure.gain)
+    if keep < 1.0:
+        grey = noisy.mean(axis=2, keepdims=True)
+        noisy = grey + (noisy - grey) * np.float32(keep)
     encoded = linear_to_srgb(noisy) * 255.0
     photo = np.clip(np.rint(encoded), 0, 255).astype(np.uint8)
     ok, jpeg = cv2.imencode(".jpg", photo, [cv2.IMWRITE_JPEG_QUALITY, camera.jpeg_quality])

@@ -96,6 +96,10 @@ class City:
                     pano_width: int = 4096) -> np.ndarray:
         return self.photos.query_light(spec, size, pano_width)
 
+    def day_night_pair(self, spec: QuerySpec, size: tuple[int, int] = (640, 480)
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        return self.photos.day_night_pair(spec, size)
+
     # --- the Street View records ----------------------------------------------------
 
     def metadata_sizes(self, pano_id: str) -> list[tuple[int, int]]:

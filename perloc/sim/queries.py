@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -121,6 +121,25 @@ class QueryPhotos:
         return QueryPhoto(spec.name, photo, spec.x, spec.y, spec.height, spec.lat, spec.lng,
                           spec.yaw, spec.pitch, spec.roll, spec.fov, spec.condition,
                           spec.date, spec.occluder is not None)
+
+    def day_night_pair(self, spec: QuerySpec, size: tuple[int, int] = (640, 480)
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """The photos of a day/night pair of one place (``perloc.evaluate.night``): ``spec``
+        at "night" without its occluder, and at "morning" from another walk past it, 0.5-1.5 m
+        to either side, up to 1 m along and the yaw within 5 degrees, as Gardens Point's day and
+        night walks are (their right pairs' inliers move a median 13% of the width, these 10%:
+        docs/night.md). Both through the phone camera, seeded by the photo's name."""
+        rng = np.random.default_rng([self.config.seed, 4001, *spec.name.encode()])
+        side = float(rng.uniform(0.5, 1.5)) * float(rng.choice([-1.0, 1.0]))
+        along = float(rng.uniform(-1.0, 1.0))
+        forward = math.radians(spec.yaw)  # compass yaw: forward is (sin, cos)
+        fx, fy = math.sin(forward), math.cos(forward)
+        night = replace(spec, condition="night", occluder=None)
+        day = replace(night, condition="morning", x=spec.x + along * fx + side * fy,
+                      y=spec.y + along * fy - side * fx,
+                      yaw=(spec.yaw + float(rng.uniform(-5.0, 5.0))) % 360.0)
+        key = [self.config.seed, 4000, *spec.name.encode()]
+        return tuple(expose(self.query_light(s, size), s.condition, key)[0] for s in (day, night))
 
     def query_light(self, spec: QuerySpec, size: tuple[int, int] = (640, 480),
                     pano_width: int = 4096) -> np.ndarray:

@@ -34,7 +34,7 @@ def test_evaluate_all_methods(city_dataset, tmp_path, capsys):
         assert recalls == sorted(recalls) and 0 <= recalls[0] and recalls[-1] <= 1
     check_pinned("evaluate: the session city, bow1k and fv128, SMALL_TRAIN",
                  {f"{r['method']} r@{k}": float(r[f"recall@{k}"]) for r in rows
-                  for k in (1, 5, 10)})
+                  for k in (1, 5, 10)}, one=1 / 24)
     with open(out / "ranks" / "fv128-w-norm.csv", newline="") as f:
         ranks = list(csv.DictReader(f))
     assert len(ranks) == 24 and all(int(r["first_correct_rank"]) >= 0 for r in ranks)

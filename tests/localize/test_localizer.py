@@ -215,7 +215,7 @@ def test_evaluate_localize_adds_a_verified_row_and_the_localization_report(model
         **{f"before r@{k}": v for k, v in summary["recall_before"].items()},
         **{f"after r@{k}": v for k, v in summary["recall_after"].items()},
         "ece": summary.get("ece", -1.0), "answered": summary["answered"]["share"],
-        "right with a pose": summary["pose"]["share_of_queries"]})
+        "right with a pose": summary["pose"]["share_of_queries"]}, one=1 / len(rows))
     assert {r["confidence"] for r in summary["abstain"]} >= {"perloc probability",
                                                              "inliers alone"}
     for figure in ("error_cdf", "precision_recall", "reliability"):

@@ -3,6 +3,7 @@ modelled."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from perloc.sim.camera import (
@@ -56,7 +57,7 @@ def _scene(level: float) -> np.ndarray:
 
 def test_a_photo_is_deterministic_in_its_seed_and_noisier_at_night():
     light = _scene(1.0)
-    dark = _scene(0.15)  # a street away from the lamps: ~0.2 cd/m^2
+    dark = _scene(0.4)  # a lamp-lit street: ~0.5 cd/m^2, within the camera's reach at 1/30 s
     a, e_night = expose(dark, "night", [0, 1])
     b, _ = expose(dark, "night", [0, 1])
     c, _ = expose(dark, "night", [0, 2])
@@ -107,3 +108,25 @@ def test_night_scenes_have_lit_lamps_and_the_database_captures_none(small_city):
     spec = small_city.query_specs(3)[0]
     near = small_city.visible_scene("night", spec.x, spec.y)
     assert 0 < len(near.lamps) <= len(night.lamps)
+
+
+def test_in_low_light_the_median_is_metered_and_the_colour_denoised_away():
+    """A night street with a few lamps in the frame: metering its mean would leave the street
+    near black (the lamps hold it down); the phone meters the median once the exposure is at
+    its longest, as the real night's photos show (median 128 of 255), and at the gain that
+    takes the colour is gone, while a day photo keeps it."""
+    rng = np.random.default_rng(5)
+    street = rng.uniform(10, 40, (240, 320, 3)).astype(np.float32)
+    street[..., 2] *= 1.6  # a warm, coloured scene
+    street[100:104, 40:280] = 255.0 * 20  # lamp heads and lit windows, far beyond white
+    photo, e = expose(street, "night", [0, 3])
+    mean_metered, _ = expose(street, "night", [0, 3],
+                             PhoneCamera(low_light_percentile=None))
+    assert e.time == PhoneCamera().max_exposure
+    assert np.median(photo) > np.median(mean_metered) + 30
+    assert 80 < np.median(photo) < 170
+    hsv = cv2.cvtColor(photo, cv2.COLOR_BGR2HSV)
+    assert hsv[..., 1].mean() < 0.05 * 255
+    day, e_day = expose(np.minimum(street * 4, 255), "morning", [0, 3])
+    assert e_day.gain == 1.0
+    assert cv2.cvtColor(day, cv2.COLOR_BGR2HSV)[..., 1].mean() > 0.1 * 255

@@ -147,8 +147,13 @@ def test_query_photos_come_from_the_sidewalk_at_unseen_times(small_city):
         assert c.road / 2 <= min(dx, dy) <= c.road / 2 + c.sidewalk
         lat, lng = small_city.to_latlng(q.x, q.y)
         assert (lat, lng) == pytest.approx((q.lat, q.lng))
+    # the phone lifts the night to a day's brightness (low-light metering, as the real night
+    # of docs/night.md), and at its gain the colour is denoised away
     night = next(q for q in queries if q.condition == "night")
-    assert night.image.mean() < queries[1].image.mean()
+    day = next(q for q in queries if q.condition == "morning")
+    assert np.median(night.image) > 60
+    saturation = [cv2.cvtColor(q.image, cv2.COLOR_BGR2HSV)[..., 1].mean() for q in (night, day)]
+    assert saturation[0] < 0.05 * 255 < saturation[1]
 
 
 def test_a_query_photo_renders_only_what_its_cut_reads_and_the_same_bytes(small_city):
