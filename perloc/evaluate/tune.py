@@ -64,3 +64,27 @@ def held_out_recall(db: Database, classifiers: Classifiers, config: TrainConfig,
     cal, raw, group = model.scores(queries.matrix)
     ranked = rank(cal, raw, group, 1)
     return recall_at_k(ranked, db.positions, queries.positions, (1,), threshold)[1]
+
+
+def choose_across_worlds(synthetic: dict[str, float], real: dict[str, dict[str, float]]
+                         ) -> dict:
+    """The rule that chooses one of several candidates (e.g. the localization's shortlist
+    encoding) on tuning worlds, real ones among them (issue 36): each candidate's recall@1
+    on the synthetic tuning city (``synthetic``) and on each real tuning world (``real``:
+    world -> candidate -> recall@1). Where real tuning worlds are there, the best mean over
+    them is chosen (the synthetic city breaks ties): a synthetic result is a hypothesis,
+    and where the worlds disagree, real wins. Without them the synthetic city chooses.
+    Returns the choice, each world's own choice, whether they agree, and the scores."""
+    candidates = list(synthetic)
+    synthetic_choice = max(candidates, key=lambda c: synthetic[c])
+    usable = {w: scores for w, scores in real.items() if all(c in scores for c in candidates)}
+    if not usable:
+        return {"chosen": synthetic_choice, "by": "synthetic tuning city",
+                "synthetic_choice": synthetic_choice, "real_choice": None, "agree": None,
+                "scores": {"synthetic": synthetic}}
+    mean = {c: sum(scores[c] for scores in usable.values()) / len(usable) for c in candidates}
+    real_choice = max(candidates, key=lambda c: (mean[c], synthetic[c]))
+    return {"chosen": real_choice, "by": "real tuning worlds: " + ", ".join(usable),
+            "synthetic_choice": synthetic_choice, "real_choice": real_choice,
+            "agree": real_choice == synthetic_choice,
+            "scores": {"synthetic": synthetic, **usable, "real mean": mean}}

@@ -41,6 +41,9 @@ class ImportedWorld:
     # the localization's "+ verification" row (perloc localize, no confidence map): for a
     # world whose images localize (frames of a few hundred pixels, not Nordland's 64x32)
     localize: bool = False
+    # a tuning world: its frames choose settings (perloc benchmark's localize encoding) and
+    # are not reported as test results
+    tuning: bool = False
 
     @property
     def database(self) -> Path:
@@ -71,7 +74,8 @@ class ImportedWorld:
             return cls(folder, str(d["name"]), float(d["threshold"]),
                        float(d["negative_radius"]), tuple(d.get("encodings", ["fv128"])),
                        dict(d.get("sift", {})), int(d.get("sample_images", 800)),
-                       int(d.get("per_image", 200)), bool(d.get("localize", False)))
+                       int(d.get("per_image", 200)), bool(d.get("localize", False)),
+                       bool(d.get("tuning", False)))
         except (KeyError, TypeError, ValueError) as exc:
             raise WorldError(f"{path}: {exc}") from None
 
@@ -117,14 +121,16 @@ def prepare_nordland(source: str | Path, out: str | Path, frames: int = 2400) ->
 
 
 # Gardens Point Walking's worlds: (query folder, its frames, what the benchmark does with
-# them). The localize defaults were chosen on night 000-049 and on day_left
-# (experiments/gardens_point.py): those worlds are tuning worlds, night 050-099 is reported
+# them, whether it is a tuning world). The localize defaults were chosen on night 000-049
+# and on day_left (experiments/gardens_point.py), and perloc benchmark chooses its localize
+# encoding on them: those worlds are tuning worlds, night 050-099 is reported
 GARDENS_POINT = {
-    "night": ("night_right", range(50, 100), "night_right 050-099 vs day_right, reported"),
+    "night": ("night_right", range(50, 100), "night_right 050-099 vs day_right, reported",
+              False),
     "night-tuning": ("night_right", range(0, 50),
-                     "night_right 000-049 vs day_right, chose the localize defaults"),
+                     "night_right 000-049 vs day_right, chose the localize defaults", True),
     "day_left": ("day_left", range(0, 200),
-                 "day_left vs day_right (viewpoint), chose the localize defaults"),
+                 "day_left vs day_right (viewpoint), chose the localize defaults", True),
 }
 
 
@@ -138,7 +144,7 @@ def prepare_gardens_point(source: str | Path, out: str | Path, world: str = "nig
     same place, right within 2 frames, negatives farther than 10 frames; localized."""
     from perloc.evaluate import importers
 
-    folder, queries, what = GARDENS_POINT[world]
+    folder, queries, what, tuning = GARDENS_POINT[world]
     source, out = Path(source), Path(out)
     for part in ("day_right", folder):
         if not any((source / part).glob("Image*.jpg")):
@@ -152,6 +158,6 @@ def prepare_gardens_point(source: str | Path, out: str | Path, world: str = "nig
     importers.write_positions(importers.sequence(out / "database"), out / "database.csv")
     importers.write_positions(importers.sequence(out / "queries"), out / "queries.csv")
     gp = ImportedWorld(out, f"Gardens Point ({what})", 2.0, 10.0, tuple(encodings), {},
-                       sample_images=200, per_image=300, localize=True)
+                       sample_images=200, per_image=300, localize=True, tuning=tuning)
     gp.save()
     return gp

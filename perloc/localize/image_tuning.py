@@ -37,6 +37,7 @@ from perloc.localize.self_tuning import (
     relight,
     tuning_folder,
 )
+from perloc.sim.camera import PhoneCamera
 
 PHOTO_FIELDS = ["file", "x", "y", "source", "condition", "crop", "roll", "width",
                 "occluded", "left_out"]
@@ -140,7 +141,7 @@ def make_image_tuning_photos(root: str | Path, names: list[str], positions: np.n
     known, unknown = left_out_radii(config, scale, positions)
     recipe = {"format": "perloc-image-tuning", "version": 1,
               "images": len(names), "scale": scale.to_json(), "left_out": [known, unknown],
-              **asdict(config)}
+              "camera": PhoneCamera().to_json(), **asdict(config)}
     # which photos these are: the recipe but their number (more photos keep the first)
     recipe["digest"] = hashlib.sha256(json.dumps({**recipe, "photos": None}, sort_keys=True)
                                       .encode()).hexdigest()[:12]

@@ -39,7 +39,7 @@ from perloc.geo.naming import from_utm
 from perloc.io import atomic_write_csv, atomic_write_json, write_image
 from perloc.layout import PANORAMAS_TABLE, SELF_TUNING
 from perloc.localize.localizer import GPS_ERROR, GpsError
-from perloc.sim.camera import expose, linear_to_srgb, srgb_to_linear
+from perloc.sim.camera import PhoneCamera, expose, linear_to_srgb, srgb_to_linear
 
 TUNING_TABLE = "tuning.csv"
 RECIPE_FILE = "recipe.json"
@@ -98,6 +98,7 @@ class SelfTuningConfig:
         recipe keep the first ones)."""
         d = asdict(self)
         d.pop("photos")
+        d["camera"] = PhoneCamera().to_json()  # the camera that takes them (its night)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 

@@ -127,13 +127,22 @@ class FrozenSettings:
     per_encoding: dict[str, dict] = field(default_factory=dict)  # name -> TrainConfig fields
     chosen_on: dict = field(default_factory=dict)  # what the choice saw (grid, recall@1)
     localize_encoding: str | None = None  # the shortlist's encoding for localization
+    localize_choice: dict = field(default_factory=dict)  # how it was chosen (the rule's record)
 
-    def choose_localize_encoding(self, wanted: str | None) -> str | None:
-        """``wanted``, or for "auto" the encoding whose chosen settings gave the best
-        recall@1 on the tuning queries (the first of equals)."""
+    def choose_localize_encoding(self, wanted: str | None,
+                                 real: dict[str, dict[str, float]] | None = None) -> str | None:
+        """``wanted``, or for "auto" the encoding the rule of
+        :func:`perloc.evaluate.tune.choose_across_worlds` chooses: by its recall@1 on the real
+        tuning worlds (``real``: world -> encoding -> recall@1 at the frozen settings) where
+        there are any, else on the tuning city's queries."""
+        from perloc.evaluate.tune import choose_across_worlds
+
         if wanted != AUTO:
+            self.localize_choice = {"chosen": wanted, "by": "asked for"}
             return wanted
-        return max(self.per_encoding, key=lambda name: self.chosen_on[name]["recall@1"])
+        synthetic = {name: self.chosen_on[name]["recall@1"] for name in self.per_encoding}
+        self.localize_choice = choose_across_worlds(synthetic, real or {})
+        return self.localize_choice["chosen"]
 
     def check(self, test_seeds: tuple[int, ...], source: str = SETTINGS_FILE) -> None:
         if self.tuning_seed in test_seeds:
@@ -153,7 +162,7 @@ class FrozenSettings:
         if not isinstance(d, dict) or d.get("format") != "perloc-frozen-settings":
             raise BenchmarkError(f"{path}: not a perloc settings file")
         return cls(int(d["tuning_seed"]), d["per_encoding"], d.get("chosen_on", {}),
-                   d.get("localize_encoding"))
+                   d.get("localize_encoding"), d.get("localize_choice", {}))
 
 
 def train_config(fields: dict):
@@ -185,6 +194,23 @@ def prepare_city(out: Path, seed: int, config: BenchmarkConfig, n_queries: int,
                       sample_images=config.sample_images, per_image=config.per_image,
                       progress=progress, dense=DenseConfig(step=config.dense_step))
     return dataset, out / "city" / "queries.csv"
+
+
+def encoding_recalls(results: list[MethodResult], frozen: FrozenSettings) -> dict[str, float]:
+    """Each frozen encoding's recall@1 in a world's results: its model's default calibration
+    (w-norm; p-value for BOW), the row its shortlist is."""
+    from perloc.features.methods import parse_method
+    from perloc.learn.calibration import CALIBRATIONS
+
+    out = {}
+    for name in frozen.per_encoding:
+        calibration = train_config(frozen.per_encoding[name]).default_calibration(
+            parse_method(name).sparse)
+        label = f"{name.upper()} {CALIBRATIONS[calibration].label}"
+        row = next((r for r in results if r.method == label), None)
+        if row is not None:
+            out[name] = row.recall[1]
+    return out
 
 
 def choose_settings(dataset: Path, queries_csv: Path, config: BenchmarkConfig,
@@ -343,9 +369,18 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
             frozen = choose_settings(dataset, queries, config, progress,
                                      verified.setdefault(dataset, VerifiedPairs()))
             frozen.save(settings_path)
+        worlds = {}
+        if frozen.localize_encoding is not None and not frozen.localize_choice:
+            # (settings frozen before the rule recorded how it chose)
+            frozen.localize_choice = {"chosen": frozen.localize_encoding,
+                                      "by": "the settings file, frozen before the rule"}
         if frozen.localize_encoding is None and config.localize_encoding:
-            # (settings frozen before the shortlist's encoding was a choice of their own)
-            frozen.localize_encoding = frozen.choose_localize_encoding(config.localize_encoding)
+            # the real tuning worlds first: the rule chooses on them where they are there
+            worlds = {w.name: run_world(w, frozen, progress) for w in imported if w.tuning}
+            real = {name: encoding_recalls(results, frozen)
+                    for name, results in worlds.items()}
+            frozen.localize_encoding = frozen.choose_localize_encoding(
+                config.localize_encoding, real)
             frozen.save(settings_path)
         frozen.check(config.test_seeds, str(settings_path))
         localize_encoding = frozen.localize_encoding if config.localize_encoding else None
@@ -377,7 +412,8 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
                 localization[f"city {seed}"] = summary
                 results.append(_verified_result(summary, _query_order(eval_dir, results)))
             per_city[seed] = (results, conditions)
-        worlds = {world.name: run_world(world, frozen, progress) for world in imported}
+        worlds |= {w.name: run_world(w, frozen, progress) for w in imported
+                   if w.name not in worlds}
         return write_tables(out, per_city, frozen, config, localization, worlds)
 
 
@@ -589,6 +625,17 @@ def write_tables(out: Path, per_city: dict, frozen: FrozenSettings, config: Benc
                      f"\n\nThe '+ verification' rows above; the map was fitted on the tuning "
                      f"city and used unchanged ({CONFIDENCE_FILE}).\n\n"
                      f"{localization_markdown(localization)}")
+    choice = frozen.localize_choice
+    if choice.get("chosen"):
+        line = f"The localization's shortlist: {choice['chosen']}, chosen by {choice['by']}"
+        if choice.get("real_choice"):
+            scores = choice["scores"]
+            line += (" (mean recall@1 there: " + ", ".join(
+                f"{n} {100 * v:.1f}" for n, v in scores["real mean"].items()) +
+                f"); the synthetic tuning city chose {choice['synthetic_choice']} (" +
+                ", ".join(f"{n} {100 * v:.1f}" for n, v in scores["synthetic"].items()) +
+                "): " + ("they agree" if choice["agree"] else "they disagree, and real wins"))
+        parts.append(f"## The localization's encoding\n\n{line}.\n")
     for name, results in (worlds or {}).items():
         parts.append(f"## {name}\n\n{intervals_markdown(results, KS)}")
     text = "\n".join(parts)

@@ -125,3 +125,27 @@ def test_an_imported_world_names_what_it_lacks(tmp_path, capsys):
     assert main(["benchmark", "--tiny", "--imported", str(tmp_path / "world"),
                  "-o", str(tmp_path / "out")]) == 2
     assert "not an imported world (no world.json)" in capsys.readouterr().err
+
+
+def test_the_localize_encoding_is_chosen_where_real_tuning_worlds_say():
+    from perloc.evaluate.tune import choose_across_worlds
+
+    synthetic = {"fv128+densevlad4096": 0.379, "densevlad4096": 0.350, "fv128": 0.321}
+    night = {"fv128+densevlad4096": 0.50, "densevlad4096": 0.53, "fv128": 0.24}
+    left = {"fv128+densevlad4096": 0.80, "densevlad4096": 0.81, "fv128": 0.60}
+    alone = choose_across_worlds(synthetic, {})
+    assert alone["chosen"] == "fv128+densevlad4096" and alone["real_choice"] is None
+    both = choose_across_worlds(synthetic, {"night": night, "left": left})
+    assert both["chosen"] == "densevlad4096" and both["agree"] is False
+    assert both["synthetic_choice"] == "fv128+densevlad4096"
+    assert both["scores"]["real mean"]["densevlad4096"] == pytest.approx(0.67)
+    # a tie on the real worlds goes to the synthetic city's better one
+    tie = choose_across_worlds(synthetic, {"night": {k: 0.5 for k in synthetic}})
+    assert tie["chosen"] == "fv128+densevlad4096" and tie["agree"] is True
+    # a world that lacks a candidate does not vote
+    assert choose_across_worlds(synthetic, {"part": {"fv128": 0.9}})["real_choice"] is None
+    frozen = FrozenSettings(100, {k: {} for k in synthetic},
+                            {k: {"recall@1": v} for k, v in synthetic.items()})
+    assert frozen.choose_localize_encoding("auto", {"night": night}) == "densevlad4096"
+    assert frozen.localize_choice["by"] == "real tuning worlds: night"
+    assert frozen.choose_localize_encoding("fv128") == "fv128"
