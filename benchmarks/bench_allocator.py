@@ -13,6 +13,10 @@ two settings are compared line by line, timing columns aside (they must be the s
 
 from __future__ import annotations
 
+from perloc.cpu import pin
+
+pin()  # before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
+
 import argparse
 import json
 import os

@@ -32,6 +32,10 @@ cached in benchmarks/.cache/localize/photos/.
 
 from __future__ import annotations
 
+from perloc.cpu import pin
+
+pin()  # before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
+
 import argparse
 import hashlib
 import json

@@ -19,6 +19,10 @@ encode of the photo as the per-pixel peer.
 
 from __future__ import annotations
 
+from perloc.cpu import pin
+
+pin()  # before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
+
 import argparse
 import os
 import statistics

@@ -19,6 +19,10 @@ demo's queries are (2048-px panoramas), cached.
 
 from __future__ import annotations
 
+from perloc.cpu import pin
+
+pin()  # before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
+
 import argparse
 import json
 import signal

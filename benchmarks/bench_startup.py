@@ -13,6 +13,10 @@ wall time, medians of ``--repeat`` runs, with the ratio.
 
 from __future__ import annotations
 
+from perloc.cpu import pin
+
+pin()  # before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
+
 import argparse
 import json
 import statistics

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+from perloc.cpu import pin
+
+pin()  # before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
+
 import statistics
 import time
 from collections.abc import Callable

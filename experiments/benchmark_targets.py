@@ -8,6 +8,10 @@ answered share and precision at the 95%-precision threshold per city.
 
 from __future__ import annotations
 
+from perloc.cpu import pin
+
+pin()  # before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
+
 import argparse
 import json
 from pathlib import Path

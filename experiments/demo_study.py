@@ -13,6 +13,10 @@ to the numbers it is judged by (thesis 5.1.3). Prints a Markdown table.
 
 from __future__ import annotations
 
+from perloc.cpu import pin
+
+pin()  # before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
+
 import argparse
 import itertools
 import sys

@@ -16,6 +16,10 @@ and ``OUT/results.json`` with the command and commit.
 
 from __future__ import annotations
 
+from perloc.cpu import pin
+
+pin()  # before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
+
 import argparse
 import subprocess
 import sys

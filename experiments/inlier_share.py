@@ -12,6 +12,10 @@ a day-night pair: 0.05 with sparse DoG keypoints, 0.31 with dense SIFT.
 
 from __future__ import annotations
 
+from perloc.cpu import pin
+
+pin()  # before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
+
 import argparse
 import csv
 import json

@@ -33,6 +33,10 @@ same random stream, so all are rendered again and the first ones are the same ph
 
 from __future__ import annotations
 
+from perloc.cpu import pin
+
+pin()  # before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
+
 import argparse
 import csv
 import json

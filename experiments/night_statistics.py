@@ -17,6 +17,10 @@ on: calibrating its night against these statistics chooses nothing on reported f
 
 from __future__ import annotations
 
+from perloc.cpu import pin
+
+pin()  # before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
+
 import argparse
 import json
 import subprocess

@@ -13,6 +13,10 @@ runs the same world with the settings frozen on the tuning city. The images stay
 
 from __future__ import annotations
 
+from perloc.cpu import pin
+
+pin()  # before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
+
 import argparse
 from pathlib import Path
 

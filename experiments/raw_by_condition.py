@@ -11,6 +11,10 @@ e.g. the demo city's photos before and after the phone camera.
 
 from __future__ import annotations
 
+from perloc.cpu import pin
+
+pin()  # before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
+
 import argparse
 import csv
 import json

@@ -20,6 +20,10 @@ the prior's effect on the right share (paired, McNemar).
 
 from __future__ import annotations
 
+from perloc.cpu import pin
+
+pin()  # before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
+
 import argparse
 import json
 import math

@@ -14,18 +14,24 @@ pycolmap have them): an AVX-512 machine (AMD Zen 5) with the pin still gave 4 of
 pinned session-city numbers of an AVX2 one differently (docs/reliability.md), cause not
 shown.
 
-This must run before numpy is first imported (``perloc/__init__.py`` does it first, and
-the tests' conftest before any test module); the settings are environment variables, so
-the processes perloc starts (Dask workers, the render pool, subprocesses) inherit them. A
-variable the user set is left as it is; a program that imports numpy before perloc keeps
-its CPU's kernels (its results agree with other machines to rounding, not bit for bit).
-Not on x86-64, or without AVX2 and FMA, nothing is pinned.
+:func:`pin` applies it, with the other process settings (idle library threads that sleep,
+freed memory kept: perloc/allocator.py), and must run before numpy is first imported:
+the ``perloc`` command does it first, the tests' conftest before any test module, a
+library user or script calls ``perloc.cpu.pin()`` before importing numpy (``import
+perloc`` itself changes nothing). The settings are environment variables, so the processes
+perloc starts (Dask workers, the render pool, subprocesses) inherit them; a Dask cluster
+perloc starts pins its workers even where the caller did not. A variable the user set is
+left as it is; a pin after numpy was imported warns that this process keeps its CPU's
+kernels (its results agree with other machines to rounding, not bit for bit). Not on
+x86-64, or without AVX2 and FMA, nothing is pinned.
 """
 
 from __future__ import annotations
 
 import os
 import platform
+import sys
+import warnings
 from collections.abc import MutableMapping
 
 # numpy's AVX-512 targets (numpy 2.4's names; it warns about a name it does not dispatch
@@ -107,3 +113,21 @@ def idle_threads_sleep(environ: MutableMapping[str, str] | None = None) -> dict[
     chosen = {k: v for k, v in IDLE_THREADS_SLEEP.items() if k not in env}
     env.update(chosen)
     return chosen
+
+
+def pin(warn_late: bool = True) -> dict[str, str]:
+    """perloc's process settings, for this process (as far as it can still take them) and
+    the ones it starts: the numeric libraries' AVX2 paths (:func:`pin_avx2_paths`), idle
+    library threads that sleep (:func:`idle_threads_sleep`) and freed memory kept
+    (:func:`perloc.allocator.keep_freed_memory`). The variables it set; a variable already
+    set is left as it is. Called after numpy was imported, it warns (unless not
+    ``warn_late``): this process keeps the kernels numpy's libraries chose."""
+    from perloc.allocator import keep_freed_memory
+
+    late = "numpy" in sys.modules
+    paths = pin_avx2_paths()
+    if late and paths and warn_late:
+        warnings.warn("perloc.cpu.pin() after numpy was imported: this process keeps its "
+                      "CPU's numeric kernels (call it before importing numpy; the processes "
+                      "it starts are pinned)", RuntimeWarning, stacklevel=2)
+    return {**paths, **idle_threads_sleep(), **keep_freed_memory()}

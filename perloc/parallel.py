@@ -20,6 +20,8 @@ from typing import Any
 
 from tqdm import tqdm
 
+from perloc.cpu import pin
+
 # Learned state (a GMM's EM, k-means) depends on the thread count of the BLAS and OpenMP
 # reductions it runs on: FV128's GMM of the demo took 53 EM iterations on one thread and 57
 # on two, to other means. Every fit runs on this many threads, whatever the machine has,
@@ -148,6 +150,7 @@ def _local_cluster(workers: int):
     # worker processes exit with this one (their nannies live in it), even after kill -9
     preload = {} if where else {"preload": [PRELOAD]}
     os.environ[PARENT_ENV] = str(os.getpid())  # spawned workers inherit the environment
+    pin(warn_late=False)  # and with it the CPU pin, whether or not this process has it
     # The scheduler first, then the workers: a Ctrl-C while they start finds a cluster
     # this function holds, and can close. No dashboard, and the scheduler's HTTP server
     # (health, metrics) on a free loopback port, not 8787: two perloc jobs at once would

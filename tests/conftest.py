@@ -13,7 +13,10 @@ from pathlib import Path
 
 import pytest
 
-import perloc  # noqa: F401  (first: it pins the numeric libraries' CPU paths, perloc/cpu.py)
+from perloc.cpu import pin
+
+pin()  # before any test module imports numpy: the same kernels on every x86-64 CPU
+
 
 try:
     from hypothesis import HealthCheck, settings

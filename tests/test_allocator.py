@@ -38,7 +38,7 @@ def _clean_env() -> dict:
 def test_freed_arrays_memory_is_kept_for_the_next_ones():
     plain = _kept(_clean_env(), "")
     # in the running process (mallopt) and in the processes it starts (the variables)
-    running = _kept(_clean_env(), "import perloc\n")
+    running = _kept(_clean_env(), "import perloc.cpu; perloc.cpu.pin()\n")
     started = _kept({**_clean_env(), **{k: str(v) for k, (_, v) in KEPT.items()}}, "")
     # glibc hands the pages back (the next array faults them in and zeroes them again);
     # with perloc's settings the process keeps them
@@ -48,7 +48,7 @@ def test_freed_arrays_memory_is_kept_for_the_next_ones():
 def test_the_users_allocator_settings_are_kept():
     env = {"MALLOC_ARENA_MAX_": "2"}
     assert keep_freed_memory(env) == {} and env == {"MALLOC_ARENA_MAX_": "2"}
-    code = "import os, json, perloc; print(json.dumps(dict(os.environ)))"
+    code = "import os, json, perloc.cpu; perloc.cpu.pin(); print(json.dumps(dict(os.environ)))"
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env={**_clean_env(), "MALLOC_TRIM_THRESHOLD_": "0"}, timeout=120)
     seen = json.loads(run.stdout)

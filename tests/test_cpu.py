@@ -44,14 +44,15 @@ def test_a_variable_the_user_set_is_kept(monkeypatch):
     assert env["FAISS_OPT_LEVEL"] == "AVX2" == pinned["FAISS_OPT_LEVEL"]
 
 
-def test_import_perloc_puts_every_openblas_and_faiss_on_the_same_kernels():
+def test_the_pin_puts_every_openblas_and_faiss_on_the_same_kernels():
     if platform.machine().lower() not in ("x86_64", "amd64") or \
             not {"avx2", "fma"} <= cpu_flags():
         pytest.skip("not an x86-64 CPU with AVX2 and FMA: perloc pins nothing here")
     env = {k: v for k, v in os.environ.items()
            if k not in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "FAISS_OPT_LEVEL",
                         "FAISS_SIMD_LEVEL", "OPENCV_CPU_DISABLE")}
-    code = ("import perloc, numpy, scipy.linalg, cv2, faiss, json\n"
+    code = ("import perloc.cpu; perloc.cpu.pin()\n"
+            "import numpy, scipy.linalg, cv2, faiss, json\n"
             "from threadpoolctl import threadpool_info\n"
             "simd = getattr(faiss, 'SIMDConfig', None)\n"
             "print(json.dumps([sorted({i.get('architecture') for i in threadpool_info()"
@@ -95,10 +96,48 @@ def test_library_threads_sleep_when_they_have_no_work():
     spinning = asleep("", {})
     # OpenBLAS' threads spin about 0.1 s after each product by default (on an idle machine:
     # 1.1 s in all; on a busy one the spinning thread gets little of a core); not after
-    # `import perloc`, nor in a process it starts (the variables)
+    # perloc.cpu.pin(), nor in a process it starts (the variables)
     bound = max(0.05, spinning / 5)
-    assert asleep("import perloc\n", {}) < bound, spinning
+    assert asleep("import perloc.cpu; perloc.cpu.pin()\n", {}) < bound, spinning
     assert asleep("", IDLE_THREADS_SLEEP) < bound, spinning
     mine = {"OMP_WAIT_POLICY": "ACTIVE"}
     assert idle_threads_sleep(mine) == {"OPENBLAS_THREAD_TIMEOUT": "4"}
     assert mine["OMP_WAIT_POLICY"] == "ACTIVE"  # the user's choice kept
+
+
+PROCESS_SETTINGS = ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "FAISS_OPT_LEVEL",
+                    "FAISS_SIMD_LEVEL", "OPENCV_CPU_DISABLE", *IDLE_THREADS_SLEEP)
+
+
+def _unpinned_env() -> dict:
+    return {k: v for k, v in os.environ.items()
+            if k not in PROCESS_SETTINGS and not k.startswith("MALLOC_")}
+
+
+def test_import_perloc_changes_neither_the_environment_nor_the_allocator():
+    # (the libraries perloc's steps load have their own: OpenCV sets LD_LIBRARY_PATH,
+    # scikit-learn KMP_DUPLICATE_LIB_OK)
+    code = ("import os, json; e = dict(os.environ); import perloc\n"
+            "print(json.dumps(dict(os.environ) == e))")
+    run = subprocess.run([sys.executable, "-c", code], env=_unpinned_env(),
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0 and json.loads(run.stdout) is True, run.stderr
+
+
+def test_the_command_pins_first_and_a_late_pin_says_so():
+    if platform.machine().lower() not in ("x86_64", "amd64") or \
+            not {"avx2", "fma"} <= cpu_flags():
+        pytest.skip("not an x86-64 CPU with AVX2 and FMA: perloc pins nothing here")
+    code = ("import os, json; import perloc.cli\n"
+            "print(json.dumps(os.environ.get('OPENBLAS_CORETYPE')))")
+    run = subprocess.run([sys.executable, "-c", code], env=_unpinned_env(),
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert json.loads(run.stdout) == "Haswell"
+    late = ("import warnings, numpy; import perloc.cpu\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always'); perloc.cpu.pin()\n"
+            "print(w[0].message if w else '')")
+    run = subprocess.run([sys.executable, "-c", late], env=_unpinned_env(),
+                         capture_output=True, text=True, timeout=120)
+    assert "after numpy was imported" in run.stdout, (run.stdout, run.stderr)

@@ -5,13 +5,17 @@ code 2."""
 
 from __future__ import annotations
 
-import argparse
-import os
-import sys
-from collections.abc import Sequence
+from perloc.cpu import pin
 
-from perloc import __version__
-from perloc.cli import (
+pin()  # first, before numpy loads: the same kernels on every x86-64 CPU (perloc/cpu.py)
+
+import argparse  # noqa: E402  (after the pin)
+import os  # noqa: E402
+import sys  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
+
+from perloc import __version__  # noqa: E402
+from perloc.cli import (  # noqa: E402
     benchmark,
     build,
     collect,
@@ -26,8 +30,8 @@ from perloc.cli import (
     synthesize,
     train,
 )
-from perloc.cli.common import Parser, UsageError
-from perloc.errors import ConfigError, PerlocError
+from perloc.cli.common import Parser, UsageError  # noqa: E402
+from perloc.errors import ConfigError, PerlocError  # noqa: E402
 
 DESCRIPTION = """perloc: visual place recognition for your own city. Given a photo, it says
 where it was taken, which way it faced, and how sure that is (or "unknown")."""
