@@ -36,6 +36,9 @@ DATASET_MANIFEST = "dataset.json"
 PANORAMAS_TABLE = "panoramas.csv"
 VIEWS_TABLE = "views.csv"
 PANORAMAS_GEOJSON = "panoramas.geojson"
+# the streets of a world, as GeoJSON lines: the synthetic city writes it beside its queries
+# (perloc sim build), the report and perloc serve draw it
+STREETS_FILE = "streets.geojson"
 VIEWS_FOLDER = "views"
 SYNTHESIS_MANIFEST = "synthesis.json"  # a synthesized dataset: config, counts, what was left out
 FEATURES = "features.h5"

@@ -193,8 +193,7 @@ class LocalizeService:
     def geojson(self, which: str) -> dict:
         """The dataset's panoramas, or the streets (``--streets``, else the synthetic
         city's beside the dataset, as ``make demo`` lays them out); empty when absent."""
-        from perloc.layout import PANORAMAS_GEOJSON
-        from perloc.sim.build import STREETS_FILE
+        from perloc.layout import PANORAMAS_GEOJSON, STREETS_FILE
 
         if which == "panoramas":
             path = Path(self.root) / PANORAMAS_GEOJSON if self.root else None

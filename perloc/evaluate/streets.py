@@ -15,8 +15,7 @@ import numpy as np
 
 from perloc.errors import PerlocError
 from perloc.geo.naming import to_utm
-
-STREETS_FILE = "streets.geojson"
+from perloc.layout import STREETS_FILE
 
 
 class StreetsError(PerlocError):

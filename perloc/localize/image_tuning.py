@@ -37,7 +37,7 @@ from perloc.localize.self_tuning import (
     relight,
     tuning_folder,
 )
-from perloc.sim.camera import PhoneCamera
+from perloc.photo.camera import PhoneCamera
 
 PHOTO_FIELDS = ["file", "x", "y", "source", "condition", "crop", "roll", "width",
                 "occluded", "left_out"]

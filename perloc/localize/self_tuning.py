@@ -8,7 +8,7 @@ view from a random panorama (so of a random capture date too), taken 2-8 m off i
 panorama, so that facades move as they do between two real photos), made to look
 less like a database view: a random yaw, pitch, roll, field of view, aspect and size, an
 exposure and colour change, for some photos the phone camera's low light
-(:mod:`perloc.sim.camera`: metering, Poisson-Gaussian noise, shake, glare; applied to the
+(:mod:`perloc.photo.camera`: metering, Poisson-Gaussian noise, shake, glare; applied to the
 daytime panorama, so the scene keeps its daylight, only the camera's night is modelled),
 for some a flat occluder (a passing van, a person), and a JPEG at a phone's quality.
 
@@ -39,7 +39,7 @@ from perloc.geo.naming import from_utm
 from perloc.io import atomic_write_csv, atomic_write_json, write_image
 from perloc.layout import PANORAMAS_TABLE, SELF_TUNING
 from perloc.localize.localizer import GPS_ERROR, GpsError
-from perloc.sim.camera import PhoneCamera, expose, linear_to_srgb, srgb_to_linear
+from perloc.photo.camera import PhoneCamera, expose, linear_to_srgb, srgb_to_linear
 
 TUNING_TABLE = "tuning.csv"
 RECIPE_FILE = "recipe.json"

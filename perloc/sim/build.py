@@ -25,10 +25,10 @@ from tqdm import tqdm
 
 from perloc.errors import PerlocError
 from perloc.io import atomic_write_json, atomic_write_text, write_image
+from perloc.layout import STREETS_FILE
 from perloc.sim.city import City, CityConfig
 
 CITY_FILE = "city.json"
-STREETS_FILE = "streets.geojson"
 
 
 class CityError(PerlocError):

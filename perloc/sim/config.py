@@ -53,7 +53,7 @@ NIGHT_LAMPS = 20.0  # shade under a lamp 5.4 m up: 20 / 5.4^2 = 0.69 of full day
 # Conditions the database never saw: the query photos are taken then.
 QUERY_CONDITIONS = {
     # lit by the street lamps (pools of light, lamp heads and windows bright enough to clip)
-    # and a little sky glow; the phone camera (perloc.sim.camera) exposes it
+    # and a little sky glow; the phone camera (perloc.photo.camera) exposes it
     "night": Lighting(sun_elevation=-10, ambient=0.03, diffuse=0.0, exposure=1.0,
                       sky_top=(14, 6, 3), sky_horizon=(40, 34, 30), cloud_cover=0.0,
                       glow=0.9, lamps=NIGHT_LAMPS),

@@ -10,7 +10,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from perloc.collect.cutouts import CutoutPlan, View
-from perloc.sim.camera import expose
+from perloc.photo.camera import expose
 from perloc.sim.config import QUERY_CONDITIONS
 from perloc.sim.plan import StreetPlan, bearing
 from perloc.sim.render import Walls, Window, cut_window, render_window, sampled_window
@@ -114,7 +114,7 @@ class QueryPhotos:
     def render_query(self, spec: QuerySpec, size: tuple[int, int] = (640, 480),
                      pano_width: int = 4096) -> QueryPhoto:
         """The photo of one :class:`QuerySpec`: the light in front of the camera
-        (:meth:`query_light`) taken by a phone camera (:func:`perloc.sim.camera.expose`:
+        (:meth:`query_light`) taken by a phone camera (:func:`perloc.photo.camera.expose`:
         exposure, noise, shake, glare and JPEG, seeded by the photo)."""
         light = self.query_light(spec, size, pano_width)
         photo, _ = expose(light, spec.condition, [self.config.seed, 4000, *spec.name.encode()])
