@@ -18,9 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from perloc.evaluate.recall import query_order, results_with_conditions
 from perloc.evaluate.stats import compare, recall_intervals
 from perloc.io import atomic_write_text
-from perloc.pipeline.benchmark import _query_order, _verified_result, results_with_conditions
+from perloc.pipeline.benchmark import verified_result
 
 
 def _row(label: str, ranks: np.ndarray, base: np.ndarray | None, cond: np.ndarray) -> str:
@@ -61,7 +62,7 @@ def main() -> None:
                 lines.append(_row(name, r.first_rank, None if name == "FV128 raw" else base,
                                   cond))
         summary = json.loads((eval_dir / "localization" / "summary.json").read_text())
-        verified = _verified_result(summary, _query_order(eval_dir, results))
+        verified = verified_result(summary, query_order(eval_dir, results))
         lines.append(_row(f"{summary['method']} (localize)", verified.first_rank, base, cond))
         a, u = summary["answered"], summary.get("unknown_places") or {}
         prec = "-" if a["precision"] is None else f"{100 * a['precision']:.1f}%"

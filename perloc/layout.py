@@ -36,6 +36,8 @@ DATASET_MANIFEST = "dataset.json"
 PANORAMAS_TABLE = "panoramas.csv"
 VIEWS_TABLE = "views.csv"
 PANORAMAS_GEOJSON = "panoramas.geojson"
+# perloc benchmark: the settings it chose on its tuning city, frozen (perloc.evaluate.tune)
+SETTINGS_FILE = "settings.json"
 # the streets of a world, as GeoJSON lines: the synthetic city writes it beside its queries
 # (perloc sim build), the report and perloc serve draw it
 STREETS_FILE = "streets.geojson"

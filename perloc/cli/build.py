@@ -57,12 +57,12 @@ def add_build(sub) -> None:
     p.add_argument("--no-history", action="store_true",
                    help="leave out other capture dates of each place (default: follow them)")
     p.add_argument("--max-panoramas", type=int)
-    p.add_argument("--zoom", type=int, default=3, help="zoom level to download (default 3)")
-    p.add_argument("--yaws", type=parse_yaws, metavar="N|LIST", default=12,
+    p.add_argument("--zoom", type=int, help="zoom level to download (default 2: the views "
+                                             "the settings were chosen on)")
+    p.add_argument("--yaws", type=parse_yaws, metavar="N|LIST",
                    help="views per panorama: number of yaws or a list (default 12)")
-    p.add_argument("--pitches", type=parse_floats, metavar="LIST", default=[4.0, 28.0],
-                   help="default 4,28")
-    p.add_argument("--size", type=parse_size, default=(1024, 768), metavar="WxH")
+    p.add_argument("--pitches", type=parse_floats, metavar="LIST", help="default 8")
+    p.add_argument("--size", type=parse_size, metavar="WxH", help="default 640x480")
     p.add_argument("--encoding", help="the shortlist's encoding (default: the settings' "
                                       "localization encoding)")
     p.add_argument("--settings", metavar="FILE",
@@ -71,8 +71,8 @@ def add_build(sub) -> None:
     p.add_argument("--negative-radius", type=float, metavar="M",
                    help="hard negatives are images farther than this (default: the settings'; "
                         "with --images outside geography, 10 spacings of the positions)")
-    p.add_argument("--sample-images", type=int, default=5000,
-                   help="images whose descriptors train the encoding")
+    p.add_argument("--sample-images", type=int,
+                   help="images whose descriptors train the encoding (default 600)")
     p.add_argument("--photos", type=int,
                    help="tuning photos for the confidence map, cut from the panoramas or made "
                         "from the images (default 600, or 300 with --images)")
@@ -90,8 +90,10 @@ def _given(**options) -> dict:
 
 
 def _cmd_build(args: argparse.Namespace) -> int:
-    from perloc.collect.dataset import ViewConfig
-    from perloc.pipeline.build import DEFAULT_SETTINGS, BuildConfig, run_build, summary_text
+    from dataclasses import replace
+
+    from perloc.pipeline.build import BuildConfig, run_build
+    from perloc.pipeline.steps import DEFAULT_SETTINGS, summary_text
 
     area = area_of(args)
     if args.images is not None:
@@ -105,21 +107,22 @@ def _cmd_build(args: argparse.Namespace) -> int:
                          "images (--images DIR)")
     config = BuildConfig(
         area=area, seeds=tuple(args.seed or ()), client=client_config_of(args),
-        history=not args.no_history, zoom=args.zoom, max_panoramas=args.max_panoramas,
-        views=ViewConfig(yaws=args.yaws, pitches=tuple(args.pitches), size=args.size,
-                         depth=True),
+        history=not args.no_history, max_panoramas=args.max_panoramas,
+        views=replace(BuildConfig.views, **_given(
+            yaws=args.yaws, size=args.size,
+            pitches=tuple(args.pitches) if args.pitches else None)),
         encoding=args.encoding, settings=args.settings or DEFAULT_SETTINGS,
-        negative_radius=args.negative_radius, sample_images=args.sample_images,
-        workers=args.workers, **_given(tuning_photos=args.photos,
-                                       check_photos=args.check_photos))
+        negative_radius=args.negative_radius, workers=args.workers,
+        **_given(zoom=args.zoom, sample_images=args.sample_images, tuning_photos=args.photos,
+                 check_photos=args.check_photos))
     record = run_build(config, args.output)
     print(summary_text(record, Path(args.output)))
     return 0
 
 
 def _cmd_build_images(args: argparse.Namespace, area) -> int:
-    from perloc.pipeline.build import DEFAULT_SETTINGS, summary_text
     from perloc.pipeline.build_images import ImageBuildConfig, run_image_build
+    from perloc.pipeline.steps import DEFAULT_SETTINGS, summary_text
 
     images = Path(args.images)
     if area is not None:

@@ -26,7 +26,7 @@ def add_collect(sub) -> None:
     p.add_argument("--date-from", metavar="YYYY[-MM]")
     p.add_argument("--date-to", metavar="YYYY[-MM]")
     p.add_argument("--max-panoramas", type=int)
-    p.add_argument("--zoom", type=int, default=3, help="zoom level to download (default 3)")
+    p.add_argument("--zoom", type=int, help="zoom level to download (default 3)")
     p.add_argument("--official-only", action="store_true", help="skip third-party panoramas")
     p.add_argument("--search-radius", type=float, default=50.0,
                    help="metres a position seed's panorama may be away")
@@ -35,8 +35,8 @@ def add_collect(sub) -> None:
     p.add_argument("--yaws", type=parse_yaws, metavar="N|LIST",
                    help="number of evenly spaced yaws, or a list of compass yaws (default 12)")
     p.add_argument("--pitches", type=parse_floats, metavar="LIST", help="default 4,28")
-    p.add_argument("--fov", type=float, default=90.0)
-    p.add_argument("--size", type=parse_size, default=(1024, 768), metavar="WxH")
+    p.add_argument("--fov", type=float, help="degrees (default 90)")
+    p.add_argument("--size", type=parse_size, metavar="WxH", help="default 1024x768")
     p.add_argument("--depth", action="store_true", help="also write pixel-aligned view depth")
     p.add_argument("--depth-dtype", choices=("float16", "float32"), default="float16")
     p.add_argument("--no-views", action="store_true", help="panoramas only, no cut-outs")
@@ -83,9 +83,10 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         raise UsageError("give at least one --seed LAT,LNG or --seed PANO_ID")
     config = CrawlConfig(
         seeds=args.seed, area=area_of(args), history=args.history, date_from=args.date_from,
-        date_to=args.date_to, max_panoramas=args.max_panoramas, zoom=args.zoom,
+        date_to=args.date_to, max_panoramas=args.max_panoramas,
         official_only=args.official_only, panoramas_in_flight=args.panoramas_in_flight,
         search_radius=args.search_radius, views=views_of(args), client=client_config_of(args),
+        **({"zoom": args.zoom} if args.zoom is not None else {}),  # else CrawlConfig's
     )
     print(crawl(config, args.output))
     return 0
@@ -101,8 +102,8 @@ def add_cutout(sub) -> None:
     p.add_argument("--yaw", type=parse_floats, metavar="LIST",
                    help="absolute compass yaws, e.g. 0,90,180 (default: 12 evenly spaced)")
     p.add_argument("--pitch", type=parse_floats, metavar="LIST", help="pitches (default: 4,28)")
-    p.add_argument("--fov", type=float, default=90.0, help="horizontal field of view, degrees")
-    p.add_argument("--size", type=parse_size, default=(1024, 768), metavar="WxH",
+    p.add_argument("--fov", type=float, help="horizontal field of view, degrees (default 90)")
+    p.add_argument("--size", type=parse_size, metavar="WxH",
                    help="output size (default 1024x768)")
     p.add_argument("-o", "--output", required=True,
                    help="output folder (or file name when one yaw and one pitch are given)")
@@ -114,7 +115,8 @@ def _cmd_cutout(args: argparse.Namespace) -> int:
 
     paths = write_cutouts(
         args.panorama, heading=args.heading, out=args.output, depth_payload=args.depth,
-        yaws=args.yaw, pitches=args.pitch, fov=args.fov, size=args.size,
+        yaws=args.yaw, pitches=args.pitch,
+        **{k: v for k, v in (("fov", args.fov), ("size", args.size)) if v is not None},
     )
     for p in paths:
         print(p)

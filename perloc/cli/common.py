@@ -115,11 +115,12 @@ def add_client_options(p) -> None:
 def views_of(args: argparse.Namespace):
     from perloc.collect.dataset import ViewConfig
 
-    yaws = args.yaws if args.yaws is not None else 12
-    if not 0 < args.fov < 180:
+    if args.fov is not None and not 0 < args.fov < 180:
         raise UsageError(f"--fov {args.fov}: must be in (0, 180)")
-    return ViewConfig(yaws=yaws, pitches=tuple(args.pitches or (4.0, 28.0)), fov=args.fov,
-                      size=args.size, depth=args.depth, depth_dtype=args.depth_dtype,
+    given = {k: v for k, v in (("yaws", args.yaws), ("fov", args.fov), ("size", args.size),
+                               ("pitches", tuple(args.pitches) if args.pitches else None))
+             if v is not None}  # the rest: ViewConfig's own (the thesis' views)
+    return ViewConfig(**given, depth=args.depth, depth_dtype=args.depth_dtype,
                       enabled=not args.no_views)
 
 

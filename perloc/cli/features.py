@@ -52,8 +52,8 @@ def add_encode(sub) -> None:
                         "preset: bow100k, fv128, ...")
     p.add_argument("--words", type=int, help="vocabulary size for bow")
     p.add_argument("--dim", type=int, help="final dimension for fv, densevlad, densefv")
-    p.add_argument("--sample-images", type=int, default=5000,
-                   help="database images whose descriptors train the models")
+    p.add_argument("--sample-images", type=int,
+                   help="database images whose descriptors train the models (default 600)")
     p.add_argument("--queries", metavar="FOLDER",
                    help="encode query images with the model (with --import: the query "
                         "images FILE describes)")
@@ -96,7 +96,8 @@ def _cmd_encode(args: argparse.Namespace) -> int:
                              "first")
         print(f"queries -> {encode_queries(encoding, args.queries)}")
         return 0
-    out = encode_dataset(args.dataset, method, sample_images=args.sample_images,
-                         scheduler=args.scheduler, n_workers=args.workers)
+    given = {"sample_images": args.sample_images} if args.sample_images else {}
+    out = encode_dataset(args.dataset, method, scheduler=args.scheduler,
+                         n_workers=args.workers, **given)
     print(f"{method.name} -> {out}")
     return 0

@@ -23,14 +23,17 @@ def add_train(sub) -> None:
     p.add_argument("--C1", type=float, default=defaults.C1, help="weight of the positives' loss")
     p.add_argument("--C2", type=float, default=defaults.C2, help="weight of the negatives' loss")
     p.add_argument("--loss", default=defaults.loss, choices=loss_names())
-    p.add_argument("--negative-radius", type=float, default=200.0, metavar="M")
-    p.add_argument("--negatives", type=int, default=500, help="hard negatives per image")
+    p.add_argument("--negative-radius", type=float, default=defaults.negatives.radius, metavar="M")
+    p.add_argument("--negatives", type=int, default=defaults.negatives.count,
+                   help="hard negatives per image")
     p.add_argument("--positives", action=argparse.BooleanOptionalAction, default=None,
                    help="verified extra positives (default: for BOW only)")
-    p.add_argument("--positive-radius", type=float, default=50.0, metavar="M")
-    p.add_argument("--min-matches", type=int, default=40)
+    p.add_argument("--positive-radius", type=float, default=defaults.positives.radius,
+                   metavar="M")
+    p.add_argument("--min-matches", type=int, default=defaults.positives.min_matches)
     p.add_argument("--no-pvalue", action="store_true", help="skip the p-value tables")
-    p.add_argument("--pvalue-k", type=int, default=1000, help="negative scores kept per image")
+    p.add_argument("--pvalue-k", type=int, default=defaults.pvalue_k,
+                   help="negative scores kept per image")
     p.add_argument("--pvalue-all", action="store_true",
                    help="calibrate on all other images (the paper), not only far ones")
     p.add_argument("--calibration", choices=calibration_names(),

@@ -27,7 +27,15 @@ from pathlib import Path
 import numpy as np
 
 from perloc import __version__
-from perloc.collect.cutouts import CutoutPlan, View, default_views
+from perloc.collect.cutouts import (
+    DEFAULT_FOV,
+    DEFAULT_PITCHES,
+    DEFAULT_SIZE,
+    DEFAULT_YAW_COUNT,
+    CutoutPlan,
+    View,
+    default_views,
+)
 from perloc.collect.depth import DepthModel
 from perloc.collect.streetview import PanoMetadata
 from perloc.geo.naming import to_utm, view_file_name
@@ -43,10 +51,10 @@ from perloc.layout import (
 
 @dataclass(frozen=True)
 class ViewConfig:
-    yaws: int | tuple[float, ...] = 12
-    pitches: tuple[float, ...] = (4.0, 28.0)
-    fov: float = 90.0
-    size: tuple[int, int] = (1024, 768)
+    yaws: int | tuple[float, ...] = DEFAULT_YAW_COUNT  # the thesis' views (perloc.collect.cutouts)
+    pitches: tuple[float, ...] = DEFAULT_PITCHES
+    fov: float = DEFAULT_FOV
+    size: tuple[int, int] = DEFAULT_SIZE
     depth: bool = False
     depth_dtype: str = "float16"
     enabled: bool = True
@@ -54,6 +62,15 @@ class ViewConfig:
     def views(self) -> list[View]:
         yaws = self.yaws if isinstance(self.yaws, int) else list(self.yaws)
         return default_views(yaws, self.pitches, self.fov, self.size)
+
+
+# The views the benchmark's frozen settings were chosen on (perloc/pipeline/tuning100.json):
+# 12 yaws at pitch 8, 640x480 at 90 degrees, from zoom 2. The benchmark, the demo, perloc
+# scale and perloc build cut them, so that the settings apply to what they were chosen on
+# (ViewConfig's own defaults, and perloc collect's, are the thesis': pitches 4 and 28,
+# 1024x768, zoom 3)
+SETTINGS_VIEWS = ViewConfig(yaws=12, pitches=(8.0,), size=(640, 480))
+SETTINGS_ZOOM = 2
 
 
 def _npz(**arrays: np.ndarray) -> bytes:

@@ -184,3 +184,19 @@ def load_results(folder: Path) -> list[MethodResult]:
                                 float(row["bytes_per_image"]),
                                 ranked=np.zeros((len(first), max(20, max(ks))), np.int64)))
     return out
+
+
+def query_order(eval_dir: Path, results: list[MethodResult]) -> list[str]:
+    with open(eval_dir / RANKS / f"{slug(results[0].method)}.csv", newline="") as f:
+        return [r["query"] for r in csv.DictReader(f)]
+
+
+def results_with_conditions(eval_dir: Path, queries_csv: Path
+                            ) -> tuple[list[MethodResult], list[str]]:
+    """The methods' results of one city (from its evaluation folder) and the conditions of
+    its queries in the ranks' order."""
+    results = load_results(eval_dir)
+    with open(queries_csv, newline="") as f:
+        cond = {Path(r["file"]).name: r.get("condition", "") for r in csv.DictReader(f)}
+    names = query_order(eval_dir, results)
+    return results, [cond.get(Path(n).name, "") for n in names]

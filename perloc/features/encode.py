@@ -96,8 +96,17 @@ class _DescriptorLists:
             self.bar.update(1)
 
 
+# The encoders' training sample: the descriptors of this many images, this many from each.
+# One default for every step (perloc encode, perloc build, the benchmark, the demo): the
+# benchmark chose its frozen settings on encoders fitted on such a sample, and it bounds the
+# fit's time and memory whatever the area's size (5,000 x 1,000 took the FV vocabulary 17
+# minutes and 7.7 GB on a 2x2 city, and 19 GB on a 116-panorama area: issue 37)
+SAMPLE_IMAGES = 600
+PER_IMAGE = 150
+
+
 def encode_dataset(dataset: str | Path, method: ImageEncoder, features: str | Path | None = None,
-                   sample_images: int = 5000, per_image: int = 1000, seed: int = 0,
+                   sample_images: int = SAMPLE_IMAGES, per_image: int = PER_IMAGE, seed: int = 0,
                    progress: bool = True, scheduler: str | None = None,
                    n_workers: int | None = None, dense: DenseConfig | None = None) -> Path:
     """Fit ``method`` (an unfitted encoder, e.g. ``parse_method("fv128")``) on the dataset's
@@ -141,7 +150,7 @@ def encode_dataset(dataset: str | Path, method: ImageEncoder, features: str | Pa
 
 
 def encoding_step(dataset: str | Path, name: str, queries: str | Path | None = None, *,
-                  sample_images: int = 5000, per_image: int = 1000,
+                  sample_images: int = SAMPLE_IMAGES, per_image: int = PER_IMAGE,
                   progress: bool = False, dense: DenseConfig | None = None) -> Encoding:
     """A pipeline's step (hloc's idiom: it skips what is done): the dataset's encoding
     ``name`` and, given a folder of query photos, their rows, each made only when missing

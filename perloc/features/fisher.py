@@ -13,10 +13,12 @@ an image of 3,000 descriptors takes a few milliseconds.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 from threadpoolctl import threadpool_limits
+from tqdm import tqdm
 
 from perloc.errors import PerlocError
 from perloc.parallel import FIT_THREADS
@@ -94,20 +96,33 @@ class FisherEncoder:
     seed: int = 0
     gmm_iter: int = 100
 
-    def fit(self, descriptors: np.ndarray) -> FisherEncoder:
+    def fit(self, descriptors: np.ndarray, progress: bool = False) -> FisherEncoder:
+        """The PCA, then the GMM by EM: one EM iteration at a time (scikit-learn's warm
+        start, the same steps and the same stop as one ``fit``), so that ``progress`` shows
+        a bar of the iterations (a large sample's fit took minutes behind a still bar)."""
         x = np.asarray(descriptors, dtype=np.float32)
         if len(x) < max(self.n_components * 4, self.pca_dim):
             raise FisherError(f"Fisher vectors: {len(x)} descriptors are too few to learn "
                               f"{self.n_components} components")
         from sklearn.decomposition import PCA  # (here, not at the top: see there)
+        from sklearn.exceptions import ConvergenceWarning
         from sklearn.mixture import GaussianMixture
 
         with threadpool_limits(FIT_THREADS):  # the same GMM on every machine
             self.pca_ = PCA(self.pca_dim, random_state=self.seed).fit(x)
             y = self.pca_.transform(x)
             self.gmm_ = GaussianMixture(self.n_components, covariance_type="diag",
-                                        max_iter=self.gmm_iter, random_state=self.seed,
-                                        reg_covar=1e-4).fit(y)
+                                        max_iter=1, random_state=self.seed,
+                                        reg_covar=1e-4, warm_start=True)
+            with tqdm(total=self.gmm_iter, desc="FV vocabulary (EM)", unit="iteration",
+                      disable=not progress) as bar, warnings.catch_warnings():
+                # each one-iteration fit "did not converge"; converged_ says when EM did
+                warnings.simplefilter("ignore", ConvergenceWarning)
+                for _ in range(self.gmm_iter):
+                    self.gmm_.fit(y)
+                    bar.update(1)
+                    if self.gmm_.converged_:
+                        break
         # the fitted state is these five arrays (what an encoder file stores)
         self.set_arrays(self.pca_.mean_, self.pca_.components_, self.gmm_.weights_,
                         self.gmm_.means_, self.gmm_.covariances_)

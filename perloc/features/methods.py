@@ -201,7 +201,7 @@ class FisherImageEncoder(ImageEncoder):
 
     def fit_encode(self, sample: np.ndarray, descriptor_lists: Iterable[np.ndarray],
                    progress: bool = False) -> np.ndarray:
-        self.fisher_ = FisherEncoder(seed=self.seed).fit(sample)
+        self.fisher_ = FisherEncoder(seed=self.seed).fit(sample, progress=progress)
         fv = self.fisher_.transform_one
         n = len(descriptor_lists) if hasattr(descriptor_lists, "__len__") else None
         if n is None or n <= self.projection_sample or not hasattr(descriptor_lists,

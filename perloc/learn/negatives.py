@@ -15,10 +15,14 @@ import numpy as np
 import scipy.sparse as sp
 from tqdm import tqdm
 
+# perloc's synthetic cities span ~150 m, where the thesis' 200 m would leave an image no
+# negatives: the benchmark chooses among radii from this one, and the demo trains with it
+SYNTHETIC_CITY_RADIUS = 40.0
+
 
 @dataclass(frozen=True)
 class NegativeConfig:
-    radius: float = 200.0  # metres: closer images may show the same place
+    radius: float = 200.0  # metres (the thesis'): closer images may show the same place
     count: int = 500
     block: int = 1024
 

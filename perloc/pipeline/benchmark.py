@@ -16,26 +16,38 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import os
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from perloc.collect.dataset import ViewConfig
+from perloc.collect.dataset import SETTINGS_VIEWS, SETTINGS_ZOOM, ViewConfig
 from perloc.errors import PerlocError
-from perloc.evaluate.recall import MethodResult, load_results, recall_from_ranks
+from perloc.evaluate.recall import (
+    MethodResult,
+    load_results,
+    query_order,
+    recall_from_ranks,
+    results_with_conditions,
+)
 from perloc.evaluate.stats import compare, conditions_markdown, intervals_markdown, recall_intervals
+from perloc.evaluate.tune import (
+    AUTO,
+    FrozenSettings,
+    SettingsSearch,
+    choose_settings,
+    train_config,
+)
+from perloc.features.encode import PER_IMAGE, SAMPLE_IMAGES
 from perloc.features.encoding_folder import Encoding
-from perloc.io import atomic_write_json, atomic_write_text
-from perloc.layout import CONFIDENCE_FILE, FEATURES, MODELS, RANKS
+from perloc.io import atomic_write_text
+from perloc.layout import CONFIDENCE_FILE, FEATURES, MODELS, SETTINGS_FILE
 from perloc.learn.positives import VerifiedPairs
 from perloc.learn.train import training_step
 from perloc.locks import writing
 from perloc.sim.config import DEFAULT_CAPTURES
 
-SETTINGS_FILE = "settings.json"
 KS = (1, 5, 10, 20)
 
 
@@ -43,7 +55,6 @@ class BenchmarkError(PerlocError):
     """A benchmark that cannot run as configured."""
 
 
-AUTO = "auto"
 
 
 @dataclass(frozen=True)
@@ -57,20 +68,21 @@ class BenchmarkConfig:
     # sparse detected rootSIFT, dense grid descriptors (Torii et al.'s DenseVLAD) and their
     # fusion; the tuning city chooses which one localization's shortlist uses
     encodings: tuple[str, ...] = ("bow10k", "fv128", "densevlad4096", "fv128+densevlad4096")
-    zoom: int = 2
-    views: ViewConfig = ViewConfig(yaws=12, pitches=(8.0,), size=(640, 480))
-    negative_radius: float = 40.0  # the demo city spans ~150 m (thesis: 200 m of a city)
-    negative_counts: tuple[int, ...] = (25, 50, 100)
-    negative_radii: tuple[float, ...] = (40.0, 80.0)  # tried at the chosen (count, C1, C2)
-    try_positives: bool = True
-    pvalue_ks: tuple[int, ...] = (100, 300, 1000)
-    grid_c1: tuple[float, ...] = (0.1, 1.0, 10.0)
-    grid_c2: tuple[float, ...] = (0.01, 0.1, 1.0)
-    pvalue_k: int = 300
-    sample_images: int = 600  # the encoders' training sample
-    per_image: int = 150
+    zoom: int = SETTINGS_ZOOM
+    views: ViewConfig = SETTINGS_VIEWS
+    # what the tuning city's search tries (perloc.evaluate.tune.SettingsSearch's defaults)
+    negative_radius: float = SettingsSearch.negative_radius
+    negative_counts: tuple[int, ...] = SettingsSearch.negative_counts
+    negative_radii: tuple[float, ...] = SettingsSearch.negative_radii
+    try_positives: bool = SettingsSearch.try_positives
+    pvalue_ks: tuple[int, ...] = SettingsSearch.pvalue_ks
+    grid_c1: tuple[float, ...] = SettingsSearch.grid_c1
+    grid_c2: tuple[float, ...] = SettingsSearch.grid_c2
+    pvalue_k: int = SettingsSearch.pvalue_k
+    sample_images: int = SAMPLE_IMAGES  # the encoders' training sample
+    per_image: int = PER_IMAGE
     dense_step: int = 2  # the dense grid's step in pixels (DenseVLAD's, vl_phow's default)
-    threshold: float = 20.0  # metres for a right answer
+    threshold: float = SettingsSearch.threshold  # metres for a right answer
     # the localization step: its shortlist's encoding ("auto": the one with the best
     # recall@1 on the tuning city, at its chosen settings) and confidence map are chosen
     # and fitted on the tuning city and frozen; on every test city photos of another city
@@ -97,6 +109,12 @@ class BenchmarkConfig:
         captures = DEFAULT_CAPTURES[:self.captures] if self.captures else DEFAULT_CAPTURES
         return CityConfig(seed=seed, blocks=self.blocks, captures=captures)
 
+    def search(self) -> SettingsSearch:
+        """What the tuning city's choice searches."""
+        return SettingsSearch(self.negative_radius, self.negative_counts, self.negative_radii,
+                              self.try_positives, self.pvalue_ks, self.grid_c1, self.grid_c2,
+                              self.pvalue_k, self.threshold)
+
     def validate(self) -> BenchmarkConfig:
         if self.tuning_seed in self.test_seeds:
             raise BenchmarkError(f"tuning seed {self.tuning_seed} is also a test seed: "
@@ -119,62 +137,6 @@ class BenchmarkConfig:
         return self
 
 
-@dataclass
-class FrozenSettings:
-    """The training settings chosen on the tuning city, per encoding."""
-
-    tuning_seed: int
-    per_encoding: dict[str, dict] = field(default_factory=dict)  # name -> TrainConfig fields
-    chosen_on: dict = field(default_factory=dict)  # what the choice saw (grid, recall@1)
-    localize_encoding: str | None = None  # the shortlist's encoding for localization
-    localize_choice: dict = field(default_factory=dict)  # how it was chosen (the rule's record)
-
-    def choose_localize_encoding(self, wanted: str | None,
-                                 real: dict[str, dict[str, float]] | None = None) -> str | None:
-        """``wanted``, or for "auto" the encoding the rule of
-        :func:`perloc.evaluate.tune.choose_across_worlds` chooses: by its recall@1 on the real
-        tuning worlds (``real``: world -> encoding -> recall@1 at the frozen settings) where
-        there are any, else on the tuning city's queries."""
-        from perloc.evaluate.tune import choose_across_worlds
-
-        if wanted != AUTO:
-            self.localize_choice = {"chosen": wanted, "by": "asked for"}
-            return wanted
-        synthetic = {name: self.chosen_on[name]["recall@1"] for name in self.per_encoding}
-        self.localize_choice = choose_across_worlds(synthetic, real or {})
-        return self.localize_choice["chosen"]
-
-    def check(self, test_seeds: tuple[int, ...], source: str = SETTINGS_FILE) -> None:
-        if self.tuning_seed in test_seeds:
-            raise BenchmarkError(f"{source}: chosen on city {self.tuning_seed}, which is a "
-                                 "test city; choose the settings on another seed")
-
-    def save(self, path: Path) -> Path:
-        return atomic_write_json(path, {"format": "perloc-frozen-settings", "version": 1,
-                                        **asdict(self)})
-
-    @classmethod
-    def load(cls, path: Path) -> FrozenSettings:
-        try:
-            d = json.loads(Path(path).read_text())
-        except (OSError, ValueError) as exc:
-            raise BenchmarkError(f"{path}: not a readable settings file ({exc})") from None
-        if not isinstance(d, dict) or d.get("format") != "perloc-frozen-settings":
-            raise BenchmarkError(f"{path}: not a perloc settings file")
-        return cls(int(d["tuning_seed"]), d["per_encoding"], d.get("chosen_on", {}),
-                   d.get("localize_encoding"), d.get("localize_choice", {}))
-
-
-def train_config(fields: dict):
-    from perloc.learn import NegativeConfig, TrainConfig
-    from perloc.learn.positives import PositiveConfig
-
-    f = dict(fields)
-    f["negatives"] = NegativeConfig(**f["negatives"])
-    f["positives"] = PositiveConfig(**f["positives"])
-    return TrainConfig(**f)
-
-
 def prepare_city(out: Path, seed: int, config: BenchmarkConfig, n_queries: int,
                  progress: bool = True) -> tuple[Path, Path]:
     """A city built, served, crawled, with features and every encoding (its encoded
@@ -183,10 +145,11 @@ def prepare_city(out: Path, seed: int, config: BenchmarkConfig, n_queries: int,
     from perloc.features.encode import encoding_step
     from perloc.features.extract import extract_features
     from perloc.features.images import list_images
-    from perloc.pipeline.demo import run_demo
+    from perloc.sim.crawl import crawl_city
 
     city = config.city(seed)
-    dataset = run_demo(out, city, zoom=config.zoom, n_queries=n_queries, views=config.views)
+    dataset = crawl_city(out, city, config.zoom, n_queries, config.views,
+                         writer="perloc benchmark")
     root, names = list_images(dataset)
     extract_features(root, names, dataset / FEATURES, progress=progress)
     for name in config.encodings:
@@ -211,131 +174,6 @@ def encoding_recalls(results: list[MethodResult], frozen: FrozenSettings) -> dic
         if row is not None:
             out[name] = row.recall[1]
     return out
-
-
-def choose_settings(dataset: Path, queries_csv: Path, config: BenchmarkConfig,
-                    progress: bool = True, verified: VerifiedPairs | None = None
-                    ) -> FrozenSettings:
-    """The training settings with the best recall@1 on the tuning queries, per encoding
-    (see :func:`choose_training`); ``verified``: the dataset's verified pairs so far."""
-    from perloc.learn import load_database
-    from perloc.parallel import Runner
-
-    frozen = FrozenSettings(config.tuning_seed)
-    # the extra positives' verified pairs, shared by the encodings
-    verified = verified if verified is not None else VerifiedPairs()
-    with Runner() as runner:
-        for name in config.encodings:
-            enc = Encoding.of(dataset, name)
-            chosen, record = choose_training(load_database(enc), enc.load_queries(queries_csv),
-                                             config, runner, progress, label=name,
-                                             verified=verified)
-            frozen.per_encoding[name] = asdict(chosen)
-            frozen.chosen_on[name] = record
-    return frozen
-
-
-def choose_training(db, queries, config: BenchmarkConfig, runner, progress: bool = True,
-                    label: str = "", verified: VerifiedPairs | None = None):
-    """(TrainConfig, record): first (number of negatives, C1, C2) on the full grid, then
-    one at a time at that choice the negatives' radius, verified extra positives, and the
-    p-value tables' K (scored with the p-value calibration, the one it changes). A later
-    step keeps the earlier choice unless a candidate does strictly better. ``verified``:
-    the extra positives' verified pairs of earlier encodings of the same dataset, kept and
-    added to."""
-    from perloc.evaluate.tune import grid_search, held_out_recall
-    from perloc.learn import (
-        NegativeConfig,
-        TrainConfig,
-        build_problems,
-        fit_classifiers,
-        mine_negatives,
-    )
-    from perloc.learn.positives import PositiveConfig, positives_from_graph
-    from perloc.learn.train import mine_positives
-
-    def say(text: str) -> None:
-        if progress:
-            print(f"benchmark: {label}: {text}", flush=True)
-
-    mined: dict[tuple[float, int], np.ndarray] = {}
-
-    def problems_for(cfg: TrainConfig, extra=None):
-        key = (cfg.negatives.radius, cfg.negatives.count)
-        if key not in mined:
-            mined[key] = mine_negatives(db.matrix, db.positions, cfg.negatives)
-        return build_problems(len(db), mined[key], extra)
-
-    best, seen = None, []
-    for count in config.negative_counts:
-        base = TrainConfig(negatives=NegativeConfig(radius=config.negative_radius, count=count),
-                           pvalue_k=config.pvalue_k, use_positives=False)
-        select = grid_search(queries, config.threshold, (config.grid_c1, config.grid_c2),
-                             progress=progress)
-        chosen, record = select(db, problems_for(base), base, runner)
-        r1 = max(g["recall@1"] for g in record["grid"])
-        seen.append({"negatives": count, **record})
-        if best is None or r1 > best[0]:
-            best = (r1, chosen)
-    r1, chosen = best
-    refined: list[dict] = []
-
-    def trial(cfg: TrainConfig, extra=None) -> float:
-        classifiers = fit_classifiers(db, problems_for(cfg, extra), cfg, runner)
-        return held_out_recall(db, classifiers, cfg, runner, queries, config.threshold)
-
-    for radius in config.negative_radii:
-        if radius != chosen.negatives.radius:
-            cfg = replace(chosen, negatives=replace(chosen.negatives, radius=radius))
-            score = trial(cfg)
-            refined.append({"negative_radius": radius, "recall@1": score})
-            say(f"negatives farther than {radius:g} m: recall@1 {score:.3f}")
-            if score > r1:
-                r1, chosen = score, cfg
-    extra = None
-    if config.try_positives:
-        pairs, matches = mine_positives(db, PositiveConfig(), runner, progress,
-                                        verified.known(PositiveConfig()) if verified else None)
-        candidate = positives_from_graph(len(db), pairs, matches, PositiveConfig())
-        cfg = replace(chosen, use_positives=True)
-        score = trial(cfg, candidate)
-        refined.append({"extra_positives": True, "recall@1": score})
-        say(f"with verified extra positives: recall@1 {score:.3f}")
-        if score > r1:
-            r1, chosen, extra = score, cfg, candidate
-    classifiers = fit_classifiers(db, problems_for(chosen, extra), chosen, runner)
-    k_best = None
-    for k in config.pvalue_ks:
-        score = held_out_recall(db, classifiers, replace(chosen, pvalue_k=k), runner, queries,
-                                config.threshold, "pvalue")
-        refined.append({"pvalue_k": k, "pvalue recall@1": score})
-        say(f"p-value K={k}: recall@1 {score:.3f}")
-        if k_best is None or score > k_best[0]:
-            k_best = (score, k)
-    chosen = replace(chosen, pvalue_k=k_best[1])
-    say(f"chose {chosen.negatives.count} negatives farther than {chosen.negatives.radius:g} "
-        f"m, C1 {chosen.C1:g}, C2 {chosen.C2:g}, extra positives "
-        f"{bool(chosen.use_positives)}, p-value K {chosen.pvalue_k}")
-    return chosen, {"recall@1": r1, "queries": len(queries), "searched": seen,
-                    "refined": refined}
-
-
-def _query_order(eval_dir: Path, results: list[MethodResult]) -> list[str]:
-    from perloc.evaluate.recall import slug
-
-    with open(eval_dir / RANKS / f"{slug(results[0].method)}.csv", newline="") as f:
-        return [r["query"] for r in csv.DictReader(f)]
-
-
-def results_with_conditions(eval_dir: Path, queries_csv: Path
-                            ) -> tuple[list[MethodResult], list[str]]:
-    """The methods' results of one city (from its evaluation folder) and the conditions of
-    its queries in the ranks' order."""
-    results = load_results(eval_dir)
-    with open(queries_csv, newline="") as f:
-        cond = {Path(r["file"]).name: r.get("condition", "") for r in csv.DictReader(f)}
-    names = _query_order(eval_dir, results)
-    return results, [cond.get(Path(n).name, "") for n in names]
 
 
 def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = True) -> dict:
@@ -366,7 +204,8 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
             dataset, queries = prepare_city(out / f"tuning{config.tuning_seed}",
                                             config.tuning_seed, config, config.tuning_queries,
                                             progress)
-            frozen = choose_settings(dataset, queries, config, progress,
+            frozen = choose_settings(dataset, queries, config.encodings, config.search(),
+                                     config.tuning_seed, progress,
                                      verified.setdefault(dataset, VerifiedPairs()))
             frozen.save(settings_path)
         worlds = {}
@@ -410,7 +249,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
                 summary = localize_city(city_dir, seed, models[localize_encoding],
                                         confidence, config, progress)
                 localization[f"city {seed}"] = summary
-                results.append(_verified_result(summary, _query_order(eval_dir, results)))
+                results.append(verified_result(summary, query_order(eval_dir, results)))
             per_city[seed] = (results, conditions)
         worlds |= {w.name: run_world(w, frozen, progress) for w in imported
                    if w.name not in worlds}
@@ -468,7 +307,7 @@ def localize_city(city_dir: Path, seed: int, model: Path, confidence, config: Be
                                  progress=progress)
 
 
-def _verified_result(summary: dict, order: list[str]) -> MethodResult:
+def verified_result(summary: dict, order: list[str]) -> MethodResult:
     """The localization's ranks as a method, in the evaluation's query ``order`` (file
     names), so that it is paired with the other methods query by query."""
     with open(Path(summary["folder"]) / "answers.csv", newline="") as f:

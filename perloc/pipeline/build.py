@@ -19,21 +19,18 @@ one changed setting redoes that step and the ones after it:
 
 from __future__ import annotations
 
-import json
-import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from perloc.collect.area import Area
 from perloc.collect.client import ClientConfig
-from perloc.collect.dataset import ViewConfig
+from perloc.collect.dataset import SETTINGS_VIEWS, SETTINGS_ZOOM, ViewConfig
 from perloc.errors import PerlocError
-from perloc.io import atomic_write_json, atomic_write_text
+from perloc.features.encode import SAMPLE_IMAGES
+from perloc.io import atomic_write_json
 from perloc.layout import (
-    BUILD_PAGE,
-    BUILD_RECORD,
     CHECK_FOLDER,
     CHECK_RECORD,
     DATASET,
@@ -43,13 +40,15 @@ from perloc.layout import (
 )
 from perloc.locks import writing
 from perloc.parallel import shared_cluster
+from perloc.pipeline.steps import (
+    DEFAULT_SETTINGS,
+    BuildError,
+    StepRunner,
+    checked,
+    finish_record,
+)
 
-DEFAULT_SETTINGS = Path(__file__).with_name("tuning100.json")  # the benchmark's frozen ones
 STEPS = ("collect", "features", "encode", "train", "confidence", "check")
-
-
-class BuildError(PerlocError):
-    """A build that cannot go on as asked."""
 
 
 @dataclass(frozen=True)
@@ -58,13 +57,14 @@ class BuildConfig:
     seeds: tuple[str, ...] = ()  # where the crawl starts (default: the area's centre)
     client: ClientConfig = field(default_factory=ClientConfig)
     history: bool = True
-    zoom: int = 3
+    # the views and zoom the settings were chosen on (perloc.collect.dataset), with depth
+    zoom: int = SETTINGS_ZOOM
     max_panoramas: int | None = None
-    views: ViewConfig = field(default_factory=lambda: ViewConfig(depth=True))
+    views: ViewConfig = replace(SETTINGS_VIEWS, depth=True)
     encoding: str | None = None  # default: the settings' localization encoding
     settings: str | Path = DEFAULT_SETTINGS  # frozen settings (perloc benchmark's file)
     negative_radius: float | None = None  # metres; default: the settings' (40 m)
-    sample_images: int = 5000
+    sample_images: int = SAMPLE_IMAGES  # the encoders' sample (perloc.features.encode)
     tuning_photos: int = 600
     check_photos: int = 100
     seed: int = 0
@@ -72,7 +72,7 @@ class BuildConfig:
 
 
 def _training(config: BuildConfig):
-    from perloc.pipeline.benchmark import FrozenSettings, train_config
+    from perloc.evaluate.tune import FrozenSettings, train_config
 
     try:
         frozen = FrozenSettings.load(Path(config.settings))
@@ -143,21 +143,6 @@ def check_step(localizer, dataset: Path, out: Path, config: BuildConfig,
     return result
 
 
-def checked(out: Path, inputs: dict) -> dict | None:
-    """The check's result kept in ``out`` when it was made from these inputs, else None."""
-    try:
-        done = json.loads((out / CHECK_RECORD).read_text())
-        if done["inputs"] == json.loads(json.dumps(inputs)):
-            return done["result"]
-    except (OSError, ValueError, KeyError, TypeError):
-        pass  # not checked yet, or with other inputs
-    return None
-
-
-def folder_size(path: Path) -> int:
-    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.exists() else 0
-
-
 def run_build(config: BuildConfig, out: str | Path, progress: bool = True) -> dict:
     """Every step into ``out``; the record (what was built, where, each step's time and size,
     the check). Steps that are done are skipped."""
@@ -209,110 +194,3 @@ def run_build(config: BuildConfig, out: str | Path, progress: bool = True) -> di
             localizer.config.precision))
 
 
-@dataclass
-class StepRunner:
-    """Runs a build's steps in order, saying which, and records each one's time."""
-
-    record: dict
-    steps: tuple[str, ...]
-    progress: bool = True
-
-    def __call__(self, label: str, what):
-        t0 = time.perf_counter()
-        if self.progress:
-            print(f"[{self.steps.index(label) + 1}/{len(self.steps)}] {label}", flush=True)
-        result = what()
-        self.record["steps"].append({"step": label,
-                                     "seconds": round(time.perf_counter() - t0, 1)})
-        return result
-
-
-def finish_record(record: dict, out: Path, config, model: Path, enc, threshold: float
-                  ) -> dict:
-    """The build's record completed (the model, the sizes, the threshold, the config) and
-    written with its page."""
-    dataset = out / DATASET
-    record["model"] = str(model.relative_to(out))
-    record["sizes"] = {"dataset": folder_size(dataset), "model": folder_size(model),
-                       "features": folder_size(dataset / FEATURES),
-                       "encoding": folder_size(enc.folder)}
-    record["threshold"] = threshold
-    record["config"] = json.loads(json.dumps(asdict(config), default=str))
-    atomic_write_json(out / BUILD_RECORD, record)
-    atomic_write_text(out / BUILD_PAGE, build_html(record))
-    return record
-
-
-def _mb(n: int) -> str:
-    return f"{n / 1e6:.1f} MB"
-
-
-def _check_line(c: dict) -> str:
-    precision = "-" if c["precision"] is None else f"{100 * c['precision']:.1f}%"
-    return (f"{c['what']}: {100 * c['right']:.1f}% right within {c['right_radius']:g} "
-            f"{c['units']}; at the {100 * c['precision_target']:.0f}% threshold "
-            f"{100 * c['answered']:.1f}% answered, {precision} of them right; "
-            f"ECE {c['ece']:.3f}")
-
-
-def summary_text(record: dict, out: Path) -> str:
-    """The lines ``perloc build`` prints at the end."""
-    c = record["check"]
-    times = ", ".join(f"{s['step']} {s['seconds']:.0f} s" for s in record["steps"])
-    sizes = record["sizes"]
-    lines = [
-        f"built:   {out / record['model']}  ({record['encoding']}; dataset "
-        f"{_mb(sizes['dataset'])}, model {_mb(sizes['model'])})",
-        f"steps:   {times}",
-        f"check:   {_check_line(c)}",
-    ]
-    if "queries" in c:
-        lines.append(f"queries: {_check_line(c['queries'])}")
-    if "scale" in record:
-        s = record["scale"]
-        lines.append(f"world:   {s['units']}; right within {s['right']:g} "
-                     f"({s['sources']['right']}), negatives farther than "
-                     f"{s['negative_radius']:g} ({s['sources']['negative_radius']})")
-    return "\n".join([*lines, f"page:    {out / BUILD_PAGE}",
-                      f"serve:   perloc serve {out / record['model']}"])
-
-
-def _check_table(c: dict) -> str:
-    precision = "-" if c["precision"] is None else f"{100 * c['precision']:.1f}%"
-    return (f"<p>{c['what']}.</p><table><tr><th>right within {c['right_radius']:g} "
-            f"{c['units']}</th><th>answered at the threshold</th>"
-            "<th>precision of answers</th><th>ECE</th></tr>"
-            f"<tr><td>{100 * c['right']:.1f}%</td><td>{100 * c['answered']:.1f}%</td>"
-            f"<td>{precision}</td><td>{c['ece']:.3f}</td></tr></table>")
-
-
-def build_html(record: dict) -> str:
-    """The build's page, in the report's style."""
-    from html import escape
-
-    from perloc.evaluate.report import page_html
-
-    c = record["check"]
-    rows = "".join(f"<tr><td>{escape(s['step'])}</td><td>{s['seconds']:.1f}</td></tr>"
-                   for s in record["steps"])
-    sizes = "".join(f"<tr><td>{escape(k)}</td><td>{_mb(v)}</td></tr>"
-                    for k, v in record["sizes"].items())
-    body = [
-        "<h1>perloc build</h1>",
-        f"<p>Model <code>{escape(record['model'])}</code> ({escape(record['encoding'])}); "
-        f"serve it with <code>perloc serve {escape(record['model'])}</code>.</p>",
-        "<h2>Self-check</h2>", _check_table(c),
-    ]
-    if "queries" in c:
-        body += ["<h2>Labelled queries</h2>", _check_table(c["queries"])]
-    if "scale" in record:
-        s = record["scale"]
-        body.append(f"<h2>World</h2><p>Units: {escape(s['units'])}; right within "
-                    f"{s['right']:g} ({escape(s['sources']['right'])}); hard negatives "
-                    f"farther than {s['negative_radius']:g} "
-                    f"({escape(s['sources']['negative_radius'])}).</p>")
-    body += [
-        "<h2>Steps</h2><table><tr><th>step</th><th>seconds</th></tr>" + rows + "</table>",
-        "<h2>Sizes</h2><table><tr><th>what</th><th>size</th></tr>" + sizes + "</table>",
-    ]
-    return page_html("perloc build", body)

@@ -39,7 +39,7 @@ from perloc.layout import (
 )
 from perloc.locks import writing
 from perloc.parallel import shared_cluster
-from perloc.pipeline.build import (
+from perloc.pipeline.steps import (
     DEFAULT_SETTINGS,
     BuildError,
     StepRunner,
@@ -135,8 +135,8 @@ def _utm_name(name: str) -> bool:
 
 def _training(config: ImageBuildConfig, scale: WorldScale, positions: np.ndarray,
               sources: dict):
+    from perloc.evaluate.tune import FrozenSettings, train_config
     from perloc.learn.negatives import fitting_radius
-    from perloc.pipeline.benchmark import FrozenSettings, train_config
 
     try:
         frozen = FrozenSettings.load(Path(config.settings))

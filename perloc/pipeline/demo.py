@@ -17,23 +17,19 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import replace
 from pathlib import Path
 
-from perloc.collect.area import Circle
-from perloc.collect.client import ClientConfig
-from perloc.collect.crawler import CrawlConfig, crawl, resume
-from perloc.collect.dataset import ViewConfig
-from perloc.collect.state import STATE_FILE
+from perloc.collect.dataset import SETTINGS_VIEWS, SETTINGS_ZOOM, ViewConfig
 from perloc.errors import PerlocError
 from perloc.io import atomic_write_json, file_digest
 from perloc.layout import MANIFEST, RESULTS_TABLE
-from perloc.locks import writing
-from perloc.sim.build import build_city
+from perloc.learn.negatives import SYNTHETIC_CITY_RADIUS
 from perloc.sim.city import CityConfig
-from perloc.sim.server import StreetViewServer
+from perloc.sim.crawl import crawl_city
 
 DEMO_CITY = CityConfig(seed=0, blocks=(2, 2))
-DEMO_VIEWS = ViewConfig(yaws=12, pitches=(8.0,), size=(640, 480), depth=True)
+DEMO_VIEWS = replace(SETTINGS_VIEWS, depth=True)  # the benchmark's, with the depth model
 DEMO_QUERIES = 120
 DEMO_ENCODINGS = ("bow10k", "fv128")
 DEMO_TUNING_STREAM = 6  # the tuning photos: another random stream than the queries' (5)
@@ -41,44 +37,12 @@ DEMO_UNKNOWN_SEED_OFFSET = 1000  # the city whose photos are the unknown places
 EVALUATED = "evaluated.json"  # in the evaluation folder: what its results were made from
 
 
-def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = 2,
+def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = SETTINGS_ZOOM,
              n_queries: int = 0, views: ViewConfig = DEMO_VIEWS,
              render_workers: int | None = None) -> Path:
-    """Build, serve and crawl the demo city; return the dataset folder.
-
-    ``render_workers``: processes rendering the query photos and the server's panoramas
-    (default: one per core)."""
-    out = Path(out)
-    with writing(out, "perloc demo"):
-        city_dir = out / "city"
-        if (city_dir / "city.json").is_file() and n_queries and \
-                (city_dir / "queries.csv").is_file():
-            n_queries = 0  # the query photos are there already
-        workers = render_workers or os.cpu_count() or 1
-        city = build_city(city_config, city_dir, n_queries=n_queries, query_pano_width=2048,
-                          workers=workers)
-        bx, by = city_config.blocks
-        print(f"city:    {len(city.nodes)} panoramas in {len(city.config.captures)} captures "
-              f"({bx}x{by} blocks, seed {city_config.seed}) -> {city_dir}")
-        dataset = out / "dataset"
-        # rendering in one process per core: the crawl waits for the renderer, not the network
-        with StreetViewServer(city, cache_dir=city_dir / "cache",
-                              render_workers=workers) as server:
-            print(f"server:  {server.url} (Street View protocol on loopback)")
-            # the server renders on first request, several panoramas at once: be patient
-            client = ClientConfig.for_base(server.url, timeout=120.0)
-            if (dataset / STATE_FILE).exists():
-                # the same city, served again (on another port): what failed is tried again
-                summary = resume(dataset, client, moved=True, retry_failed=True)
-            else:
-                x0, y0, x1, y1 = city.extent
-                lat, lng = city.to_latlng((x0 + x1) / 2, (y0 + y1) / 2)
-                radius = 0.5 * ((x1 - x0) ** 2 + (y1 - y0) ** 2) ** 0.5 + 20
-                config = CrawlConfig(seeds=[f"{lat},{lng}"], area=Circle(lat, lng, radius),
-                                     history=True, zoom=zoom, views=views, client=client)
-                summary = crawl(config, dataset)
-        print(f"dataset: {summary}")
-        return dataset
+    """Build, serve and crawl the demo city; return the dataset folder
+    (:func:`perloc.sim.crawl.crawl_city`)."""
+    return crawl_city(out, city_config, zoom, n_queries, views, render_workers, "perloc demo")
 
 
 def _evaluated_from(models: list[Path], queries_csv: Path) -> dict:
@@ -93,7 +57,7 @@ def _evaluated_from(models: list[Path], queries_csv: Path) -> dict:
 
 
 def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
-                    negative_radius: float = 40.0) -> Path:
+                    negative_radius: float = SYNTHETIC_CITY_RADIUS) -> Path:
     """Features, encodings, classifiers, evaluation and report; return the report path."""
     from perloc.evaluate.evaluate import evaluate_models
     from perloc.evaluate.localization import FOLDER as LOCALIZATION
@@ -123,8 +87,7 @@ def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
         config = TrainConfig(negatives=NegativeConfig(radius=negative_radius, count=50),
                              pvalue_k=300, use_positives=False)
         for name in encodings:
-            enc = encoding_step(dataset, name, queries_csv.parent / "queries", sample_images=600,
-                                per_image=150, progress=True)
+            enc = encoding_step(dataset, name, queries_csv.parent / "queries", progress=True)
             model = training_step(enc, dataset / MODELS / enc.name, config)
             models.append(model)
             print(f"model:   {model}")

@@ -30,11 +30,12 @@ from pathlib import Path
 
 import numpy as np
 
-from perloc.collect.dataset import ViewConfig
+from perloc.collect.dataset import SETTINGS_VIEWS, SETTINGS_ZOOM, ViewConfig
 from perloc.errors import PerlocError
 from perloc.features.dense import DenseConfig
 from perloc.io import atomic_write_json, atomic_write_text
 from perloc.layout import FEATURES, MANIFEST, MODELS, TRAIN_TIMINGS
+from perloc.learn.negatives import NegativeConfig
 from perloc.locks import writing
 from perloc.sim.config import DEFAULT_CAPTURES
 
@@ -52,8 +53,8 @@ class ScaleConfig:
     captures: int = 0  # the city's first N captures of DEFAULT_CAPTURES (0: all of them)
     seed: int = 200  # neither the benchmark's tuning city (100) nor its test cities
     queries: int = 2000
-    zoom: int = 2
-    views: ViewConfig = ViewConfig(yaws=12, pitches=(8.0,), size=(640, 480))
+    zoom: int = SETTINGS_ZOOM
+    views: ViewConfig = SETTINGS_VIEWS
     encodings: tuple[str, ...] = ("bow100k", "fv128", "densevlad4096", "fv128+densevlad4096")
     # the model whose shortlist ``perloc localize`` verifies for every query (None: no
     # localization stage); no confidence map: a city this size has no tuning photos
@@ -63,7 +64,7 @@ class ScaleConfig:
     samples: dict = field(default_factory=lambda: {"bow": (2000, 1000), "fv": (2000, 100),
                                                    "densevlad": (500, 1000),
                                                    "densefv": (500, 1000)})
-    negative_radius: float = 200.0  # the thesis' settings
+    negative_radius: float = NegativeConfig.radius  # the thesis' settings
     negative_count: int = 500
     dense_step: int = 2  # the dense grid's step in pixels (DenseVLAD's, vl_phow's default)
     threshold: float = 20.0
@@ -210,9 +211,9 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
     from perloc.features.methods import parse_method
     from perloc.learn import NegativeConfig, TrainConfig
     from perloc.learn.train import train
-    from perloc.pipeline.demo import run_demo
     from perloc.sim.build import build_city
     from perloc.sim.city import CityConfig
+    from perloc.sim.crawl import crawl_city
 
     config = config.validate()
     out = Path(out)
@@ -231,8 +232,7 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
             return {"panoramas": len(c.nodes), "queries": config.queries}
 
         def crawl() -> dict:
-            run_demo(out, city_config, zoom=config.zoom, views=config.views,
-                     render_workers=workers)
+            crawl_city(out, city_config, config.zoom, 0, config.views, workers, "perloc scale")
             _, names = list_images(dataset)
             return {"views": len(names)}
 
@@ -436,8 +436,8 @@ def _duration(seconds: float) -> str:
 def run_sizes(config: ScaleConfig, sizes: list[tuple[int, int]], out: str | Path,
               progress: bool = True) -> str:
     """:func:`run_scale` for every size (smallest first), then ``OUT/scale.md``."""
+    from perloc.evaluate.recall import results_with_conditions
     from perloc.evaluate.stats import conditions_markdown, intervals_markdown
-    from perloc.pipeline.benchmark import results_with_conditions
 
     out = Path(out)
     with writing(out, "perloc scale"):

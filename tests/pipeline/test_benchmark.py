@@ -8,7 +8,8 @@ import json
 import pytest
 
 from perloc.cli import main
-from perloc.pipeline.benchmark import BenchmarkConfig, BenchmarkError, FrozenSettings
+from perloc.evaluate.tune import FrozenSettings, SettingsError
+from perloc.pipeline.benchmark import BenchmarkConfig, BenchmarkError
 
 
 def test_settings_chosen_on_a_test_city_are_refused(tmp_path):
@@ -18,7 +19,7 @@ def test_settings_chosen_on_a_test_city_are_refused(tmp_path):
     path = frozen.save(tmp_path / "settings.json")
     again = FrozenSettings.load(path)
     assert again.tuning_seed == 3
-    with pytest.raises(BenchmarkError, match="which is a test city"):
+    with pytest.raises(SettingsError, match="which is a test city"):
         again.check((1, 3))
     again.check((1, 2))
 
@@ -149,3 +150,16 @@ def test_the_localize_encoding_is_chosen_where_real_tuning_worlds_say():
     assert frozen.choose_localize_encoding("auto", {"night": night}) == "densevlad4096"
     assert frozen.localize_choice["by"] == "real tuning worlds: night"
     assert frozen.choose_localize_encoding("fv128") == "fv128"
+
+
+def test_frozen_settings_carry_their_run_and_refuse_a_hand_edit(tmp_path):
+    frozen = FrozenSettings(100, {"fv128": {"C1": 0.1}}, {"fv128": {"recall@1": 0.3}},
+                            "fv128")
+    path = frozen.save(tmp_path / "settings.json")
+    written = json.loads(path.read_text())
+    assert written["written_by"]["command"] and len(written["checksum"]) == 64
+    assert FrozenSettings.load(path).per_encoding == {"fv128": {"C1": 0.1}}
+    written["per_encoding"]["fv128"]["C1"] = 10.0  # edited by hand
+    path.write_text(json.dumps(written))
+    with pytest.raises(SettingsError, match="checksum"):
+        FrozenSettings.load(path)

@@ -94,7 +94,7 @@ def built(walk):
 
 
 def test_a_sequence_builds_into_a_model_that_places_its_held_out_frames(walk, built, capsys):
-    from perloc.pipeline.build import summary_text
+    from perloc.pipeline.steps import summary_text
 
     _, held = walk
     out = built
