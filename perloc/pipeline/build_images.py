@@ -53,6 +53,18 @@ STEPS = ("positions", "features", "encode", "train", "confidence", "check")
 # benchmark's synthetic choice FV128+DenseVLAD 50 on the first half and 18 on the second,
 # FV128 17); the synthetic tuning city chose the fusion, the real frames decide
 IMAGE_ENCODING = "densevlad4096"
+# a pixel encoding's descriptors from each sampled image: the local model's own bound
+# (DenseVLAD's 500,000 descriptors) spread over at most this many an image, the sample the
+# encoding was chosen with on those frames (200 images x 1,000); a detected-keypoint
+# encoding (--encoding fv128) takes perloc.features.encode's bounded default
+PIXEL_PER_IMAGE = 1000
+
+
+def encoder_per_image(name: str) -> int:
+    from perloc.features.encode import PER_IMAGE
+    from perloc.features.methods import PixelImageEncoder, parse_method
+
+    return PIXEL_PER_IMAGE if isinstance(parse_method(name), PixelImageEncoder) else PER_IMAGE
 
 
 @dataclass(frozen=True)
@@ -260,6 +272,7 @@ def run_image_build(config: ImageBuildConfig, out: str | Path, progress: bool = 
 
         step("features", features)
         enc = step("encode", lambda: encoding_step(dataset, config.encoding,
+                                                   per_image=encoder_per_image(config.encoding),
                                                    progress=progress))
         model = step("train", lambda: training_step(enc, dataset / MODELS / enc.name, training,
                                                     progress=progress, n_workers=config.workers,
