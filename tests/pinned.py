@@ -45,9 +45,9 @@ def numeric_platform() -> str:
 def check_pinned(name: str, observed: dict[str, float], one: float | None = None) -> None:
     """``observed`` must equal this platform's pinned set. A platform without a set of its
     own (its set dropped by an intended change made on another machine) is held to another
-    platform's set within ``one`` (one query's share of a recall, if given) on at most a
-    tenth of the numbers: what two platforms' kernels were seen to differ by (4 of 46 numbers,
-    each by one query; docs/reliability.md)."""
+    platform's set within ``one`` (one query's share of a recall, if given) on at most two
+    numbers or a tenth of them: what two platforms' kernels were seen to differ by (4 of 46
+    numbers, 2 of one set's 13, each by one query or less; docs/reliability.md)."""
     got = {k: round(float(v), 4) for k, v in sorted(observed.items())}
     pins = json.loads(PINS.read_text()) if PINS.is_file() else {}
     here = numeric_platform()
@@ -68,7 +68,7 @@ def check_pinned(name: str, observed: dict[str, float], one: float | None = None
     pinned = sets.get(here) or next(iter(sets.values()))
     moved = {k: (pinned.get(k), v) for k, v in got.items() if pinned.get(k) != v}
     moved.update({k: (v, None) for k, v in pinned.items() if k not in got})
-    if here not in sets and one is not None and moved and len(moved) <= len(pinned) / 10 \
+    if here not in sets and one is not None and moved and len(moved) <= max(2, len(pinned) / 10) \
             and all(a is not None and b is not None and abs(a - b) <= one + 1e-4
                     for a, b in moved.values()):
         warnings.warn(f"{name}: no set pinned for {here!r}; within one query of "
