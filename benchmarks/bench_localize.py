@@ -60,7 +60,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import perloc.localize.localizer as localizer_module  # noqa: E402
 from perloc.features.matching import match_descriptors  # noqa: E402
 from perloc.layout import FEATURES, MANIFEST, MODELS  # noqa: E402
-from perloc.localize.localizer import LocalizeConfig, Localizer  # noqa: E402
+from perloc.localize.config import LocalizeConfig  # noqa: E402
+from perloc.localize.localizer import Localizer  # noqa: E402
 from perloc.localize.pose import PoseConfig, estimate_pose, focal_from_fov, verify_2d  # noqa: E402
 
 CACHE = Path(__file__).resolve().parent / ".cache" / "localize"

@@ -34,6 +34,7 @@ from perloc.evaluate.answers import bootstrap_interval
 from perloc.io import atomic_write_json, atomic_write_text
 from perloc.localize import LocalizeConfig, Localizer
 from perloc.localize.pose import verify_2d
+from perloc.localize.verification import Query
 
 SETTINGS = {
     "rootSIFT verification of 50 views (the old default)": dict(shortlist=50,
@@ -104,15 +105,17 @@ def inlier_shares(loc: Localizer, folder: Path, frames, wrong: int = 5, seed: in
         image = cv2.imread(str(folder / f"Image{frame:03d}.jpg"))
         kps, desc = extract(image, loc.sift)
         grid = dense_sift(image, loc.config.dense)
+        query = Query("photo", kps[:loc.config.query_features, :2],
+                      desc[:loc.config.query_features], grid, (image.shape[1], image.shape[0]),
+                      (0.0, 0.0, 0.0))
         far = [j for j in range(len(names)) if abs(loc.positions[j, 0] - frame) > 10]
         pairs = [("right", int(np.flatnonzero(loc.positions[:, 0] == frame)[0]))] + \
             [("wrong", int(j)) for j in rng.choice(far, wrong, replace=False)]
         for label, j in pairs:
             for kind in ("sparse", "dense"):
-                q, d = (loc._dense_matches(names[j], grid) if kind == "dense" else
-                        loc._sparse_matches("photo", names[j], kps[:loc.config.query_features,
-                                                                    :2],
-                                            desc[:loc.config.query_features]))
+                q, d = (loc.verifier.dense_matches(loc.config, names[j], grid)
+                        if kind == "dense" else
+                        loc.verifier.sparse_matches(loc.config, names[j], query))
                 inl = verify_2d(np.asarray(q, np.float32), np.asarray(d, np.float32),
                                 max_error=loc.config.verify_error, min_inliers=need)
                 n = 0 if inl is None else int(inl.sum())

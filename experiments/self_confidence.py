@@ -36,8 +36,10 @@ import numpy as np
 
 from perloc.evaluate import answers as am
 from perloc.evaluate.stats import compare
+from perloc.geo.prior import Prior
 from perloc.io import atomic_write_bytes, atomic_write_json, atomic_write_text, file_digest
 from perloc.localize import LocalizeConfig, Localizer
+from perloc.localize.answer import KNOWN
 from perloc.localize.batch import (
     fit_confidence,
     localize_photos,
@@ -45,8 +47,8 @@ from perloc.localize.batch import (
     read_query_table,
 )
 from perloc.localize.confidence import evidence_vector
-from perloc.localize.localizer import GPS_ERROR, KNOWN, Prior
-from perloc.localize.self_tuning import RECIPE_FILE, SelfTuningConfig, make_tuning_photos
+from perloc.localize.localizer import GAUSSIAN_90
+from perloc.localize.self_tuning import GPS_ERROR, RECIPE_FILE, SelfTuningConfig, make_tuning_photos
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -65,9 +67,8 @@ def radius_check(m, answers, errors: np.ndarray, right: np.ndarray) -> dict:
     rank correlation of radius and error over all verified answers."""
     from scipy.stats import spearmanr
 
-    from perloc.localize.localizer import GAUSSIAN_90
-
-    sigma = np.array([a.evidence.get("position_sigma", np.nan) for a in answers], float)
+    sigma = np.array([a.evidence.position_sigma if a.evidence else np.nan
+                      for a in answers], float)
     scale = np.array([(m.radius_scale.get(a.position_source) or GAUSSIAN_90)
                       if a.position_source else np.nan for a in answers], float)
     radius = sigma * scale

@@ -263,7 +263,7 @@ def create_app(config: ServeConfig, service: LocalizeService | None = None):
     def answer(data: bytes, photo: str, shortlist: int | None, top: int | None,
                near: str | None) -> dict:
         from perloc.errors import ConfigError
-        from perloc.localize.localizer import Prior
+        from perloc.geo.prior import Prior
 
         t = time.perf_counter()
         pixels = read_upload(data, config)

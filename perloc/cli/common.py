@@ -125,7 +125,8 @@ def views_of(args: argparse.Namespace):
 
 
 def localizer_of(args: argparse.Namespace, confidence: bool | None = None):
-    from perloc.localize.localizer import LocalizeConfig, Localizer
+    from perloc.localize.config import LocalizeConfig
+    from perloc.localize.localizer import Localizer
 
     # the options left unset keep LocalizeConfig's defaults: it is their one owner
     given = {"shortlist": args.shortlist, "calibration": args.calibration,

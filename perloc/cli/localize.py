@@ -39,7 +39,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
 
     for photo in args.photos:  # every photo readable before the model is loaded
         read_photo(photo)
-    from perloc.localize.localizer import Prior
+    from perloc.geo.prior import Prior
 
     correspondences = correspondences_of(args, args.photos)
     near = None
@@ -93,7 +93,7 @@ def add_fit_confidence(sub) -> None:
 def _cmd_fit_confidence(args: argparse.Namespace) -> int:
     from perloc.localize.batch import fit_confidence
     from perloc.localize.confidence import CONFIDENCE_FILE
-    from perloc.localize.localizer import GPS_ERROR
+    from perloc.localize.self_tuning import GPS_ERROR
 
     loc = localizer_of(args, confidence=False)  # the stored map is what this replaces
     if args.matches and args.queries is None:
@@ -110,7 +110,8 @@ def _cmd_fit_confidence(args: argparse.Namespace) -> int:
         raise UsageError(f"--priors {share:g}: must be a share in [0, 1]")
     priors = replace(GPS_ERROR, share=share) if share > 0 else None
     if args.queries is None:
-        from perloc.localize.self_tuning import SelfTuningConfig, fit_self_confidence
+        from perloc.localize.batch import fit_self_confidence
+        from perloc.localize.self_tuning import SelfTuningConfig
 
         m = fit_self_confidence(loc, SelfTuningConfig(photos=args.photos, seed=args.seed),
                                 n_workers=args.workers, progress=True, priors=priors)

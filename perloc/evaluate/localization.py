@@ -29,17 +29,18 @@ import numpy as np
 from perloc.evaluate import answers as am
 from perloc.evaluate.recall import first_correct_rank, recall_from_ranks
 from perloc.io import atomic_write_json, atomic_write_text
+from perloc.localize.answer import KNOWN, Localization, angle_difference
 from perloc.localize.batch import localize_photos, position_errors, read_photo, read_query_table
-from perloc.localize.localizer import KNOWN, Localization, Localizer, angle_difference
+from perloc.localize.localizer import Localizer
 
 FOLDER = "localization"
 VERIFIED_SUFFIX = " + verification"  # the results-table row of a method after verification
 BASELINES = {  # label -> how the baseline scores an answer (higher = surer)
-    "raw top-1 score": lambda a: a.evidence.get("top_score", np.nan),
-    "top-1 / top-2 score": lambda a: _ratio(a.evidence.get("top_score"),
-                                            a.evidence.get("second_score")),
-    "inliers alone": lambda a: a.evidence.get("pose_inliers", 0.0),
-    "shortlist spread (SUE)": lambda a: -a.evidence.get("shortlist_spread", np.nan),
+    "raw top-1 score": lambda a: a.evidence.top_score if a.evidence else np.nan,
+    "top-1 / top-2 score": lambda a: (_ratio(a.evidence.top_score, a.evidence.second_score)
+                                      if a.evidence else np.nan),
+    "inliers alone": lambda a: a.evidence.pose_inliers if a.evidence else 0.0,
+    "shortlist spread (SUE)": lambda a: -a.evidence.shortlist_spread if a.evidence else np.nan,
 }
 
 
@@ -168,7 +169,7 @@ def _write_answers(path: Path, answers, rows, errors, heading, right) -> None:
                     "heading_error_deg": "" if not np.isfinite(h) else f"{h:.2f}",
                     "right": int(ok), "position_source": a.position_source,
                     "best_view": a.best_view or "",
-                    "pose_inliers": int(a.evidence.get("pose_inliers", 0)),
+                    "pose_inliers": int(a.evidence.pose_inliers if a.evidence else 0),
                     "reason": a.reason})
     atomic_write_text(path, buf.getvalue())
 

@@ -23,7 +23,7 @@ import numpy as np
 from perloc.features.dense import dense_sift
 from perloc.features.matching import MatchConfig, match_descriptors
 from perloc.features.sift import SiftConfig, extract
-from perloc.localize.localizer import LocalizeConfig
+from perloc.localize.config import LocalizeConfig
 from perloc.localize.pose import verify_2d
 
 IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], float)

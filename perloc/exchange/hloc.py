@@ -29,7 +29,7 @@ from perloc.features.sift import SiftConfig, extract
 from perloc.features.store import FeatureStore
 from perloc.io import TMP_SUFFIX, atomic_write_text
 from perloc.layout import FEATURES, HLOC_FEATURES, HLOC_IMAGES, HLOC_PAIRS
-from perloc.localize.localizer import LocalizeError
+from perloc.localize.config import LocalizeError
 from perloc.locks import writing
 
 

@@ -12,24 +12,25 @@ import cv2
 import numpy as np
 
 from perloc.geo.positions import POSITION_COLUMNS, row_position
+from perloc.geo.prior import Prior
 from perloc.geo.views import read_views
 from perloc.io import file_digest
-from perloc.layout import QUERIES
+from perloc.layout import QUERIES, SELF_TUNING
+from perloc.localize.answer import UNKNOWN, Localization
 from perloc.localize.confidence import (
     CONFIDENCE_FILE,
     ConfidenceError,
     ConfidenceMap,
     evidence_vector,
 )
-from perloc.localize.localizer import (
-    UNKNOWN,
-    Correspondences,
+from perloc.localize.config import Correspondences, LocalizeConfig, LocalizeError
+from perloc.localize.localizer import Localizer
+from perloc.localize.self_tuning import (
+    GPS_ERROR,
+    RECIPE_FILE,
     GpsError,
-    Localization,
-    LocalizeConfig,
-    LocalizeError,
-    Localizer,
-    Prior,
+    SelfTuningConfig,
+    make_tuning_photos,
 )
 from perloc.locks import writing
 from perloc.parallel import Runner, local_runner
@@ -273,7 +274,7 @@ def fit_confidence(localizer: Localizer, queries_csv: str | Path, runner: Runner
     right = errors <= localizer.config.correct_radius
     X = np.array([evidence_vector(a.evidence) for a in answers])  # noqa: N806
     radius, scale = {}, {}
-    sigma = np.array([a.evidence.get("position_sigma", np.nan) for a in answers])
+    sigma = np.array([a.evidence.position_sigma if a.evidence else np.nan for a in answers])
     for source in ("pose", "view"):
         m = right & np.array([a.position_source == source for a in answers])
         if m.sum() >= 5:
@@ -293,3 +294,28 @@ def fit_confidence(localizer: Localizer, queries_csv: str | Path, runner: Runner
     if localizer.correspondences is not None:  # another matcher's inlier counts
         fitted_on["matches"] = _matches_json(localizer)
     return ConfidenceMap(fitted_on=fitted_on, radius=radius, radius_scale=scale).fit(X, right)
+
+
+def fit_self_confidence(localizer: Localizer,
+                        config: SelfTuningConfig = SelfTuningConfig(),
+                        runner: Runner | None = None, n_workers: int | None = 0,
+                        progress: bool = False,
+                        overwrite: bool = False, priors: GpsError | None = GPS_ERROR):
+    """The confidence map of ``localizer``'s model fitted on tuning photos cut from its own
+    dataset (in ``MODEL/self_tuning/``), stored as ``confidence.json`` with the recipe; the
+    stored map when it was fitted so already (unless ``overwrite``). ``priors``: a share of
+    the photos localized once more with a drawn GPS prior (None: none)."""
+    folder = localizer.model.folder
+    with writing(folder, "perloc fit-confidence"):
+        out = folder / SELF_TUNING
+        table = make_tuning_photos(localizer.dataset, out, config, progress)
+        recipe = json.loads((out / RECIPE_FILE).read_text())
+        current = (None if overwrite else
+                   current_confidence_map(folder / CONFIDENCE_FILE, localizer, table, recipe,
+                                          priors))
+        if current is not None:
+            return current
+        fitted = fit_confidence(localizer, table, runner, n_workers, progress, save=False,
+                                recipe=recipe, priors=priors)
+        fitted.save(folder / CONFIDENCE_FILE)
+        return fitted

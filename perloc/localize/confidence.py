@@ -45,9 +45,30 @@ class ConfidenceError(PerlocError):
     """A confidence map that cannot be fitted or used."""
 
 
-def evidence_vector(evidence: dict[str, float]) -> np.ndarray:
-    """The features of one answer in the order of :data:`EVIDENCE` (log-counts)."""
-    v = np.array([float(evidence.get(k, 0.0)) for k in EVIDENCE], np.float64)
+@dataclass
+class Evidence:
+    """What an answer rests on: the map's features (:data:`EVIDENCE`, read by field, so a
+    renamed one fails loudly) and what else the answer measured."""
+
+    pose_inliers: float = 0.0  # of the best place's pooled pose
+    best_inliers: float = 0.0  # of the best-verified view of the best place
+    other_place_inliers: float = 0.0  # of the best competing place
+    supporting_views: float = 0.0  # verified views of the best place
+    top_score: float = 0.0  # calibrated retrieval score of the shortlist's first view
+    best_score: float = 0.0  # ... and of the best-verified view
+    shortlist_agreement: float = 0.0  # share of the top 10 within the place radius
+    shortlist_spread: float = 0.0  # their median distance from the answer
+    prior_excluded: float = 0.0  # share of the database a position prior left out
+    second_score: float = float("nan")  # the shortlist's second score
+    position_sigma: float = float("nan")  # the position's uncertainty (world units)
+    prior_radius: float | None = None  # the position prior's radius, if one was given
+
+
+def evidence_vector(evidence: Evidence | None) -> np.ndarray:
+    """The features of one answer in the order of :data:`EVIDENCE` (log-counts); an answer
+    that measured nothing (None: too few features) has the zero evidence."""
+    evidence = evidence if evidence is not None else Evidence()
+    v = np.array([float(getattr(evidence, k)) for k in EVIDENCE], np.float64)
     for i, k in enumerate(EVIDENCE):
         if k.endswith("inliers") or k in ("supporting_views", "shortlist_spread"):
             v[i] = np.log1p(max(v[i], 0.0))

@@ -27,6 +27,7 @@ import csv
 import hashlib
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -36,9 +37,9 @@ import numpy as np
 from perloc.collect.cutouts import CutoutPlan, View
 from perloc.errors import ConfigError, PerlocError
 from perloc.geo.naming import from_utm
+from perloc.geo.prior import Prior, exif_radius
 from perloc.io import atomic_write_csv, atomic_write_json, write_image
-from perloc.layout import PANORAMAS_TABLE, SELF_TUNING
-from perloc.localize.localizer import GPS_ERROR, GpsError
+from perloc.layout import PANORAMAS_TABLE
 from perloc.photo.camera import PhoneCamera, expose, linear_to_srgb, srgb_to_linear
 
 TUNING_TABLE = "tuning.csv"
@@ -49,6 +50,35 @@ PHOTO_FIELDS = ["file", "lat", "lng", "pano_id", "offset_east", "offset_north", 
 
 class SelfTuningError(PerlocError):
     """A dataset from which no tuning photos can be cut."""
+
+
+@dataclass(frozen=True)
+class GpsError:
+    """How phones' GPS fixes err, for tuning photos localized with a prior so that the
+    confidence map learns what a prior changes: a ``share`` of the tuning photos is
+    localized a second time with a fix drawn around its true position, its sigma (the
+    accuracy the phone states) uniform in ``sigma`` metres (urban fixes: 5 m in the open,
+    tens of metres between tall buildings), the prior's radius by the EXIF rule
+    (:func:`perloc.geo.prior.exif_radius`)."""
+
+    share: float = 0.5
+    sigma: tuple[float, float] = (5.0, 25.0)
+    seed: int = 0
+
+    def draw(self, rows: Sequence[dict]) -> list[tuple[int, Prior]]:
+        """(row index, its prior) for the drawn share of ``rows`` (with ``lat``, ``lng``)."""
+        rng = np.random.default_rng(self.seed)
+        picked = np.flatnonzero(rng.random(len(rows)) < self.share)
+        out = []
+        for i in picked.tolist():
+            sigma = float(rng.uniform(*self.sigma))
+            out.append((i, Prior.around(float(rows[i]["lat"]), float(rows[i]["lng"]), sigma,
+                                        exif_radius(sigma), rng)))
+        return out
+
+
+# the tuning photos cut from a dataset are localized with these priors too (perloc build)
+GPS_ERROR = GpsError()
 
 
 @dataclass(frozen=True)
@@ -321,30 +351,3 @@ def make_tuning_photos(dataset: str | Path, out: str | Path,
                 bar.update()
     rows.sort(key=lambda r: r.pop("_i"))
     return atomic_write_csv(table, rows, PHOTO_FIELDS)
-
-
-def fit_self_confidence(localizer, config: SelfTuningConfig = SelfTuningConfig(),
-                        runner=None, n_workers: int | None = 0, progress: bool = False,
-                        overwrite: bool = False, priors: GpsError | None = GPS_ERROR):
-    """The confidence map of ``localizer``'s model fitted on tuning photos cut from its own
-    dataset (in ``MODEL/self_tuning/``), stored as ``confidence.json`` with the recipe; the
-    stored map when it was fitted so already (unless ``overwrite``). ``priors``: a share of
-    the photos localized once more with a drawn GPS prior (None: none)."""
-    from perloc.localize.batch import current_confidence_map, fit_confidence
-    from perloc.localize.confidence import CONFIDENCE_FILE
-    from perloc.locks import writing
-
-    folder = localizer.model.folder
-    with writing(folder, "perloc fit-confidence"):
-        out = folder / SELF_TUNING
-        table = make_tuning_photos(localizer.dataset, out, config, progress)
-        recipe = json.loads((out / RECIPE_FILE).read_text())
-        current = (None if overwrite else
-                   current_confidence_map(folder / CONFIDENCE_FILE, localizer, table, recipe,
-                                          priors))
-        if current is not None:
-            return current
-        fitted = fit_confidence(localizer, table, runner, n_workers, progress, save=False,
-                                recipe=recipe, priors=priors)
-        fitted.save(folder / CONFIDENCE_FILE)
-        return fitted

@@ -112,13 +112,13 @@ def check_step(localizer, dataset: Path, out: Path, config: BuildConfig,
     ``out/check.json`` with its inputs' checksums and reused while they are the same."""
     from perloc.evaluate.answers import expected_calibration_error
     from perloc.io import file_digest
+    from perloc.localize.answer import KNOWN
     from perloc.localize.batch import (
         localize_photos,
         panorama_exclusions,
         position_errors,
         read_query_table,
     )
-    from perloc.localize.localizer import KNOWN
     from perloc.localize.self_tuning import SelfTuningConfig, make_tuning_photos
 
     table = make_tuning_photos(dataset, out, SelfTuningConfig(photos=config.check_photos,
@@ -151,7 +151,8 @@ def run_build(config: BuildConfig, out: str | Path, progress: bool = True) -> di
     from perloc.features.images import list_images
     from perloc.learn.train import training_step
     from perloc.localize import Localizer
-    from perloc.localize.self_tuning import SelfTuningConfig, fit_self_confidence
+    from perloc.localize.batch import fit_self_confidence
+    from perloc.localize.self_tuning import SelfTuningConfig
 
     out = Path(out)
     name, training = _training(config)  # a wrong settings file is said before any crawl

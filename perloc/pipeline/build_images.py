@@ -179,8 +179,8 @@ def _training(config: ImageBuildConfig, scale: WorldScale, positions: np.ndarray
 
 def _measure(localizer, rows: list[dict], exclusions, workers, progress: bool) -> dict:
     from perloc.evaluate.answers import expected_calibration_error
+    from perloc.localize.answer import KNOWN
     from perloc.localize.batch import localize_photos, position_errors
-    from perloc.localize.localizer import KNOWN
 
     answers = localize_photos(localizer, [r["path"] for r in rows], n_workers=workers,
                               progress=progress, exclusions=exclusions)

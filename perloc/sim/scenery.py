@@ -12,7 +12,7 @@ from functools import cached_property
 import numpy as np
 
 from perloc.sim import textures
-from perloc.sim.config import FACADE_DESIGNS, GROUND_KINDS, LAMP_HEAD, SIDE_DESIGNS
+from perloc.sim.config import FACADE_DESIGNS, GROUND_KINDS, LAMP_HEAD, SIDE_DESIGNS, CityConfig
 from perloc.sim.plan import StreetPlan
 from perloc.sim.render import Scene, Walls
 
@@ -204,7 +204,7 @@ class Scenery:
                 # after dark the lamps shine: their heads glow and light what is near them
                 # (the database's captures are by day and do not change)
                 walls, lamps = self._lit_lamps(walls, book)
-            self._scenes[key] = Scene(walls, book.atlas(), self._ground(tex),
+            self._scenes[key] = Scene(walls, book.atlas(), ground_of(self.config, self.plan, tex),
                                       emission=book.emission(), lamps=lamps)
         return self._scenes[key]
 
@@ -223,34 +223,6 @@ class Scenery:
                             (walls.y0[heads] + walls.y1[heads]) / 2,
                             np.full(len(heads), LAMP_HEAD[0] - 0.2)], -1)
         return walls, centres
-
-    def _ground(self, tex: dict):
-        c = self.config
-        half_road = c.road / 2
-        box = c.road / 2 + c.sidewalk
-
-        def ground(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
-            dx = gx - np.round(gx / self.plan.pitch_x) * self.plan.pitch_x
-            dy = gy - np.round(gy / self.plan.pitch_y) * self.plan.pitch_y
-            adx, ady = np.abs(dx), np.abs(dy)
-            on_v = adx < half_road  # on a south-north road
-            on_h = ady < half_road
-            bi = np.floor(gx / self.plan.pitch_x).astype(np.int64) % 16
-            bj = np.floor(gy / self.plan.pitch_y).astype(np.int64) % 16
-            ri = np.round(gx / self.plan.pitch_x).astype(np.int64) % 16
-            rj = np.round(gy / self.plan.pitch_y).astype(np.int64) % 16
-            paving = tex["paving"]
-            out = np.asarray(tex["sidewalks"])[paving[2, bi, bj]]
-            out = np.where(on_h, np.asarray(tex["asphalts"])[paving[1, bi, rj]], out)
-            out = np.where(on_v, np.asarray(tex["asphalts"])[paving[0, ri, bj]], out)
-            out[on_v & (ady > box + 0.5) & (ady < box + 3.5)] = tex["zebra_x"]
-            out[on_h & (adx > box + 0.5) & (adx < box + 3.5)] = tex["zebra_y"]
-            dash_v = on_v & (adx < 0.08) & (ady > box + 4) & ((gy % 6.0) < 3.0)
-            dash_h = on_h & (ady < 0.08) & (adx > box + 4) & ((gx % 6.0) < 3.0)
-            out[dash_v | dash_h] = tex["marking"]
-            return out
-
-        return ground
 
     def visible_scene(self, key: int | str, x: float, y: float, radius: float = 160.0) -> Scene:
         """The scene cut down to walls within ``radius`` metres of (x, y)."""
@@ -320,3 +292,32 @@ def _box(cx: float, cy: float, ux: float, uy: float, length: float, width: float
         span = math.hypot(bx - ax, by - ay)
         rows.append((ax, ay, bx, by, 0.0, height, texture, span, height, 0.0, 1.0))
     return rows
+
+
+def ground_of(c: CityConfig, plan: StreetPlan, tex: dict):
+    """The ground's texture at ground points: roads, sidewalks, crossings, markings."""
+    half_road = c.road / 2
+    box = c.road / 2 + c.sidewalk
+
+    def ground(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+        dx = gx - np.round(gx / plan.pitch_x) * plan.pitch_x
+        dy = gy - np.round(gy / plan.pitch_y) * plan.pitch_y
+        adx, ady = np.abs(dx), np.abs(dy)
+        on_v = adx < half_road  # on a south-north road
+        on_h = ady < half_road
+        bi = np.floor(gx / plan.pitch_x).astype(np.int64) % 16
+        bj = np.floor(gy / plan.pitch_y).astype(np.int64) % 16
+        ri = np.round(gx / plan.pitch_x).astype(np.int64) % 16
+        rj = np.round(gy / plan.pitch_y).astype(np.int64) % 16
+        paving = tex["paving"]
+        out = np.asarray(tex["sidewalks"])[paving[2, bi, bj]]
+        out = np.where(on_h, np.asarray(tex["asphalts"])[paving[1, bi, rj]], out)
+        out = np.where(on_v, np.asarray(tex["asphalts"])[paving[0, ri, bj]], out)
+        out[on_v & (ady > box + 0.5) & (ady < box + 3.5)] = tex["zebra_x"]
+        out[on_h & (adx > box + 0.5) & (adx < box + 3.5)] = tex["zebra_y"]
+        dash_v = on_v & (adx < 0.08) & (ady > box + 4) & ((gy % 6.0) < 3.0)
+        dash_h = on_h & (ady < 0.08) & (adx > box + 4) & ((gx % 6.0) < 3.0)
+        out[dash_v | dash_h] = tex["marking"]
+        return out
+
+    return ground

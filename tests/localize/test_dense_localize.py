@@ -93,7 +93,8 @@ def test_a_night_photo_is_found_and_verified_with_dense_matches(sparse_model, ci
         grid = dense_sift(photo, dense_only.config.dense)
         for s in dense_only.localize(photo).supports:
             if s.retrieval_rank <= 5:
-                assert s.matches == len(dense_only._dense_matches(s.image, grid)[0])
+                grid_matches = dense_only.verifier.dense_matches(dense_only.config, s.image, grid)
+                assert s.matches == len(grid_matches[0])
                 replaced += 1
     assert replaced >= 1, replaced
     # found within 20 m and verified there (3 of these 16 on 2026-12-22; 2 of the first 8 on

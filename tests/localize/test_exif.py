@@ -8,7 +8,7 @@ import numpy as np
 from PIL import Image
 
 from perloc.geo.exif import read_gps
-from perloc.localize.localizer import EXIF_PRIOR_DEFAULT, Prior
+from perloc.geo.prior import EXIF_PRIOR_DEFAULT, Prior
 
 
 def _dms(value: float) -> tuple:

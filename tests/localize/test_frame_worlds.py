@@ -85,7 +85,7 @@ def test_the_cached_dense_grid_finds_the_same_best_views(walk):
             c = by_image[w.image]
             assert abs(w.matches - c.matches) <= max(2, c.matches // 50), (w, c)
             assert abs(w.inliers - c.inliers) <= 3 + 0.15 * c.inliers, (w, c)
-    assert cached.__dict__["_dense_cache"]  # the cache was used
+    assert cached.verifier._dense_cache  # the cache was used
 
 
 def test_a_sure_dense_view_ends_the_verification(walk):

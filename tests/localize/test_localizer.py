@@ -66,7 +66,7 @@ def test_answers_have_a_pose_close_to_the_truth(model, queries):
     radii = [answers[i].error_radius for i in posed]
     assert len(set(radii)) > 1
     for i in posed:
-        sigma = answers[i].evidence["position_sigma"]
+        sigma = answers[i].evidence.position_sigma
         assert answers[i].error_radius == pytest.approx(2.146 * sigma)
     assert all(answers[i].error_radius < 5.0 for i in good)
 

@@ -13,14 +13,20 @@ import pytest
 
 from perloc.cli import main
 from perloc.geo.naming import to_utm
+from perloc.geo.prior import Prior
 from perloc.geo.views import read_views
 from perloc.localize import ConfidenceMap, LocalizeError, Localizer
-from perloc.localize.batch import localize_photos, panorama_exclusions, read_query_table
-from perloc.localize.confidence import CONFIDENCE_FILE, EVIDENCE
-from perloc.localize.localizer import GPS_ERROR, GpsError, Prior
-from perloc.localize.self_tuning import (
-    SelfTuningConfig,
+from perloc.localize.batch import (
     fit_self_confidence,
+    localize_photos,
+    panorama_exclusions,
+    read_query_table,
+)
+from perloc.localize.confidence import CONFIDENCE_FILE, EVIDENCE
+from perloc.localize.self_tuning import (
+    GPS_ERROR,
+    GpsError,
+    SelfTuningConfig,
     make_tuning_photos,
 )
 from tests.conftest import fv128_copy
@@ -156,9 +162,9 @@ def test_a_position_prior_restricts_the_shortlist_and_the_answer(model, city_dat
     near = [Prior(float(r["lat"]), float(r["lng"]), 30.0) for r in rows]
     for r, prior in zip(rows, near, strict=True):
         a = loc.localize(cv2.imread(r["path"]), r["file"], near=prior)
-        inside = set(range(len(loc.positions))) - set(loc.outside(prior))
+        inside = set(range(len(loc.positions))) - set(prior.outside(loc.positions))
         assert a.shortlist and set(a.shortlist) <= inside
-        assert a.evidence["prior_radius"] == 30.0
+        assert a.evidence.prior_radius == 30.0
     # a prior 500 m away from the photo: nothing near it matches, so nothing is answered
     r = rows[0]
     utm = to_utm(float(r["lat"]), float(r["lng"]))
@@ -182,7 +188,7 @@ def test_a_position_prior_restricts_the_shortlist_and_the_answer(model, city_dat
                  "exif"]) == 0
     said = json.loads(capsys.readouterr().out)
     assert said[0]["evidence"]["prior_radius"] == 20.0
-    assert "prior_radius" not in said[1]["evidence"]
+    assert said[1]["evidence"]["prior_radius"] is None
 
 
 def test_drawn_priors_hold_their_photos_and_the_evidence_names_the_prior(model, city_dataset,
@@ -207,8 +213,8 @@ def test_drawn_priors_hold_their_photos_and_the_evidence_names_the_prior(model, 
     plain = localize_photos(loc, [r["path"] for r in rows[:4]], n_workers=0)
     for a, b in zip(answers, plain, strict=True):
         if a.evidence:  # the share of the database the prior left out
-            assert 0 < a.evidence["prior_excluded"] < 1
-        assert "prior_excluded" not in b.evidence
+            assert 0 < a.evidence.prior_excluded < 1
+        assert b.evidence is None or b.evidence.prior_excluded == 0.0
 
 
 def test_a_map_from_before_priors_reads_with_the_prior_weighing_nothing(model, tmp_path):
