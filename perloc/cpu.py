@@ -34,6 +34,8 @@ import sys
 import warnings
 from collections.abc import MutableMapping
 
+from perloc.allocator import keep_freed_memory
+
 # numpy's AVX-512 targets (numpy 2.4's names; it warns about a name it does not dispatch
 # on or a feature the CPU lacks, an ImportWarning), each with the flags that mark it
 _SKX = {"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"}
@@ -122,8 +124,6 @@ def pin(warn_late: bool = True) -> dict[str, str]:
     (:func:`perloc.allocator.keep_freed_memory`). The variables it set; a variable already
     set is left as it is. Called after numpy was imported, it warns (unless not
     ``warn_late``): this process keeps the kernels numpy's libraries chose."""
-    from perloc.allocator import keep_freed_memory
-
     late = "numpy" in sys.modules
     paths = pin_avx2_paths()
     if late and paths and warn_late:

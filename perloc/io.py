@@ -7,7 +7,9 @@ target (``os.replace`` is atomic on POSIX).
 
 from __future__ import annotations
 
+import csv
 import errno
+import hashlib
 import io
 import json
 import os
@@ -17,6 +19,8 @@ from typing import Any
 
 import cv2
 import numpy as np
+import psutil
+import scipy.sparse as sp
 
 from perloc.errors import PerlocError
 
@@ -25,6 +29,20 @@ TMP_SUFFIX = ".perloc-tmp"
 
 class OutputError(PerlocError):
     """An output path that cannot be written."""
+
+
+class NotEnoughMemory(PerlocError):
+    """A step that would need more memory than the machine has available."""
+
+
+def ensure_memory(what: str, need: int, available: int | None = None) -> None:
+    """Refuse, before it starts, a step that needs ``need`` bytes where the machine has
+    fewer available (``available``: psutil's, unless given)."""
+    have = psutil.virtual_memory().available if available is None else available
+    if need > have:
+        raise NotEnoughMemory(f"{what}: needs about {need / 2**30:.1f} GiB, the machine has "
+                              f"{have / 2**30:.1f} GiB available; free memory, or split the "
+                              "area")
 
 
 NO_SPACE = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
@@ -69,9 +87,6 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
 
 def atomic_write_csv(path: str | Path, rows: list[dict], fields: list[str]) -> Path:
     """Rows as a CSV with a header of ``fields``, written atomically."""
-    import csv
-    import io
-
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
     writer.writeheader()
@@ -109,8 +124,6 @@ def write_npz(path: str | Path, **arrays: np.ndarray) -> Path:
 
 
 def write_sparse(path: str | Path, matrix) -> Path:
-    import scipy.sparse as sp
-
     buf = io.BytesIO()
     sp.save_npz(buf, matrix, compressed=False)
     return atomic_write_bytes(path, buf.getvalue())
@@ -118,8 +131,6 @@ def write_sparse(path: str | Path, matrix) -> Path:
 
 def file_digest(*paths: str | Path) -> str:
     """SHA-256 of the files' bytes, in order (checksums of encodings and models)."""
-    import hashlib
-
     h = hashlib.sha256()
     for path in paths:
         with open(path, "rb") as f:

@@ -21,6 +21,7 @@ from typing import Any
 from tqdm import tqdm
 
 from perloc.cpu import pin
+from perloc.watchdog import PARENT_ENV, PRELOAD
 
 # Learned state (a GMM's EM, k-means) depends on the thread count of the BLAS and OpenMP
 # reductions it runs on: FV128's GMM of the demo took 53 EM iterations on one thread and 57
@@ -145,7 +146,6 @@ def _local_cluster(workers: int):
     from dask.distributed import Client, LocalCluster
 
     where = warn_if_unguarded("Dask workers")
-    from perloc.watchdog import PARENT_ENV, PRELOAD
 
     # worker processes exit with this one (their nannies live in it), even after kill -9
     preload = {} if where else {"preload": [PRELOAD]}

@@ -23,21 +23,30 @@ import io
 import json
 import os
 import signal
+import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Annotated
 
 import cv2
+import faiss
 import numpy as np
 import uvicorn
 from fastapi import FastAPI, File, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
+from PIL import Image, UnidentifiedImageError
+from threadpoolctl import threadpool_limits
 
-from perloc.errors import PerlocError
+from perloc import __version__
+from perloc.errors import ConfigError, PerlocError
+from perloc.geo.prior import Prior
+from perloc.layout import PANORAMAS_GEOJSON, STREETS_FILE
+from perloc.localize import Localizer
 
 STATIC = Path(__file__).parent / "static"
 ENV_CONFIG = "PERLOC_SERVE"  # the app's settings for uvicorn's worker processes
@@ -72,8 +81,6 @@ class ServeConfig:
 
 def read_upload(data: bytes, config: ServeConfig) -> np.ndarray:
     """The BGR pixels of an uploaded photo, its size checked before it is decoded."""
-    from PIL import Image, UnidentifiedImageError
-
     if not data:
         raise PhotoError("the upload is empty: send an image file in the 'image' field")
     if len(data) > config.max_upload_mb * 2**20:
@@ -99,15 +106,8 @@ def read_upload(data: bytes, config: ServeConfig) -> np.ndarray:
 def limit_threads(threads: int):
     """Cap this process's compute threads (OpenCV, BLAS/OpenMP, faiss): a worker process
     per core then scales with the cores instead of competing for them."""
-    from threadpoolctl import threadpool_limits
-
     cv2.setNumThreads(threads)
-    try:
-        import faiss
-
-        faiss.omp_set_num_threads(threads)
-    except ImportError:
-        pass
+    faiss.omp_set_num_threads(threads)
     return threadpool_limits(threads)
 
 
@@ -120,10 +120,6 @@ class LocalizeService:
     thread pool, each thread's arena keeps its peak, and memory grows with the requests."""
 
     def __init__(self, config: ServeConfig) -> None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        from perloc.localize import Localizer
-
         self.config = config
         self._limits = limit_threads(config.threads)
         self.localizer = Localizer(config.model, dataset=config.dataset)
@@ -193,8 +189,6 @@ class LocalizeService:
     def geojson(self, which: str) -> dict:
         """The dataset's panoramas, or the streets (``--streets``, else the synthetic
         city's beside the dataset, as ``make demo`` lays them out); empty when absent."""
-        from perloc.layout import PANORAMAS_GEOJSON, STREETS_FILE
-
         if which == "panoramas":
             path = Path(self.root) / PANORAMAS_GEOJSON if self.root else None
         elif self.config.streets:
@@ -262,9 +256,6 @@ def create_app(config: ServeConfig, service: LocalizeService | None = None):
 
     def answer(data: bytes, photo: str, shortlist: int | None, top: int | None,
                near: str | None) -> dict:
-        from perloc.errors import ConfigError
-        from perloc.geo.prior import Prior
-
         t = time.perf_counter()
         pixels = read_upload(data, config)
         decode = time.perf_counter() - t
@@ -307,8 +298,6 @@ def app_from_env():
 
 
 def _version() -> str:
-    from perloc import __version__
-
     return __version__
 
 
@@ -318,8 +307,6 @@ LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 def serve(config: ServeConfig, host: str = "127.0.0.1", port: int = 8000,
           workers: int = 1) -> None:
     """Run the server until SIGINT/SIGTERM (requests in flight finish)."""
-    import sys
-
     if host not in LOOPBACK_HOSTS and not config.token:
         print(f"perloc serve: warning: listening on {host} without --token: anyone who "
               "can reach this port can use the model (there is no authentication)",

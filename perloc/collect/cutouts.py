@@ -23,9 +23,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from perloc.collect.depth import DepthModel
-from perloc.collect.panorama import rays_to_equirect
+from perloc.collect.depth import DepthModel, decode_depth_payload
+from perloc.collect.panorama import rays_to_equirect, read_panorama
 from perloc.errors import PerlocError
+from perloc.io import write_image, write_npy
 
 DEFAULT_SIZE = (1024, 768)  # width, height (thesis section 3.6)
 DEFAULT_FOV = 90.0
@@ -249,10 +250,6 @@ def write_cutouts(
     With one yaw and one pitch, ``out`` may name the output file; otherwise it
     is a folder, and files are named by :func:`view_stem`.
     """
-    from perloc.collect.depth import decode_depth_payload
-    from perloc.collect.panorama import read_panorama
-    from perloc.io import write_image, write_npy
-
     panorama_path = Path(panorama_path)
     panorama = read_panorama(panorama_path)
     model = None

@@ -13,13 +13,16 @@ from __future__ import annotations
 import base64
 import csv
 import hashlib
+import io
 import math
 import re
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from perloc.collect.area import haversine
 from perloc.collect.dataset import ViewConfig, metadata_record, save_panorama, write_tables
@@ -72,8 +75,6 @@ def _checked(pano: LocalPano, where: str) -> LocalPano:
 
 def read_position(path: Path) -> LocalPano:
     """Position, heading and date from a panorama's EXIF and XMP."""
-    from PIL import Image
-
     data = path.read_bytes()
     try:
         with Image.open(path) as img:
@@ -223,12 +224,9 @@ def collect_folder(folder: str | Path, out: str | Path, positions: str | Path | 
 def write_gpano_jpeg(path: Path, image: np.ndarray, lat: float, lng: float, heading: float,
                      date: str | None = None) -> None:
     """Write a JPEG panorama with EXIF GPS and XMP GPano, like a 360 camera does (for tests)."""
-    from PIL import Image
-
     img = Image.fromarray(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
     exif = Image.Exif()
 
-    from fractions import Fraction
 
     def to_dms(v: float):
         v = abs(v)
@@ -242,7 +240,6 @@ def write_gpano_jpeg(path: Path, image: np.ndarray, lat: float, lng: float, head
     exif[0x8825] = gps
     if date:
         exif[0x0132] = f"{date[:4]}:{date[5:7]}:01 12:00:00"
-    import io
 
     buf = io.BytesIO()
     img.save(buf, "JPEG", quality=92, exif=exif)

@@ -8,6 +8,7 @@ derived from the sizes given, never from a table.
 
 from __future__ import annotations
 
+import io
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from perloc.errors import PerlocError
 
@@ -91,9 +93,7 @@ def decode_tile(data: bytes, tile_size: int = TILE_SIZE, name: str = "tile") -> 
 def _check_header(data: bytes, tile_size: int, name: str) -> None:
     """Refuse a tile whose header gives another size, without decoding it. A header that
     Pillow cannot read is left to OpenCV to judge."""
-    import io
 
-    from PIL import Image
 
     expected = f"{name}: expected a {tile_size}x{tile_size} tile"
     try:

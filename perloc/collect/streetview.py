@@ -46,6 +46,8 @@ from enum import Enum
 from typing import Any
 from urllib.parse import urlencode
 
+from pyproj import Geod
+
 from perloc import __version__
 from perloc.errors import PerlocError
 
@@ -464,8 +466,6 @@ def bearing(lat1: float, lng1: float, lat2: float, lng2: float) -> float:
     ellipsoid, as streetlevel computes a link's missing yaw (geo.py:146-157)."""
     global _GEOD
     if _GEOD is None:
-        from pyproj import Geod
-
         _GEOD = Geod(ellps="WGS84")
     forward, _, _ = _GEOD.inv(lng1, lat1, lng2, lat2)
     return float(forward)

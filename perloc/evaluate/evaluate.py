@@ -16,6 +16,7 @@ import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
@@ -23,6 +24,8 @@ from tqdm import tqdm
 
 from perloc.errors import PerlocError
 from perloc.evaluate.baselines import LdaClassifiers, PcaWhitening, raw_similarities
+from perloc.evaluate.confusers import ConfuserSuppression
+from perloc.evaluate.contributions import contribution_figure, feature_contributions
 from perloc.evaluate.recall import (
     DEFAULT_KS,
     MethodResult,
@@ -38,11 +41,16 @@ from perloc.evaluate.recall import (
     write_ranks,
 )
 from perloc.evaluate.stats import intervals_markdown
+from perloc.evaluate.streets import default_streets, read_streets
 from perloc.features.encoding_folder import QuerySet
+from perloc.features.methods import BowImageEncoder
+from perloc.features.sift import SiftConfig, extract
+from perloc.features.store import FeatureStore
 from perloc.io import atomic_write_json, atomic_write_text, write_sparse
 from perloc.layout import CACHE, FEATURES, RANKS, RESULTS_CSV, RESULTS_INTERVALS, RESULTS_TABLE
 from perloc.learn.calibration import CALIBRATIONS, rank
 from perloc.learn.model import Model, load_model
+from perloc.localize import LocalizeConfig, Localizer
 from perloc.locks import writing
 
 
@@ -165,10 +173,6 @@ def _evaluate_model(folder: str | Path, queries_csv: Path, out: Path, options: E
 def _confuser_suppression(model, cache: Path) -> sp.csr_matrix | None:
     """The model's database after Knopp et al.'s suppression, "far" as in its negatives;
     None without the local features or a BOW encoder. Kept in ``cache`` for the next run."""
-    from perloc.evaluate.confusers import ConfuserSuppression
-    from perloc.features.methods import BowImageEncoder
-    from perloc.features.store import FeatureStore
-
     db = model.database
     if db.dataset is None or not (db.dataset / FEATURES).is_file() \
             or not db.encoding.has_encoder:
@@ -201,8 +205,6 @@ def _confuser_suppression(model, cache: Path) -> sp.csr_matrix | None:
 def _example_figure(model, results: list[MethodResult], q: QuerySet, out: Path, name: str,
                     threshold: float) -> list[tuple[Path, str]]:
     """Queries where the raw descriptor and the model's calibrated classifiers disagree."""
-    import cv2
-
     from perloc.evaluate.figures import ExampleRow, example_queries
 
     db = model.database
@@ -277,11 +279,7 @@ def _model_figures(model, q, out: Path, name: str, threshold: float, streets: li
 def _contribution_figures(model, q, out: Path, name: str, qi: int, j: int
                           ) -> list[tuple[Path, str]]:
     """Feature contributions to classifier j on the database image and on query qi."""
-    import cv2
 
-    from perloc.evaluate.contributions import contribution_figure, feature_contributions
-    from perloc.features.sift import SiftConfig, extract
-    from perloc.features.store import FeatureStore
 
     db = model.database
     if q.folder is None or db.dataset is None or not db.encoding.has_encoder:
@@ -313,7 +311,6 @@ def evaluate_models(models: list[str | Path], queries_csv: str | Path, out: str 
     ``options.streets``: a GeoJSON file of street lines drawn under the score maps; by
     default the synthetic city's ``streets.geojson`` beside the query list, if it is there."""
     from perloc.evaluate.report import write_report
-    from perloc.evaluate.streets import default_streets, read_streets
 
     out = Path(out)
     options = options.validate()
@@ -345,7 +342,6 @@ def localize_model(folder: str | Path, queries_csv: str | Path, out: Path,
                    options: EvaluateOptions, several: bool) -> dict:
     """``perloc localize`` on the queries with one model (its confidence map, if fitted)."""
     from perloc.evaluate.localization import evaluate_localization
-    from perloc.localize import LocalizeConfig, Localizer
 
     loc = Localizer(folder, replace(LocalizeConfig(), correct_radius=options.threshold,
                                     **dict(options.localize_settings)))

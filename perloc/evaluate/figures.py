@@ -9,11 +9,13 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
+import cv2
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from perloc.evaluate.recall import MethodResult  # noqa: E402
 from perloc.io import atomic_write_bytes  # noqa: E402
+from perloc.learn.calibration import PValueCalibration
 
 
 def save_figure(fig, path: Path) -> Path:
@@ -86,7 +88,6 @@ def calibration_functions(table, counts, raw, j: int, query_scores, path: Path,
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     ax.plot(t, (m - k + np.arange(1, k + 1)) / m, "-", color="tab:blue",
             label=f"empirical CDF of negative scores (top {k} of {int(m)})")
-    from perloc.learn.calibration import PValueCalibration
 
     cal = PValueCalibration(k)
     cal.table_, cal.counts_ = t[None], np.array([m])
@@ -151,8 +152,6 @@ class ExampleRow:
 def example_queries(rows: list[ExampleRow], path: Path, width: int = 200) -> Path:
     """Queries (left) and the top matches of each method, framed green (correct, within the
     threshold) or red (thesis figs. 5.9-5.11)."""
-    import cv2
-
     methods = list(rows[0].matches)
     per = max(len(m) for r in rows for m in r.matches.values())
     cols = 1 + per * len(methods)

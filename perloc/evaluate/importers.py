@@ -23,8 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from perloc.errors import PerlocError
+from perloc.evaluate.matcheck import MatFileError, check_mat
 from perloc.features.images import list_images
-from perloc.geo.naming import parse_file_name
+from perloc.geo.exif import read_gps
+from perloc.geo.naming import parse_file_name, to_utm
+from perloc.geo.positions import positions_from_csv
 from perloc.io import atomic_write_csv, atomic_write_text
 
 Rows = list[tuple[str, float, float]]
@@ -77,7 +80,6 @@ def dbstruct(path: str | Path) -> tuple[Rows, Rows]:
     """(database rows, query rows) of a ``dbStruct`` .mat file."""
     from scipy.io import loadmat
 
-    from perloc.evaluate.matcheck import MatFileError, check_mat
 
     path = Path(path)
     try:
@@ -147,8 +149,6 @@ def sequence(folder: str | Path, pattern: str = r"(\d+)", step: float | None = N
 def exif_gps(folder: str | Path) -> list[tuple[str, float, float]]:
     """Rows ``(file, lat, lng)`` of a folder of photos from their EXIF GPS fixes (a phone's
     photos); a photo without one is named."""
-    from perloc.geo.exif import read_gps
-
     root, names = list_images(folder)
     rows = []
     for n in names:
@@ -173,9 +173,6 @@ def folder_positions(folder: str | Path, source: str | None = None,
     VPR-methods-evaluation folder), ``exif`` or ``sequence`` (frame numbers in the names).
     ``source`` None: the CSV when given, else @UTM@ names, else EXIF when every photo has it;
     a sequence is asked for, never guessed (any name holds a number)."""
-    from perloc.geo.naming import to_utm
-    from perloc.geo.positions import positions_from_csv
-
     if source is None:
         source = "csv" if csv_file is not None else None
     _, names = list_images(folder)

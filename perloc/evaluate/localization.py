@@ -28,6 +28,7 @@ import numpy as np
 
 from perloc.evaluate import answers as am
 from perloc.evaluate.recall import first_correct_rank, recall_from_ranks
+from perloc.geo.positions import row_position
 from perloc.io import atomic_write_json, atomic_write_text
 from perloc.localize.answer import KNOWN, Localization, angle_difference
 from perloc.localize.batch import localize_photos, position_errors, read_photo, read_query_table
@@ -54,8 +55,6 @@ def first_ranks(answers: list[Localization], rows: list[dict], localizer: Locali
                 radius: float, verified: bool) -> np.ndarray:
     """1-based rank of the first database view within ``radius`` of each query, in the
     shortlist (``verified`` False) or after verification; 0 when none."""
-    from perloc.geo.positions import row_position
-
     depth = max([len(a.shortlist) for a in answers] + [1])
     ranked = np.full((len(answers), depth), -1, np.int64)
     for i, a in enumerate(answers):

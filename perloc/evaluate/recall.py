@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from perloc.errors import PerlocError
+from perloc.geo.naming import parse_file_name
 from perloc.geo.views import read_views
 from perloc.io import atomic_write_text
 from perloc.layout import RANKS, RESULTS_CSV
@@ -99,8 +100,6 @@ def best_per_panorama(ranked: np.ndarray, panorama: np.ndarray) -> np.ndarray:
 def panorama_ids(root: Path, names: list[str]) -> np.ndarray:
     """Panorama of each database image: views.csv's pano_id, else the @...@ name's field,
     else the image itself."""
-    from perloc.geo.naming import parse_file_name
-
     table = {r["file"]: r["pano_id"] for r in read_views(root) or []}
     out = []
     for n in names:

@@ -23,13 +23,14 @@ from perloc.evaluate.recall import recall_at_k
 from perloc.features.encoding_folder import Encoding, QuerySet
 from perloc.io import atomic_write_json
 from perloc.layout import SETTINGS_FILE
+from perloc.learn import NegativeConfig, build_problems, load_database, mine_negatives
 from perloc.learn.calibration import CALIBRATIONS, rank
 from perloc.learn.database import Database
 from perloc.learn.model import Model
 from perloc.learn.negatives import SYNTHETIC_CITY_RADIUS
-from perloc.learn.positives import VerifiedPairs
+from perloc.learn.positives import PositiveConfig, VerifiedPairs, positives_from_graph
 from perloc.learn.svm import Classifiers, Problems
-from perloc.learn.train import Selector, TrainConfig, fit_classifiers
+from perloc.learn.train import Selector, TrainConfig, fit_classifiers, mine_positives
 from perloc.parallel import Runner
 
 DEFAULT_GRID_C1 = (0.1, 1.0, 10.0)
@@ -145,8 +146,6 @@ class FrozenSettings:
         :func:`perloc.evaluate.tune.choose_across_worlds` chooses: by its recall@1 on the real
         tuning worlds (``real``: world -> encoding -> recall@1 at the frozen settings) where
         there are any, else on the tuning city's queries."""
-        from perloc.evaluate.tune import choose_across_worlds
-
         if wanted != AUTO:
             self.localize_choice = {"chosen": wanted, "by": "asked for"}
             return wanted
@@ -197,9 +196,6 @@ def source_commit() -> str | None:
 
 
 def train_config(fields: dict):
-    from perloc.learn import NegativeConfig, TrainConfig
-    from perloc.learn.positives import PositiveConfig
-
     f = dict(fields)
     f["negatives"] = NegativeConfig(**f["negatives"])
     f["positives"] = PositiveConfig(**f["positives"])
@@ -211,9 +207,6 @@ def choose_settings(dataset: Path, queries_csv: Path, encodings: tuple[str, ...]
                     verified: VerifiedPairs | None = None) -> FrozenSettings:
     """The training settings with the best recall@1 on the tuning queries, per encoding
     (see :func:`choose_training`); ``verified``: the dataset's verified pairs so far."""
-    from perloc.learn import load_database
-    from perloc.parallel import Runner
-
     frozen = FrozenSettings(tuning_seed)
     # the extra positives' verified pairs, shared by the encodings
     verified = verified if verified is not None else VerifiedPairs()
@@ -236,16 +229,6 @@ def choose_training(db, queries, search: SettingsSearch, runner, progress: bool 
     step keeps the earlier choice unless a candidate does strictly better. ``verified``:
     the extra positives' verified pairs of earlier encodings of the same dataset, kept and
     added to."""
-    from perloc.learn import (
-        NegativeConfig,
-        TrainConfig,
-        build_problems,
-        fit_classifiers,
-        mine_negatives,
-    )
-    from perloc.learn.positives import PositiveConfig, positives_from_graph
-    from perloc.learn.train import mine_positives
-
     def say(text: str) -> None:
         if progress:
             print(f"settings: {label}: {text}", flush=True)

@@ -19,6 +19,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from perloc.errors import PerlocError
+from perloc.evaluate import importers
+from perloc.features.sift import SiftConfig
 from perloc.io import atomic_write_json
 
 WORLD_FILE = "world.json"
@@ -102,9 +104,6 @@ def prepare_nordland(source: str | Path, out: str | Path, frames: int = 2400) ->
     ``summer/`` and ``winter/``): the same frame number is the same place, right within 2
     frames, negatives farther than 50 frames; dense rootSIFT on the 64x32 images upscaled
     to 128x64, FV128."""
-    from perloc.evaluate import importers
-    from perloc.features.sift import SiftConfig
-
     source, out = Path(source), Path(out)
     for season in ("summer", "winter"):
         if not any((source / season).glob("images-*.png")):
@@ -142,8 +141,6 @@ def prepare_gardens_point(source: str | Path, out: str | Path, world: str = "nig
     200 day_right frames (``frames``: for a short run, only the first that many queries,
     against the day frames they span and 5 more on each side), the same frame number the
     same place, right within 2 frames, negatives farther than 10 frames; localized."""
-    from perloc.evaluate import importers
-
     folder, queries, what, tuning = GARDENS_POINT[world]
     source, out = Path(source), Path(out)
     for part in ("day_right", folder):

@@ -23,12 +23,16 @@ from pathlib import Path
 import cv2
 import h5py
 import numpy as np
+from tqdm import tqdm
 
 from perloc.exchange.vme import ExportError, link
+from perloc.features.images import list_images
 from perloc.features.sift import SiftConfig, extract
 from perloc.features.store import FeatureStore
 from perloc.io import TMP_SUFFIX, atomic_write_text
 from perloc.layout import FEATURES, HLOC_FEATURES, HLOC_IMAGES, HLOC_PAIRS
+from perloc.learn.query import query_images
+from perloc.localize.batch import read_query_table
 from perloc.localize.config import LocalizeError
 from perloc.locks import writing
 
@@ -57,10 +61,7 @@ def export_hloc(dataset: str | Path, out: str | Path, queries_csv: str | Path | 
                 ) -> dict:
     """Write ``out/images/``, ``out/features.h5`` and, with ``model`` and ``queries_csv``,
     ``out/pairs.txt``; the counts."""
-    from tqdm import tqdm
 
-    from perloc.features.images import list_images
-    from perloc.localize.batch import read_query_table
 
     dataset, out = Path(dataset), Path(out)
     if model is not None and queries_csv is None:
@@ -101,8 +102,6 @@ def export_hloc(dataset: str | Path, out: str | Path, queries_csv: str | Path | 
         tmp.replace(out / HLOC_FEATURES)
         pairs = 0
         if model is not None:
-            from perloc.learn.query import query_images
-
             ranked = query_images(model, [r["path"] for r in rows], top=top)
             lines = [f"{r['file']} {m.image}\n" for r, matches in zip(rows, ranked, strict=True)
                      for m in matches]

@@ -28,6 +28,7 @@ from perloc.layout import (
     VME_QUERIES,
     VME_QUERIES_NAMES,
 )
+from perloc.localize.batch import read_query_table
 from perloc.locks import writing
 
 
@@ -99,8 +100,6 @@ def export_vme(dataset: str | Path, out: str | Path, queries_csv: str | Path | N
                ) -> dict:
     """Write ``out/database/`` (and ``out/queries/`` from ``queries_csv``) as VME reads them;
     the counts."""
-    from perloc.localize.batch import read_query_table
-
     dataset, out = Path(dataset), Path(out)
     db = database_names(dataset)
     queries = query_names(read_query_table(queries_csv)) if queries_csv else []

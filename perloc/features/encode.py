@@ -55,7 +55,7 @@ from perloc.features.methods import (
     projection_rows,
 )
 from perloc.features.store import FeatureStore
-from perloc.io import atomic_write_bytes, atomic_write_json
+from perloc.io import atomic_write_bytes, atomic_write_json, ensure_memory
 from perloc.layout import FEATURES, PIXEL_PARTS
 from perloc.locks import writing
 from perloc.parallel import Runner
@@ -131,6 +131,9 @@ def encode_dataset(dataset: str | Path, method: ImageEncoder, features: str | Pa
         raise EncodeError(f"{features}: no features; run 'perloc features {dataset}' first")
     _, names = list_images(dataset)
     method.seed = seed
+    # the matrix and its copy as it is written
+    ensure_memory(f"encode {method.name} of {len(names)} images",
+                  2 * method.matrix_bytes(len(names)))
     with writing(Encoding.of(dataset, method.name).folder, "perloc encode"):
         with FeatureStore(features) as store:
             missing = [n for n in names if n not in store]
@@ -335,6 +338,8 @@ def _encode_pixels(dataset: Path, method: PixelImageEncoder, sample_images: int,
     root, names = list_images(dataset)
     method.seed = seed
     encoding = Encoding.of(dataset, method.name)
+    ensure_memory(f"encode {method.name} of {len(names)} images",
+                  2 * method.matrix_bytes(len(names)))
     with writing(encoding.folder, "perloc encode"):
         rng = np.random.default_rng(seed)
         # as few images as give local_sample descriptors at per_image each (500 at the

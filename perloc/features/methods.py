@@ -40,8 +40,10 @@ from functools import lru_cache
 from typing import Any, ClassVar
 
 import cv2
+import faiss
 import numpy as np
 import scipy.sparse as sp
+from threadpoolctl import ThreadpoolController
 from tqdm import tqdm
 
 from perloc.errors import PerlocError
@@ -72,6 +74,12 @@ class ImageEncoder(ABC):
     def __init__(self, seed: int = 0) -> None:
         self.seed = seed
         self.sift_: dict | None = None  # the SiftConfig (JSON) of the features it was fit on
+
+    def matrix_bytes(self, n: int) -> int:
+        """Memory of the database matrix of ``n`` images (0: sparse, or no dense rows), the
+        one part of an encoding that grows with the area (the samples are bounded)."""
+        dim = getattr(self, "dim", 0)
+        return 0 if self.sparse else int(n) * int(dim) * 4
 
     @property
     @abstractmethod
@@ -275,8 +283,6 @@ def _stack_rows(fn, descriptor_lists: Iterable[np.ndarray]) -> np.ndarray:
 @lru_cache(maxsize=1)
 def _thread_pools():
     """The BLAS and OpenMP pools loaded (found once: a scan costs 5 ms)."""
-    from threadpoolctl import ThreadpoolController
-
     return ThreadpoolController()
 
 
@@ -284,8 +290,6 @@ def _thread_pools():
 def one_thread() -> Iterator[None]:
     """OpenCV, faiss and BLAS on one thread for a while (then as they were): an image's
     encoding then has the same bits wherever it runs (a Dask worker, this process)."""
-    import faiss
-
     cv_threads, faiss_threads = cv2.getNumThreads(), faiss.omp_get_max_threads()
     cv2.setNumThreads(1)
     faiss.omp_set_num_threads(1)

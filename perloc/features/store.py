@@ -11,7 +11,10 @@ as "%2F" so that each image is one group.
 
 from __future__ import annotations
 
+import errno
 import json
+import os
+import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
@@ -21,6 +24,7 @@ import numpy as np
 
 from perloc import __version__
 from perloc.errors import PerlocError
+from perloc.io import write_error
 
 
 class FeatureStoreError(PerlocError):
@@ -37,9 +41,6 @@ def _name(key: str) -> str:
 
 def _hdf5_errno(exc: Exception) -> int:
     """The errno of a failed HDF5 write (its message says ``errno = 28``), else EIO."""
-    import errno
-    import re
-
     found = re.search(r"errno = (\d+)", str(exc))
     return int(found.group(1)) if found else errno.EIO
 
@@ -93,10 +94,6 @@ class FeatureStore:
             raise self._write_error(exc) from None
 
     def _write_error(self, exc: Exception) -> PerlocError:
-        import os
-
-        from perloc.io import write_error
-
         # h5py's message is HDF5's whole error stack: keep its errno only
         code = _hdf5_errno(exc)
         return write_error(self.path, OSError(code, os.strerror(code)))
@@ -140,8 +137,6 @@ class FeatureStore:
 
     def fsync(self) -> None:
         """Flush and have the OS write the file to disk."""
-        import os
-
         self.h5.flush()
         fd = os.open(self.path, os.O_RDONLY)
         try:

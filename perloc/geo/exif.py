@@ -8,6 +8,8 @@ from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 
+from PIL import Image, UnidentifiedImageError
+
 GPS_IFD = 0x8825
 LAT_REF, LAT, LNG_REF, LNG, H_ERROR = 1, 2, 3, 4, 31
 
@@ -34,8 +36,6 @@ def degrees(values, ref) -> float:
 def read_gps(photo: str | Path | bytes) -> GpsFix | None:
     """The EXIF GPS fix of a photo (a path or its bytes); None without one or when it is
     not degrees of a latitude and longitude."""
-    from PIL import Image, UnidentifiedImageError
-
     try:
         source = io.BytesIO(photo) if isinstance(photo, bytes) else photo
         with Image.open(source) as img:

@@ -13,6 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
+from pyproj import Transformer
+
 _LETTERS = "CDEFGHJKLMNPQRSTUVWXX"
 
 
@@ -41,8 +43,6 @@ def utm_zone(lat: float, lng: float) -> tuple[int, str]:
 
 @lru_cache(maxsize=64)
 def _transformer(zone: int, south: bool):
-    from pyproj import Transformer
-
     crs = f"+proj=utm +zone={zone} {'+south ' if south else ''}+ellps=WGS84 +units=m"
     return Transformer.from_crs("EPSG:4326", crs, always_xy=True)
 

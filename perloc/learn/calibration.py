@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import scipy.sparse as sp
+from threadpoolctl import threadpool_limits
 
 from perloc.io import write_npz
 from perloc.layout import PVALUE_TABLES
@@ -210,8 +211,6 @@ def pvalue_chunk(matrix, xt, block, norms: np.ndarray, biases: np.ndarray,
 
     Runs on a worker, with one BLAS thread (so the result does not depend on the workers).
     """
-    from threadpoolctl import threadpool_limits
-
     with threadpool_limits(1):
         if sp.issparse(matrix):
             sim = matrix @ (xt @ block)  # X (X^T A_B) = (N, B)

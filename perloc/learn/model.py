@@ -33,11 +33,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import scipy
 import scipy.sparse as sp
 
 from perloc import __version__
 from perloc.errors import PerlocError
 from perloc.features.encoding_folder import Encoding
+from perloc.geo.positions import image_positions
 from perloc.io import file_digest, write_npy
 from perloc.layout import (
     BIASES,
@@ -224,8 +226,6 @@ def carry_encoding(database: Database, folder: Path) -> list[str]:
 def load_model(folder: str | Path, positions_csv: str | Path | None = None,
                verify: bool = True) -> Model:
     """A trained model folder; ``verify`` checks every file against its checksum."""
-    from perloc.geo.positions import image_positions
-
     folder = Path(folder)
     path = folder / MANIFEST
     if not path.is_file():
@@ -308,7 +308,6 @@ def relative_path(target: Path, start: Path) -> str:
 
 
 def versions() -> dict[str, str]:
-    import scipy
     import sklearn
 
     return {"perloc": __version__, "numpy": np.__version__, "scipy": scipy.__version__,

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
+from threadpoolctl import threadpool_limits
 
 from perloc.errors import ConfigError, PerlocError
 from perloc.features.encoding_folder import Encoding
@@ -140,8 +141,6 @@ def _stamp(obj) -> str:
 def svm_chunk(matrix, examples: np.ndarray, labels: np.ndarray, C1: float, C2: float,
               loss: str) -> dict:
     """Train one chunk of problems: alpha, biases, norms (and dense w for dense matrices)."""
-    from threadpoolctl import threadpool_limits
-
     with threadpool_limits(1):
         svm = ExemplarSVM(C1, C2, loss=loss).fit(matrix, Problems(examples, labels))
         coef = svm.alpha_ * labels  # alpha_i y_i

@@ -11,6 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from perloc.features.dense import DenseConfig
+from perloc.features.matching import MatchConfig
 from perloc.geo.positions import POSITION_COLUMNS, row_position
 from perloc.geo.prior import Prior
 from perloc.geo.views import read_views
@@ -25,6 +27,7 @@ from perloc.localize.confidence import (
 )
 from perloc.localize.config import Correspondences, LocalizeConfig, LocalizeError
 from perloc.localize.localizer import Localizer
+from perloc.localize.pose import PoseConfig
 from perloc.localize.self_tuning import (
     GPS_ERROR,
     RECIPE_FILE,
@@ -72,10 +75,6 @@ def _config_to_json(config: LocalizeConfig) -> str:
 
 
 def _config_from_json(text: str) -> LocalizeConfig:
-    from perloc.features.dense import DenseConfig
-    from perloc.features.matching import MatchConfig
-    from perloc.localize.pose import PoseConfig
-
     d = json.loads(text)
     return LocalizeConfig(**{**d, "match": MatchConfig(**d["match"]),
                              "pose": PoseConfig(**d["pose"]),

@@ -26,10 +26,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from perloc.errors import ConfigError, PerlocError
 from perloc.geo.scale import WorldScale, median_spacing
 from perloc.io import atomic_write_csv, write_image
+from perloc.layout import SELF_TUNING
+from perloc.localize.batch import fit_confidence
 from perloc.localize.self_tuning import (
     RECIPE_FILE,
     TUNING_TABLE,
@@ -132,8 +135,6 @@ def make_image_tuning_photos(root: str | Path, names: list[str], positions: np.n
     """``config.photos`` tuning photos made from the images ``names`` under ``root`` (at
     ``positions``, the world's units) into ``out`` (``photos/`` and ``tuning.csv``: file,
     x, y, left_out, ...); the CSV. Photos already there for the same recipe are kept."""
-    from tqdm import tqdm
-
     config = config.validate()
     root, out = Path(root), Path(out)
     if not names:
@@ -175,9 +176,6 @@ def fit_image_confidence(localizer, config: ImageTuningConfig = ImageTuningConfi
     """The confidence map of ``localizer``'s model fitted on tuning photos made from its
     own images (in ``MODEL/self_tuning/``), stored as ``confidence.json`` with the recipe;
     the stored map when it was fitted so already (unless ``overwrite``)."""
-    from perloc.layout import SELF_TUNING
-    from perloc.localize.batch import fit_confidence
-
     model = localizer.model
     out = model.folder / SELF_TUNING
     table = make_image_tuning_photos(localizer.dataset, model.database.names,

@@ -33,8 +33,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from perloc.collect.cutouts import CutoutPlan, View
+from perloc.collect.depth import DepthModel
+from perloc.collect.panorama import rays_to_equirect
+from perloc.collect.synthesis import PlaneCaster, in_free_space, pano_offset
 from perloc.errors import ConfigError, PerlocError
 from perloc.geo.naming import from_utm
 from perloc.geo.prior import Prior, exif_radius
@@ -198,9 +202,6 @@ def _plan(i: int, panos: list[dict], config: SelfTuningConfig) -> _Plan:
 
 def _caster(dataset: Path, pano: dict):
     """The panorama's depth model as a ray caster, or None without one."""
-    from perloc.collect.depth import DepthModel
-    from perloc.collect.synthesis import PlaneCaster
-
     path = dataset / pano["depth"] if pano.get("depth") else None
     if path is None or not path.is_file():
         return None
@@ -211,8 +212,6 @@ def _caster(dataset: Path, pano: dict):
 def _free_offset(caster, heading: float, wanted: tuple[float, float]) -> tuple[float, float]:
     """The wanted offset, halved until the panorama sees free space there (twice at most),
     else the centre."""
-    from perloc.collect.synthesis import in_free_space
-
     if caster is None:
         return 0.0, 0.0
     east, north = wanted
@@ -228,9 +227,6 @@ def _view_from(panorama: np.ndarray, caster, heading: float, offset: tuple[float
     """What a camera ``offset`` metres from the panorama's centre sees: each pixel's ray cast
     on the depth model (ground included: a photo has its street) and coloured from the
     panorama where that point lies; rays that hit no plane (sky) are at infinity."""
-    from perloc.collect.panorama import rays_to_equirect
-    from perloc.collect.synthesis import pano_offset
-
     if caster is None or offset == (0.0, 0.0):
         return CutoutPlan(panorama.shape[1], panorama.shape[0]).cut_image(panorama, heading,
                                                                           view)
@@ -303,8 +299,6 @@ def make_tuning_photos(dataset: str | Path, out: str | Path,
     """Cut ``config.photos`` tuning photos from ``dataset``'s panoramas into ``out`` (its
     ``photos/`` and ``tuning.csv``: file, lat, lng, pano_id, ...); return the CSV. Photos
     already there for the same recipe are kept; another recipe starts the folder afresh."""
-    from tqdm import tqdm
-
     config = config.validate()
     dataset, out = Path(dataset), Path(out)
     panos = _panoramas(dataset)

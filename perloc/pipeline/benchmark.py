@@ -24,6 +24,7 @@ import numpy as np
 
 from perloc.collect.dataset import SETTINGS_VIEWS, SETTINGS_ZOOM, ViewConfig
 from perloc.errors import PerlocError
+from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
 from perloc.evaluate.recall import (
     MethodResult,
     load_results,
@@ -39,14 +40,28 @@ from perloc.evaluate.tune import (
     choose_settings,
     train_config,
 )
-from perloc.features.encode import PER_IMAGE, SAMPLE_IMAGES
+from perloc.evaluate.worlds import ImportedWorld, prepare_gardens_point, prepare_nordland
+from perloc.features.dense import DenseConfig
+from perloc.features.encode import PER_IMAGE, SAMPLE_IMAGES, encoding_step
 from perloc.features.encoding_folder import Encoding
+from perloc.features.extract import extract_features
+from perloc.features.images import list_images
+from perloc.features.methods import parse_method
+from perloc.features.sift import SiftConfig
 from perloc.io import atomic_write_text
 from perloc.layout import CONFIDENCE_FILE, FEATURES, MODELS, SETTINGS_FILE
+from perloc.learn.calibration import CALIBRATIONS
+from perloc.learn.database import load_database
+from perloc.learn.negatives import fitting_radius
 from perloc.learn.positives import VerifiedPairs
 from perloc.learn.train import training_step
+from perloc.localize import ConfidenceMap, Localizer, fit_confidence
 from perloc.locks import writing
+from perloc.parallel import shared_cluster
+from perloc.sim.build import write_queries
+from perloc.sim.city import City, CityConfig
 from perloc.sim.config import DEFAULT_CAPTURES
+from perloc.sim.crawl import crawl_city
 
 KS = (1, 5, 10, 20)
 
@@ -104,8 +119,6 @@ class BenchmarkConfig:
 
     def city(self, seed: int):
         """The :class:`perloc.sim.city.CityConfig` of the city of ``seed``."""
-        from perloc.sim.city import CityConfig
-
         captures = DEFAULT_CAPTURES[:self.captures] if self.captures else DEFAULT_CAPTURES
         return CityConfig(seed=seed, blocks=self.blocks, captures=captures)
 
@@ -141,12 +154,6 @@ def prepare_city(out: Path, seed: int, config: BenchmarkConfig, n_queries: int,
                  progress: bool = True) -> tuple[Path, Path]:
     """A city built, served, crawled, with features and every encoding (its encoded
     queries too); (dataset, queries.csv). Reuses what is there."""
-    from perloc.features.dense import DenseConfig
-    from perloc.features.encode import encoding_step
-    from perloc.features.extract import extract_features
-    from perloc.features.images import list_images
-    from perloc.sim.crawl import crawl_city
-
     city = config.city(seed)
     dataset = crawl_city(out, city, config.zoom, n_queries, config.views,
                          writer="perloc benchmark")
@@ -162,9 +169,6 @@ def prepare_city(out: Path, seed: int, config: BenchmarkConfig, n_queries: int,
 def encoding_recalls(results: list[MethodResult], frozen: FrozenSettings) -> dict[str, float]:
     """Each frozen encoding's recall@1 in a world's results: its model's default calibration
     (w-norm; p-value for BOW), the row its shortlist is."""
-    from perloc.features.methods import parse_method
-    from perloc.learn.calibration import CALIBRATIONS
-
     out = {}
     for name in frozen.per_encoding:
         calibration = train_config(frozen.per_encoding[name]).default_calibration(
@@ -178,9 +182,6 @@ def encoding_recalls(results: list[MethodResult], frozen: FrozenSettings) -> dic
 
 def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = True) -> dict:
     """The whole benchmark into ``out``; the summary (tables as text, settings)."""
-    from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
-    from perloc.parallel import shared_cluster
-
     config = config.validate()
     out = Path(out)
     # each city's extra positives verified once, whichever training needs them first
@@ -261,8 +262,6 @@ def frozen_confidence(out: Path, config: BenchmarkConfig, frozen: FrozenSettings
     """The localization's confidence map, fitted on the tuning city's queries with its model
     of the frozen settings, stored in ``OUT/confidence.json``: later used unchanged on the
     test cities."""
-    from perloc.localize import ConfidenceMap, Localizer, fit_confidence
-
     path = out / CONFIDENCE_FILE
     if path.is_file():
         return ConfidenceMap.load(path)
@@ -287,9 +286,6 @@ def localize_city(city_dir: Path, seed: int, model: Path, confidence, config: Be
     """``perloc localize`` on a test city's queries and unknown-place photos with the frozen
     confidence map; its summary (kept in the city's evaluation folder)."""
     from perloc.evaluate.localization import evaluate_localization, load_summary
-    from perloc.localize import Localizer
-    from perloc.sim.build import write_queries
-    from perloc.sim.city import City
 
     eval_dir = city_dir / "evaluation"
     try:
@@ -318,8 +314,6 @@ def verified_result(summary: dict, order: list[str]) -> MethodResult:
 
 
 def imported_worlds(out: Path, config: BenchmarkConfig) -> list:
-    from perloc.evaluate.worlds import ImportedWorld, prepare_gardens_point, prepare_nordland
-
     worlds = [ImportedWorld.load(folder) for folder in config.imported]
     if config.gardens_point:
         worlds[:0] = [prepare_gardens_point(config.gardens_point, out / f"gardens_point_{w}",
@@ -335,14 +329,6 @@ def run_world(world, frozen: FrozenSettings, progress: bool = True) -> list[Meth
     """An imported world with the frozen settings of each of its encodings (its own
     negative radius and threshold: its positions' units are not the cities' metres; no
     extra positives, whose radius is in metres)."""
-    from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
-    from perloc.features.encode import encoding_step
-    from perloc.features.extract import extract_features
-    from perloc.features.images import list_images
-    from perloc.features.sift import SiftConfig
-    from perloc.learn.database import load_database
-    from perloc.learn.negatives import fitting_radius
-
     db = world.database
     root, names = list_images(db)
     sift = SiftConfig.from_json({**SiftConfig().to_json(), **world.sift})

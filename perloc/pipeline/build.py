@@ -26,10 +26,15 @@ import numpy as np
 
 from perloc.collect.area import Area
 from perloc.collect.client import ClientConfig
+from perloc.collect.crawler import CrawlConfig, crawl, resume
 from perloc.collect.dataset import SETTINGS_VIEWS, SETTINGS_ZOOM, ViewConfig
+from perloc.collect.state import STATE_FILE
 from perloc.errors import PerlocError
-from perloc.features.encode import SAMPLE_IMAGES
-from perloc.io import atomic_write_json
+from perloc.evaluate.tune import FrozenSettings, train_config
+from perloc.features.encode import SAMPLE_IMAGES, encoding_step
+from perloc.features.extract import extract_features
+from perloc.features.images import list_images
+from perloc.io import atomic_write_json, file_digest
 from perloc.layout import (
     CHECK_FOLDER,
     CHECK_RECORD,
@@ -38,6 +43,17 @@ from perloc.layout import (
     MODELS,
     VIEWS_TABLE,
 )
+from perloc.learn.train import training_step
+from perloc.localize import Localizer
+from perloc.localize.answer import KNOWN
+from perloc.localize.batch import (
+    fit_self_confidence,
+    localize_photos,
+    panorama_exclusions,
+    position_errors,
+    read_query_table,
+)
+from perloc.localize.self_tuning import SelfTuningConfig, make_tuning_photos
 from perloc.locks import writing
 from perloc.parallel import shared_cluster
 from perloc.pipeline.steps import (
@@ -72,8 +88,6 @@ class BuildConfig:
 
 
 def _training(config: BuildConfig):
-    from perloc.evaluate.tune import FrozenSettings, train_config
-
     try:
         frozen = FrozenSettings.load(Path(config.settings))
     except PerlocError as exc:
@@ -92,9 +106,6 @@ def _training(config: BuildConfig):
 def collect_step(config: BuildConfig, dataset: Path):
     """Crawl the area into ``dataset``, or resume the crawl started there (failed panoramas
     tried again; the service may answer at another address now)."""
-    from perloc.collect.crawler import CrawlConfig, crawl, resume
-    from perloc.collect.state import STATE_FILE
-
     if (dataset / STATE_FILE).is_file():
         return resume(dataset, config.client, moved=True, retry_failed=True)
     lat, lng = config.area.centre()
@@ -111,15 +122,6 @@ def check_step(localizer, dataset: Path, out: Path, config: BuildConfig,
     each localized without its panorama's views, with the fitted map; the result is kept in
     ``out/check.json`` with its inputs' checksums and reused while they are the same."""
     from perloc.evaluate.answers import expected_calibration_error
-    from perloc.io import file_digest
-    from perloc.localize.answer import KNOWN
-    from perloc.localize.batch import (
-        localize_photos,
-        panorama_exclusions,
-        position_errors,
-        read_query_table,
-    )
-    from perloc.localize.self_tuning import SelfTuningConfig, make_tuning_photos
 
     table = make_tuning_photos(dataset, out, SelfTuningConfig(photos=config.check_photos,
                                                               seed=config.seed + 1), progress)
@@ -146,14 +148,6 @@ def check_step(localizer, dataset: Path, out: Path, config: BuildConfig,
 def run_build(config: BuildConfig, out: str | Path, progress: bool = True) -> dict:
     """Every step into ``out``; the record (what was built, where, each step's time and size,
     the check). Steps that are done are skipped."""
-    from perloc.features.encode import encoding_step
-    from perloc.features.extract import extract_features
-    from perloc.features.images import list_images
-    from perloc.learn.train import training_step
-    from perloc.localize import Localizer
-    from perloc.localize.batch import fit_self_confidence
-    from perloc.localize.self_tuning import SelfTuningConfig
-
     out = Path(out)
     name, training = _training(config)  # a wrong settings file is said before any crawl
     dataset = out / DATASET

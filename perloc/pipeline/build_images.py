@@ -27,8 +27,15 @@ from pathlib import Path
 import numpy as np
 
 from perloc.errors import PerlocError
+from perloc.evaluate.importers import BenchmarkFormatError, folder_positions, write_position_table
+from perloc.evaluate.tune import FrozenSettings, train_config
+from perloc.features.encode import PER_IMAGE, encoding_step
+from perloc.features.extract import extract_features
+from perloc.features.images import ImageSourceError, list_images
+from perloc.features.methods import PixelImageEncoder, parse_method
+from perloc.geo.naming import parse_file_name
 from perloc.geo.scale import NEGATIVE_SPACINGS, WorldScale
-from perloc.io import atomic_write_json
+from perloc.io import atomic_write_json, file_digest
 from perloc.layout import (
     CHECK_FOLDER,
     CHECK_RECORD,
@@ -36,6 +43,21 @@ from perloc.layout import (
     FEATURES,
     MODELS,
     POSITIONS_TABLE,
+)
+from perloc.learn.negatives import fitting_radius
+from perloc.learn.train import training_step
+from perloc.localize import LocalizeConfig, Localizer
+from perloc.localize.answer import KNOWN
+from perloc.localize.batch import (
+    localize_photos,
+    panorama_exclusions,
+    position_errors,
+    read_query_table,
+)
+from perloc.localize.image_tuning import (
+    ImageTuningConfig,
+    fit_image_confidence,
+    make_image_tuning_photos,
 )
 from perloc.locks import writing
 from perloc.parallel import shared_cluster
@@ -61,9 +83,6 @@ PIXEL_PER_IMAGE = 1000
 
 
 def encoder_per_image(name: str) -> int:
-    from perloc.features.encode import PER_IMAGE
-    from perloc.features.methods import PixelImageEncoder, parse_method
-
     return PIXEL_PER_IMAGE if isinstance(parse_method(name), PixelImageEncoder) else PER_IMAGE
 
 
@@ -99,13 +118,6 @@ class ImageBuildConfig:
 def positions_step(config: ImageBuildConfig, dataset: Path) -> tuple[list[dict], str]:
     """The images linked into ``dataset`` and their positions table (rewritten every run,
     from its sources: a changed CSV changes what follows it)."""
-    from perloc.evaluate.importers import (
-        BenchmarkFormatError,
-        folder_positions,
-        write_position_table,
-    )
-    from perloc.features.images import ImageSourceError
-
     try:
         rows, source = folder_positions(config.database, config.source, config.positions,
                                         config.step)
@@ -136,8 +148,6 @@ def world_scale(rows: list[dict], config: ImageBuildConfig) -> tuple[WorldScale,
 
 
 def _utm_name(name: str) -> bool:
-    from perloc.geo.naming import parse_file_name
-
     try:
         parse_file_name(Path(name).name)
         return True
@@ -147,9 +157,6 @@ def _utm_name(name: str) -> bool:
 
 def _training(config: ImageBuildConfig, scale: WorldScale, positions: np.ndarray,
               sources: dict):
-    from perloc.evaluate.tune import FrozenSettings, train_config
-    from perloc.learn.negatives import fitting_radius
-
     try:
         frozen = FrozenSettings.load(Path(config.settings))
     except PerlocError as exc:
@@ -179,8 +186,6 @@ def _training(config: ImageBuildConfig, scale: WorldScale, positions: np.ndarray
 
 def _measure(localizer, rows: list[dict], exclusions, workers, progress: bool) -> dict:
     from perloc.evaluate.answers import expected_calibration_error
-    from perloc.localize.answer import KNOWN
-    from perloc.localize.batch import localize_photos, position_errors
 
     answers = localize_photos(localizer, [r["path"] for r in rows], n_workers=workers,
                               progress=progress, exclusions=exclusions)
@@ -200,10 +205,6 @@ def check_step(localizer, out: Path, config: ImageBuildConfig, queries: Path | N
     """Tuning photos of another seed (each without its neighbourhood) and the labelled
     queries, if any, localized with the map; kept in ``out/check.json`` with its inputs'
     checksums and reused while they are the same."""
-    from perloc.io import file_digest
-    from perloc.localize.batch import panorama_exclusions, read_query_table
-    from perloc.localize.image_tuning import ImageTuningConfig, make_image_tuning_photos
-
     table = make_image_tuning_photos(
         localizer.dataset, localizer.model.database.names, localizer.positions,
         localizer.scale, out, ImageTuningConfig(photos=config.check_photos,
@@ -233,7 +234,6 @@ def _query_table(config: ImageBuildConfig, out: Path) -> Path | None:
         return Path(config.queries)
     if config.query_folder is None:
         return None
-    from perloc.evaluate.importers import folder_positions, write_position_table
 
     rows, _ = folder_positions(config.query_folder, "utm-names")
     rows = [{**r, "file": str((config.query_folder / r["file"]).resolve())} for r in rows]
@@ -242,13 +242,6 @@ def _query_table(config: ImageBuildConfig, out: Path) -> Path | None:
 
 def run_image_build(config: ImageBuildConfig, out: str | Path, progress: bool = True) -> dict:
     """Every step into ``out``; the record. Steps that are done are skipped."""
-    from perloc.features.encode import encoding_step
-    from perloc.features.extract import extract_features
-    from perloc.features.images import list_images
-    from perloc.learn.train import training_step
-    from perloc.localize import LocalizeConfig, Localizer
-    from perloc.localize.image_tuning import ImageTuningConfig, fit_image_confidence
-
     out = Path(out)
     dataset = out / DATASET
     record: dict = {"format": "perloc-build", "version": 1, "kind": "images",

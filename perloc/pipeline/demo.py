@@ -22,10 +22,20 @@ from pathlib import Path
 
 from perloc.collect.dataset import SETTINGS_VIEWS, SETTINGS_ZOOM, ViewConfig
 from perloc.errors import PerlocError
+from perloc.evaluate.evaluate import evaluate_models
+from perloc.evaluate.recall import load_results, results_markdown
+from perloc.features.encode import encoding_step
+from perloc.features.extract import extract_features
+from perloc.features.images import list_images
 from perloc.io import atomic_write_json, file_digest
-from perloc.layout import MANIFEST, RESULTS_TABLE
-from perloc.learn.negatives import SYNTHETIC_CITY_RADIUS
-from perloc.sim.city import CityConfig
+from perloc.layout import FEATURES, MANIFEST, MODELS, RESULTS_TABLE
+from perloc.learn.negatives import SYNTHETIC_CITY_RADIUS, NegativeConfig
+from perloc.learn.train import TrainConfig, training_step
+from perloc.localize import Localizer, fit_confidence
+from perloc.localize.confidence import CONFIDENCE_FILE
+from perloc.parallel import shared_cluster
+from perloc.sim.build import load_city, write_queries
+from perloc.sim.city import City, CityConfig
 from perloc.sim.crawl import crawl_city
 
 DEMO_CITY = CityConfig(seed=0, blocks=(2, 2))
@@ -48,8 +58,6 @@ def run_demo(out: Path, city_config: CityConfig = DEMO_CITY, zoom: int = SETTING
 def _evaluated_from(models: list[Path], queries_csv: Path) -> dict:
     """What the demo's evaluation depends on: the models' manifests (their files'
     checksums), their confidence maps and the queries."""
-    from perloc.localize.confidence import CONFIDENCE_FILE
-
     files = [Path(m) / MANIFEST for m in models]
     files += [Path(m) / CONFIDENCE_FILE for m in models if (Path(m) / CONFIDENCE_FILE).is_file()]
     return {"files": {str(f): file_digest(f) for f in files},
@@ -59,18 +67,9 @@ def _evaluated_from(models: list[Path], queries_csv: Path) -> dict:
 def run_recognition(dataset: Path, queries_csv: Path, encodings=DEMO_ENCODINGS,
                     negative_radius: float = SYNTHETIC_CITY_RADIUS) -> Path:
     """Features, encodings, classifiers, evaluation and report; return the report path."""
-    from perloc.evaluate.evaluate import evaluate_models
     from perloc.evaluate.localization import FOLDER as LOCALIZATION
     from perloc.evaluate.localization import load_summary
-    from perloc.evaluate.recall import load_results, results_markdown
     from perloc.evaluate.report import write_report
-    from perloc.features.encode import encoding_step
-    from perloc.features.extract import extract_features
-    from perloc.features.images import list_images
-    from perloc.layout import FEATURES, MODELS
-    from perloc.learn.negatives import NegativeConfig
-    from perloc.learn.train import TrainConfig, training_step
-    from perloc.parallel import shared_cluster
 
     with shared_cluster():  # the steps' Dask workers started once
         root, names = list_images(dataset)
@@ -119,10 +118,6 @@ def run_localization(dataset: Path, queries_csv: Path, model: Path, out: Path,
     photos of another city are mixed in as unknown places."""
 
     from perloc.evaluate.localization import evaluate_localization, summary_markdown
-    from perloc.localize import Localizer, fit_confidence
-    from perloc.localize.confidence import CONFIDENCE_FILE
-    from perloc.sim.build import load_city, write_queries
-    from perloc.sim.city import City, CityConfig
 
     city_dir = queries_csv.parent
     city, _ = load_city(city_dir)

@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import os
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -32,12 +31,31 @@ import numpy as np
 
 from perloc.collect.dataset import SETTINGS_VIEWS, SETTINGS_ZOOM, ViewConfig
 from perloc.errors import PerlocError
+from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
+from perloc.evaluate.recall import load_results, results_with_conditions
+from perloc.evaluate.stats import conditions_markdown, intervals_markdown
 from perloc.features.dense import DenseConfig
+from perloc.features.encode import encoding_step
+from perloc.features.encoding_folder import Encoding
+from perloc.features.extract import extract_features
+from perloc.features.images import list_images
+from perloc.features.methods import parse_method
+from perloc.features.store import FeatureStore
 from perloc.io import atomic_write_json, atomic_write_text
 from perloc.layout import FEATURES, MANIFEST, MODELS, TRAIN_TIMINGS
-from perloc.learn.negatives import NegativeConfig
+from perloc.learn import TrainConfig, build_problems, fit_calibrations, fit_classifiers
+from perloc.learn.database import load_database
+from perloc.learn.model import load_model
+from perloc.learn.negatives import NegativeConfig, fitting_radius, mine_negatives
+from perloc.learn.train import train
+from perloc.localize import Localizer
 from perloc.locks import writing
+from perloc.parallel import Runner
+from perloc.pipeline.steps import StageMonitor
+from perloc.sim.build import build_city
+from perloc.sim.city import CityConfig
 from perloc.sim.config import DEFAULT_CAPTURES
+from perloc.sim.crawl import crawl_city
 
 STAGES_FILE = "stages.json"
 KS = (1, 5, 10, 20)
@@ -88,57 +106,6 @@ class ScaleConfig:
     @property
     def label(self) -> str:
         return f"{self.blocks[0]}x{self.blocks[1]}"
-
-
-class StageMonitor:
-    """Wall time and peak RSS of one stage, for this process and all its children.
-
-    A thread samples the process tree every ``interval`` seconds; ``on_tick`` is called
-    with the elapsed time every ``heartbeat`` seconds so that a killed run still leaves
-    how long its unfinished stage ran.
-    """
-
-    def __init__(self, interval: float = 0.5, heartbeat: float = 30.0,
-                 on_tick: Callable[[float, int], None] | None = None) -> None:
-        self.interval, self.heartbeat, self.on_tick = interval, heartbeat, on_tick
-        self.peak_rss = 0
-        self.elapsed = 0.0
-        self._stop = threading.Event()
-
-    @staticmethod
-    def tree_rss() -> int:
-        import psutil
-
-        me = psutil.Process(os.getpid())
-        total = 0
-        for p in [me, *me.children(recursive=True)]:
-            try:
-                total += p.memory_info().rss
-            except (psutil.NoSuchProcess, psutil.AccessDenied):
-                pass
-        return total
-
-    def _run(self) -> None:
-        last_beat = time.monotonic()
-        while not self._stop.wait(self.interval):
-            self.peak_rss = max(self.peak_rss, self.tree_rss())
-            now = time.monotonic()
-            if self.on_tick and now - last_beat >= self.heartbeat:
-                last_beat = now
-                self.on_tick(now - self._t0, self.peak_rss)
-
-    def __enter__(self) -> StageMonitor:
-        self._t0 = time.monotonic()
-        self.peak_rss = self.tree_rss()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.peak_rss = max(self.peak_rss, self.tree_rss())
-        self.elapsed = time.monotonic() - self._t0
 
 
 class StageLog:
@@ -204,17 +171,6 @@ def _config_json(config: ScaleConfig) -> dict:
 
 def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> dict:
     """Every stage of one size into ``out``; the stage log."""
-    from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
-    from perloc.features.encode import encoding_step
-    from perloc.features.extract import extract_features
-    from perloc.features.images import list_images
-    from perloc.features.methods import parse_method
-    from perloc.learn import NegativeConfig, TrainConfig
-    from perloc.learn.train import train
-    from perloc.sim.build import build_city
-    from perloc.sim.city import CityConfig
-    from perloc.sim.crawl import crawl_city
-
     config = config.validate()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -271,8 +227,6 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
             return work
 
         def evaluate() -> dict:
-            from perloc.evaluate.recall import load_results
-
             eval_dir = out / "evaluation"
             if not (eval_dir / "results.csv").is_file():
                 evaluate_models([dataset / MODELS / n for n in config.encodings], queries_csv,
@@ -282,7 +236,6 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
 
         def localize() -> dict:
             from perloc.evaluate.localization import evaluate_localization
-            from perloc.localize import Localizer
 
             summary = evaluate_localization(
                 Localizer(dataset / MODELS / config.localize_encoding), queries_csv,
@@ -315,9 +268,6 @@ def negative_radius(encoding: Path, config: ScaleConfig) -> float:
     """``config.negative_radius`` (the thesis' 200 m), or in a city too small for it the
     widest multiple of 10 m that still leaves every image ``negative_count`` images
     farther away to mine from (3x4 blocks: 160 m). Needs the encoding's positions."""
-    from perloc.learn.database import load_database
-    from perloc.learn.negatives import fitting_radius
-
     return fitting_radius(load_database(encoding).positions, config.negative_radius,
                           config.negative_count)
 
@@ -325,15 +275,6 @@ def negative_radius(encoding: Path, config: ScaleConfig) -> float:
 def workers_check(dataset: Path, config: ScaleConfig, train_config, progress: bool) -> dict:
     """Train FV128's classifiers and p-value tables again on one worker and extract the
     features of a sample of images again on one worker; compare with the main run's."""
-    from perloc.features.encoding_folder import Encoding
-    from perloc.features.extract import extract_features
-    from perloc.features.images import list_images
-    from perloc.features.store import FeatureStore
-    from perloc.learn import build_problems, fit_calibrations, fit_classifiers, load_database
-    from perloc.learn.model import load_model
-    from perloc.learn.negatives import mine_negatives
-    from perloc.parallel import Runner
-
     notes: dict = {}
     dense = [n for n in config.encodings if n.startswith("fv")]
     if dense:
@@ -436,9 +377,6 @@ def _duration(seconds: float) -> str:
 def run_sizes(config: ScaleConfig, sizes: list[tuple[int, int]], out: str | Path,
               progress: bool = True) -> str:
     """:func:`run_scale` for every size (smallest first), then ``OUT/scale.md``."""
-    from perloc.evaluate.recall import results_with_conditions
-    from perloc.evaluate.stats import conditions_markdown, intervals_markdown
-
     out = Path(out)
     with writing(out, "perloc scale"):
         runs, parts = {}, []

@@ -5,9 +5,15 @@ build's record, its summary and its page. Neither build imports the other."""
 from __future__ import annotations
 
 import json
+import os
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from html import escape
 from pathlib import Path
+
+import psutil
 
 from perloc.errors import PerlocError
 from perloc.io import atomic_write_json, atomic_write_text
@@ -35,9 +41,59 @@ def folder_size(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.exists() else 0
 
 
+class StageMonitor:
+    """Wall time and peak RSS of one stage, for this process and all its children.
+
+    A thread samples the process tree every ``interval`` seconds; ``on_tick`` is called
+    with the elapsed time every ``heartbeat`` seconds so that a killed run still leaves
+    how long its unfinished stage ran.
+    """
+
+    def __init__(self, interval: float = 0.5, heartbeat: float = 30.0,
+                 on_tick: Callable[[float, int], None] | None = None) -> None:
+        self.interval, self.heartbeat, self.on_tick = interval, heartbeat, on_tick
+        self.peak_rss = 0
+        self.elapsed = 0.0
+        self._stop = threading.Event()
+
+    @staticmethod
+    def tree_rss() -> int:
+        me = psutil.Process(os.getpid())
+        total = 0
+        for p in [me, *me.children(recursive=True)]:
+            try:
+                total += p.memory_info().rss
+            except (psutil.NoSuchProcess, psutil.AccessDenied):
+                pass
+        return total
+
+    def _run(self) -> None:
+        last_beat = time.monotonic()
+        while not self._stop.wait(self.interval):
+            self.peak_rss = max(self.peak_rss, self.tree_rss())
+            now = time.monotonic()
+            if self.on_tick and now - last_beat >= self.heartbeat:
+                last_beat = now
+                self.on_tick(now - self._t0, self.peak_rss)
+
+    def __enter__(self) -> StageMonitor:
+        self._t0 = time.monotonic()
+        self.peak_rss = self.tree_rss()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak_rss = max(self.peak_rss, self.tree_rss())
+        self.elapsed = time.monotonic() - self._t0
+
+
 @dataclass
 class StepRunner:
-    """Runs a build's steps in order, saying which, and records each one's time."""
+    """Runs a build's steps in order, saying which, and records each one's time and the
+    peak RSS of the process tree while it ran (its Dask workers included)."""
 
     record: dict
     steps: tuple[str, ...]
@@ -47,9 +103,11 @@ class StepRunner:
         t0 = time.perf_counter()
         if self.progress:
             print(f"[{self.steps.index(label) + 1}/{len(self.steps)}] {label}", flush=True)
-        result = what()
+        with StageMonitor() as monitor:
+            result = what()
         self.record["steps"].append({"step": label,
-                                     "seconds": round(time.perf_counter() - t0, 1)})
+                                     "seconds": round(time.perf_counter() - t0, 1),
+                                     "peak_rss_mb": round(monitor.peak_rss / 2 ** 20)})
         return result
 
 
@@ -85,11 +143,12 @@ def summary_text(record: dict, out: Path) -> str:
     """The lines ``perloc build`` prints at the end."""
     c = record["check"]
     times = ", ".join(f"{s['step']} {s['seconds']:.0f} s" for s in record["steps"])
+    peak = max((s.get("peak_rss_mb", 0) for s in record["steps"]), default=0)
     sizes = record["sizes"]
     lines = [
         f"built:   {out / record['model']}  ({record['encoding']}; dataset "
         f"{_mb(sizes['dataset'])}, model {_mb(sizes['model'])})",
-        f"steps:   {times}",
+        f"steps:   {times}; peak RSS {peak / 1024:.2f} GiB",
         f"check:   {_check_line(c)}",
     ]
     if "queries" in c:
@@ -114,13 +173,11 @@ def _check_table(c: dict) -> str:
 
 def build_html(record: dict) -> str:
     """The build's page, in the report's style."""
-    from html import escape
-
     from perloc.evaluate.report import page_html
 
     c = record["check"]
-    rows = "".join(f"<tr><td>{escape(s['step'])}</td><td>{s['seconds']:.1f}</td></tr>"
-                   for s in record["steps"])
+    rows = "".join(f"<tr><td>{escape(s['step'])}</td><td>{s['seconds']:.1f}</td>"
+                   f"<td>{s.get('peak_rss_mb', '-')}</td></tr>" for s in record["steps"])
     sizes = "".join(f"<tr><td>{escape(k)}</td><td>{_mb(v)}</td></tr>"
                     for k, v in record["sizes"].items())
     body = [
@@ -138,7 +195,8 @@ def build_html(record: dict) -> str:
                     f"farther than {s['negative_radius']:g} "
                     f"({escape(s['sources']['negative_radius'])}).</p>")
     body += [
-        "<h2>Steps</h2><table><tr><th>step</th><th>seconds</th></tr>" + rows + "</table>",
+        "<h2>Steps</h2><table><tr><th>step</th><th>seconds</th><th>peak RSS (MiB)</th></tr>"
+        + rows + "</table>",
         "<h2>Sizes</h2><table><tr><th>what</th><th>size</th></tr>" + sizes + "</table>",
     ]
     return page_html("perloc build", body)

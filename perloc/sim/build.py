@@ -27,6 +27,7 @@ from perloc.errors import PerlocError
 from perloc.io import atomic_write_json, atomic_write_text, write_image
 from perloc.layout import STREETS_FILE
 from perloc.sim.city import City, CityConfig
+from perloc.sim.pool import city_pool, run_in_worker
 
 CITY_FILE = "city.json"
 
@@ -99,8 +100,6 @@ def write_queries(city: City, out: str | Path, n: int, folder: str = "queries",
     bar = tqdm(total=n, initial=n - len(todo), desc=f"{prefix} photos", disable=not progress)
     with bar:
         if workers > 1 and len(todo) > 1:
-            from perloc.sim.pool import city_pool, run_in_worker
-
             window = deque()  # a few photos ahead of the writer: memory stays bounded
             with city_pool(city.config, workers) as pool:
                 for i, q in enumerate(todo):

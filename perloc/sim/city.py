@@ -37,7 +37,7 @@ from perloc.sim.config import (
 )
 from perloc.sim.plan import PanoNode, StreetPlan, bearing, pano_id_for
 from perloc.sim.queries import QueryPhoto, QueryPhotos, QuerySpec
-from perloc.sim.render import Scene, Window, render_window
+from perloc.sim.render import Scene, Window, depth_model, render_window
 from perloc.sim.scenery import Scenery
 
 __all__ = ["CAMERA_HEIGHT", "DEFAULT_CAPTURES", "MAX_ZOOM", "QUERY_CONDITIONS", "Capture", "City",
@@ -162,8 +162,6 @@ class City:
                              height, Window.full(width, height), cap.lighting)
 
     def depth_model(self, pano_id: str) -> DepthModel:
-        from perloc.sim.render import depth_model
-
         node = self.nodes[pano_id]
         scene = self.visible_scene(node.capture, node.x, node.y)
         return depth_model(scene, np.array([node.x, node.y, CAMERA_HEIGHT]), node.heading)

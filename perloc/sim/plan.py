@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
+from pyproj import Transformer
 
 from perloc.sim.config import CityConfig
 
@@ -48,8 +49,6 @@ class StreetPlan:
 
     @cached_property
     def _transformers(self):
-        from pyproj import Transformer
-
         lat0, lng0 = self.config.origin
         local = f"+proj=aeqd +lat_0={lat0} +lon_0={lng0} +x_0=0 +y_0=0 +ellps=WGS84 +units=m"
         fwd = Transformer.from_crs(local, "EPSG:4326", always_xy=True)

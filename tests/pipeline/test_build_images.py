@@ -102,6 +102,9 @@ def test_a_sequence_builds_into_a_model_that_places_its_held_out_frames(walk, bu
     printed = summary_text(record, out)
     assert [s["step"] for s in record["steps"]] == ["positions", "features", "encode",
                                                     "train", "confidence", "check"]
+    # each step's peak memory, its Dask workers' included (a Python process alone is 50 MB)
+    assert all(s["peak_rss_mb"] > 50 for s in record["steps"]), record["steps"]
+    assert "peak RSS" in printed
     scale = record["scale"]
     # frames 1 apart; right within 2 of them and negatives beyond 10, from the spacing
     assert scale["units"] == "frames" and scale["spacing"] == 1 and scale["right"] == 2

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from perloc.cli import main
-from perloc.pipeline.scale import ScaleConfig, ScaleError, StageLog, StageMonitor, scale_table
+from perloc.pipeline.scale import ScaleConfig, ScaleError, StageLog, scale_table
+from perloc.pipeline.steps import StageMonitor
 
 
 def test_monitor_sees_memory_of_the_stage(tmp_path):
