@@ -1,11 +1,12 @@
 """tools/numbers.py: a table is written from its results file between markers, and the check
-fails once the code it depends on changes after the commit it records."""
+shows its age once the code it depends on changes after the commit it records, and fails
+when that line is missing or past the bound."""
 
 from __future__ import annotations
 
 import subprocess
 
-from tools.numbers import check, main
+from tools.numbers import MAX_COMMITS, check, main, mark_age
 
 
 def _git(repo, *args):
@@ -13,7 +14,7 @@ def _git(repo, *args):
                    check=True, capture_output=True)
 
 
-def test_tables_are_written_from_results_and_go_stale_with_their_code(tmp_path, capsys):
+def test_tables_are_written_from_results_and_show_their_age_until_a_bound(tmp_path, capsys):
     repo = tmp_path / "repo"
     (repo / "code").mkdir(parents=True)
     (repo / "code" / "f.py").write_text("x = 1\n")
@@ -38,10 +39,34 @@ def test_tables_are_written_from_results_and_go_stale_with_their_code(tmp_path, 
     text = page.read_text()
     assert "| FV128 raw | 36.7 |" in text and "| 1 |" not in text and text.endswith("after\n")
     assert check([page], repo) == 0
-    # or it stands for a stated reason
+    # code changes again: the page shows the table's age, and a waiver no longer passes
     (repo / "code" / "f.py").write_text("x = 3\n")
     _git(repo, "commit", "-qam", "a refactor")
-    page.write_text(page.read_text().replace(" -->\n| method", " stale='a refactor' -->\n"
-                                             "| method"))
+    capsys.readouterr()
+    waived = page.read_text().replace(" -->\n| method", " stale='a refactor' -->\n| method")
+    page.write_text(waived)
+    assert check([page], repo) == 1
+    assert "stale= waivers are gone" in capsys.readouterr().out
+    page.write_text(waived.replace(" stale='a refactor'", ""))
+    assert check([page], repo) == 1  # old, and the page does not say so
+    assert "the page must show" in capsys.readouterr().out
+    mark_age([page], repo)
+    text = page.read_text()
+    assert "<!-- /numbers -->\n*measured at " in text
+    assert "; 1 later commit touches its code*" in text
+    assert text.endswith("after\n")
     assert check([page], repo) == 0
-    assert "stands because: a refactor" in capsys.readouterr().out
+    assert "old  page.md: t" in capsys.readouterr().out
+    mark_age([page], repo)
+    assert page.read_text() == text  # idempotent
+    # past the bound it fails until re-measured
+    for i in range(MAX_COMMITS):
+        (repo / "code" / "f.py").write_text(f"x = {4 + i}\n")
+        _git(repo, "commit", "-qam", f"change {i}")
+    mark_age([page], repo)
+    assert f"{MAX_COMMITS + 1} later commits touch its code" in page.read_text()
+    assert check([page], repo) == 1
+    assert "re-measure it" in capsys.readouterr().out
+    assert main(["write", str(page), "t", str(results)]) == 0
+    assert "measured at" not in page.read_text()
+    assert check([page], repo) == 0

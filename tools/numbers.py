@@ -10,12 +10,16 @@ A table stands between two markers that say where it comes from:
 
 ``write PAGE ID SOURCE [--commit REV]`` replaces the table ``ID`` of ``PAGE`` with the one
 in ``SOURCE`` (the first Markdown table of a ``.md`` file, or a ``.csv`` file as a table) and
-records the commit of the code that wrote it (default: the current one). ``check
-[PAGE...]`` fails (exit 1) for every table whose ``depends`` paths changed in a commit
-after the one it records, unless the marker says why it still stands
-(``stale="measured before the refactor of ...: not re-measured"``), which is printed.
+records the commit of the code that wrote it (default: the current one).
+
+A table whose ``depends`` paths changed in a later commit is *old*: the page itself shows,
+on the line under the table, when it was measured and how many commits have touched its code
+since (``age`` writes that line; ``write`` removes it). ``check [PAGE...]`` fails (exit 1)
+for a table whose line is missing or wrong, and for one older than ``MAX_COMMITS`` commits
+to its code or ``MAX_DAYS`` days: then it must be re-measured. There is no waiver.
 
     python tools/numbers.py check
+    python tools/numbers.py age
     python tools/numbers.py write docs/demo.md demo-recall demo_output/evaluation/results.md
 """
 
@@ -27,10 +31,15 @@ import re
 import shlex
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-BLOCK = re.compile(r"<!-- numbers:(?P<attrs>.*?)-->\n(?P<body>.*?)<!-- /numbers -->", re.S)
+BLOCK = re.compile(r"<!-- numbers:(?P<attrs>.*?)-->\n(?P<body>.*?)<!-- /numbers -->"
+                   r"(?P<age>\n\*measured at [^\n]*\*)?", re.S)
+# An old table must be re-measured once its code has moved this far from it.
+MAX_COMMITS = 30
+MAX_DAYS = 14
 
 
 def attributes(text: str) -> dict[str, str]:
@@ -81,49 +90,104 @@ def write(page: Path, table_id: str, source: Path, commit: str | None = None) ->
         if attrs.get("id") == table_id:
             attrs["source"] = str(source)
             attrs["commit"] = commit or git("rev-parse", "--short", "HEAD", cwd=page.parent)
-            attrs.pop("stale", None)  # measured now
-            new = marker(attrs) + "\n" + table_of(source) + "<!-- /numbers -->"
+            attrs.pop("stale", None)
+            age = Age(attrs, Path(git("rev-parse", "--show-toplevel", cwd=page.parent)))
+            new = (marker(attrs) + "\n" + table_of(source) + "<!-- /numbers -->"
+                   + (age.line() if age.known else ""))
             page.write_text(text[:m.start()] + new + text[m.end():])
             return
     raise SystemExit(f"numbers: {page}: no table with id={table_id}")
 
 
+class Age:
+    """How far a table's code has moved since the commit it was measured at."""
+
+    def __init__(self, attrs: dict[str, str], repo: Path):
+        self.commit = attrs["commit"]
+        self.known = subprocess.run(["git", "cat-file", "-e", f"{self.commit}^{{commit}}"],
+                                    cwd=repo, capture_output=True).returncode == 0
+        if not self.known:
+            return
+        self.newer = git("rev-list", f"{self.commit}..HEAD", "--", *attrs["depends"].split(","),
+                         cwd=repo).split()
+        stamp = int(git("show", "-s", "--format=%ct", self.commit, cwd=repo))
+        self.date = time.strftime("%Y-%m-%d", time.gmtime(stamp))
+        self.days = (time.time() - stamp) / 86400
+
+    def line(self) -> str:
+        """The line the page shows under an old table ("" for a current one)."""
+        if not self.newer:
+            return ""
+        n = len(self.newer)
+        return (f"\n*measured at {self.commit} on {self.date}; {n} later "
+                f"commit{'s' if n > 1 else ''} touch{'' if n > 1 else 'es'} its code*")
+
+
 def check(pages: list[Path], repo: Path = ROOT) -> int:
-    """Print each table's state; the number of tables older than their code."""
+    """Print each table's state; the number of tables that fail."""
     failures = 0
     for page in pages:
-        for attrs, _ in blocks(page):
+        for attrs, m in blocks(page):
             name = f"{page.relative_to(repo)}: {attrs.get('id', '?')}"
             missing = [k for k in ("id", "command", "commit", "depends") if k not in attrs]
             if missing:
                 print(f"FAIL {name}: the marker lacks {', '.join(missing)}")
                 failures += 1
                 continue
-            paths = attrs["depends"].split(",")
-            known = subprocess.run(["git", "cat-file", "-e", f"{attrs['commit']}^{{commit}}"],
-                                   cwd=repo, capture_output=True).returncode == 0
-            if not known:  # a shallow clone: say so rather than fail on what it cannot see
-                print(f"?    {name}: commit {attrs['commit']} is not in this clone's history")
-                continue
-            newer = git("rev-list", f"{attrs['commit']}..HEAD", "--", *paths, cwd=repo).split()
-            if not newer:
-                print(f"ok   {name} (commit {attrs['commit']}, {attrs['command']})")
-            elif "stale" in attrs:
-                print(f"old  {name}: {len(newer)} later commits touch {attrs['depends']}; "
-                      f"stands because: {attrs['stale']}")
-            else:
-                print(f"FAIL {name}: measured at {attrs['commit']}, but {len(newer)} later "
-                      f"commits touch {attrs['depends']} (latest {newer[0][:7]}): re-measure "
-                      "(write) or say why it stands (stale=\"...\")")
+            if "stale" in attrs:
+                print(f"FAIL {name}: stale= waivers are gone: re-measure it (write), or let "
+                      "the page show its age (age)")
                 failures += 1
+                continue
+            age = Age(attrs, repo)
+            if not age.known:  # a shallow clone: say so rather than fail on what it cannot see
+                print(f"?    {name}: commit {age.commit} is not in this clone's history")
+                continue
+            shown = m.group("age") or ""
+            if not age.newer and not shown:
+                print(f"ok   {name} (commit {age.commit}, {attrs['command']})")
+                continue
+            if shown != age.line():
+                want = age.line().strip() or "no age line"
+                print(f"FAIL {name}: the page must show {want!r} under the table, not "
+                      f"{shown.strip() or 'nothing'!r}: python tools/numbers.py age")
+                failures += 1
+            elif len(age.newer) > MAX_COMMITS or age.days > MAX_DAYS:
+                print(f"FAIL {name}: measured at {age.commit} ({age.date}), {len(age.newer)} "
+                      f"later commits touch {attrs['depends']} (latest {age.newer[0][:7]}): "
+                      f"older than {MAX_COMMITS} commits or {MAX_DAYS} days, re-measure it")
+                failures += 1
+            else:
+                print(f"old  {name}: {shown.strip()}")
     return failures
+
+
+def mark_age(pages: list[Path], repo: Path = ROOT) -> None:
+    """Write (or remove) the age line under every table of ``pages``."""
+    for page in pages:
+        text = page.read_text()
+        out, last = [], 0
+        for attrs, m in blocks(page):
+            if "commit" not in attrs or "depends" not in attrs:
+                continue
+            age = Age(attrs, repo)
+            if not age.known:
+                continue
+            end = m.end("body") + len("<!-- /numbers -->")
+            out += [text[last:end], age.line()]
+            last = m.end()
+        out.append(text[last:])
+        new = "".join(out)
+        if new != text:
+            page.write_text(new)
+            print(f"numbers: {page.relative_to(repo)}: age lines written")
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="verb", required=True)
-    c = sub.add_parser("check")
-    c.add_argument("pages", nargs="*", type=Path)
+    for verb in ("check", "age"):
+        sub.add_parser(verb).add_argument("pages", nargs="*", type=Path)
     w = sub.add_parser("write")
     w.add_argument("page", type=Path)
     w.add_argument("id")
@@ -134,7 +198,11 @@ def main(argv: list[str] | None = None) -> int:
         write(args.page, args.id, args.source, args.commit)
         return 0
     pages = args.pages or [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
-    return 1 if check([p.resolve() for p in pages], ROOT) else 0
+    pages = [p.resolve() for p in pages]
+    if args.verb == "age":
+        mark_age(pages, ROOT)
+        return 0
+    return 1 if check(pages, ROOT) else 0
 
 
 if __name__ == "__main__":
