@@ -28,8 +28,16 @@ def test_settings_of_an_earlier_run_are_used_or_refused_with_one_line(tmp_path, 
     from pathlib import Path
 
     shipped = Path(__file__).parents[2] / "perloc" / "pipeline" / "tuning100.json"
-    frozen = FrozenSettings.load(shipped)  # the file the README's test cities ran with
+    frozen = FrozenSettings.load(shipped)  # the file the benchmark's test cities ran with
     assert frozen.tuning_seed == 100 and frozen.localize_encoding in frozen.per_encoding
+    # written by the run that chose them, not by hand: its command, commit and checksum
+    raw = json.loads(shipped.read_text())
+    assert "perloc benchmark" in raw["written_by"]["command"]
+    assert len(raw["written_by"]["commit"]) == 40 and len(raw["checksum"]) == 64
+    # the real tuning worlds chose the localize encoding; the record says whether the
+    # synthetic tuning city agreed
+    assert frozen.localize_choice["chosen"] == frozen.localize_encoding
+    assert "real tuning worlds" in frozen.localize_choice["by"]
     assert set(frozen.per_encoding) == set(BenchmarkConfig().encodings)
     # chosen on another city than this run's tuning city: refused before anything is built
     out = tmp_path / "bench"
