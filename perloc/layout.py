@@ -44,6 +44,9 @@ STREETS_FILE = "streets.geojson"
 VIEWS_FOLDER = "views"
 SYNTHESIS_MANIFEST = "synthesis.json"  # a synthesized dataset: config, counts, what was left out
 FEATURES = "features.h5"
+# the views' dense grids of the verification (perloc.features.dense), made once with the
+# features so that localizing does not make them again for every photo
+DENSE_GRIDS = "dense.h5"
 ENCODINGS = "encodings"
 MODELS = "models"
 

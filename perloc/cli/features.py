@@ -16,12 +16,17 @@ def add_features(sub) -> None:
     p.add_argument("dataset", help="a perloc dataset, or a folder of images")
     p.add_argument("--csv", help="list of images (column 'file') instead of all in the folder")
     p.add_argument("-o", "--output", help="HDF5 file (default DATASET/features.h5)")
-    p.add_argument("--max-side", type=int, default=1024)
-    p.add_argument("--max-keypoints", type=int, default=3000)
     p.add_argument("--dense", action="store_true", help="dense SIFT on a grid")
-    p.add_argument("--dense-step", type=int, default=4)
-    p.add_argument("--upscale-small", type=int, default=0,
-                   help="upscale images whose longer side is below this")
+    # rootSIFT's settings; their defaults are perloc.features.sift.SiftConfig's, read there
+    for flag, what in (("--max-side", "longer side images are resized to (1024)"),
+                       ("--max-keypoints", "strongest keypoints kept (3000)"),
+                       ("--dense-step", "the --dense grid's step (4)"),
+                       ("--upscale-small", "upscale images whose longer side is below this "
+                                           "(0: never)")):
+        p.add_argument(flag, type=int, help=what)
+    p.add_argument("--grids", action="store_true",
+                   help="instead of the features: the dense grids perloc localize verifies "
+                        "with (DATASET/dense.h5), made once rather than for each photo")
     p.add_argument("--raw", action="store_true", help="plain SIFT instead of rootSIFT")
     p.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler")
     p.add_argument("--workers", type=int, help="local Dask workers (default: cores)")
@@ -32,13 +37,19 @@ def _cmd_features(args: argparse.Namespace) -> int:
     from perloc.features.extract import extract_features
     from perloc.features.images import list_images
     from perloc.features.sift import SiftConfig
-    from perloc.layout import FEATURES
+    from perloc.layout import DENSE_GRIDS, FEATURES
+    from perloc.localize import LocalizeConfig
 
     root, names = list_images(args.dataset, args.csv)
-    config = SiftConfig(root=not args.raw, max_side=args.max_side,
-                        max_keypoints=args.max_keypoints, dense=args.dense,
-                        dense_step=args.dense_step, upscale_small=args.upscale_small)
-    out = Path(args.output) if args.output else Path(args.dataset) / FEATURES
+    if args.grids:
+        config = LocalizeConfig().dense
+    else:
+        given = {"max_side": args.max_side, "max_keypoints": args.max_keypoints,
+                 "dense_step": args.dense_step, "upscale_small": args.upscale_small}
+        config = SiftConfig(root=not args.raw, dense=args.dense,
+                            **{k: v for k, v in given.items() if v is not None})
+    default = DENSE_GRIDS if args.grids else FEATURES
+    out = Path(args.output) if args.output else Path(args.dataset) / default
     print(extract_features(root, names, out, config, scheduler=args.scheduler,
                            n_workers=args.workers))
     return 0

@@ -1,4 +1,5 @@
-"""``perloc features``: extract local features of every image into one HDF5 file, on Dask.
+"""``perloc features``: extract local features of every image into one HDF5 file, on Dask:
+rootSIFT (:class:`SiftConfig`) or the dense grid of the verification (:class:`DenseConfig`).
 
 The default scheduler is a local cluster sized to the machine; pass the
 address of an existing Dask scheduler to run the same job there. Results do
@@ -20,6 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from perloc.errors import PerlocError
+from perloc.features.dense import DenseConfig, dense_sift
 from perloc.features.sift import SiftConfig, extract
 from perloc.features.store import FeatureStore, FeatureStoreError
 from perloc.io import TMP_SUFFIX, atomic_write_bytes
@@ -27,6 +29,21 @@ from perloc.locks import writing
 from perloc.parallel import close_client, make_client
 
 BATCH = 8
+
+Describer = SiftConfig | DenseConfig
+
+
+def describer_from_json(d: dict) -> Describer:
+    """The settings a feature file was made with: a dense grid's have a window size."""
+    return DenseConfig.from_json(d) if "window_size" in d else SiftConfig.from_json(d)
+
+
+def describe(image: np.ndarray, config: Describer, sift=None) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 4) keypoints (x, y, size, orientation) and (N, 128) descriptors of a gray image."""
+    if isinstance(config, DenseConfig):
+        kps, desc = dense_sift(image, config)
+        return np.column_stack([kps, np.zeros(len(kps), np.float32)]), desc
+    return extract(image, config, sift)
 
 
 @dataclass
@@ -44,10 +61,10 @@ class ExtractSummary:
         return text
 
 
-def _extract_batch(root: str, names: list[str], config: SiftConfig) -> list[tuple]:
+def _extract_batch(root: str, names: list[str], config: Describer) -> list[tuple]:
     """Runs on a worker: read and describe a few images (errors are returned, not raised)."""
     cv2.setNumThreads(1)
-    sift = cv2.SIFT_create()
+    sift = cv2.SIFT_create() if isinstance(config, SiftConfig) else None
     out = []
     for name in names:
         path = os.path.join(root, name)
@@ -60,7 +77,7 @@ def _extract_batch(root: str, names: list[str], config: SiftConfig) -> list[tupl
         if image is None:
             out.append((name, None, None, "not a decodable image (corrupt, truncated or empty)"))
             continue
-        kp, desc = extract(image, config, sift)
+        kp, desc = describe(image, config, sift)
         out.append((name, kp, desc, None))
     return out
 
@@ -150,10 +167,11 @@ def _merge(out: Path, parts: Path, config: dict) -> None:
 
 
 def extract_features(root: str | Path, names: list[str], out: str | Path,
-                     config: SiftConfig | None = None, scheduler: str | None = None,
+                     config: Describer | None = None, scheduler: str | None = None,
                      n_workers: int | None = None, progress: bool = True,
                      part_images: int = PART_IMAGES) -> ExtractSummary:
-    """Extract what ``out`` lacks; ``config=None`` keeps the settings of an existing file.
+    """Extract what ``out`` lacks; ``config=None`` keeps the settings of an existing file
+(rootSIFT's defaults for a new one).
 
     Interrupted (Ctrl-C, ``kill -9``, a full disk), the same call resumes: what was
     extracted is kept in ``out``'s part folder until the run completes."""
@@ -162,7 +180,7 @@ def extract_features(root: str | Path, names: list[str], out: str | Path,
         parts = parts_folder(out)
         wanted = config.to_json() if config is not None else None
         done, stored = _stored_names(out, parts, wanted)
-        config = SiftConfig.from_json(stored) if config is None and stored else \
+        config = describer_from_json(stored) if config is None and stored else \
             (config or SiftConfig())
         todo = [n for n in names if n not in done]
         summary = ExtractSummary(out, 0, len(names) - len(todo))
@@ -180,7 +198,7 @@ def extract_features(root: str | Path, names: list[str], out: str | Path,
         return summary
 
 
-def _extract_into(writer: _PartWriter, root: str | Path, todo: list[str], config: SiftConfig,
+def _extract_into(writer: _PartWriter, root: str | Path, todo: list[str], config: Describer,
                   scheduler: str | None, n_workers: int | None, progress: bool,
                   summary: ExtractSummary) -> None:
     from dask.distributed import as_completed
@@ -190,7 +208,8 @@ def _extract_into(writer: _PartWriter, root: str | Path, todo: list[str], config
         batches = [todo[i:i + BATCH] for i in range(0, len(todo), BATCH)]
         futures = client.map(_extract_batch, [str(root)] * len(batches), batches,
                              [config] * len(batches), pure=False)
-        with tqdm(total=len(todo), desc="features", unit="img", disable=not progress) as bar:
+        desc = "dense grids" if isinstance(config, DenseConfig) else "features"
+        with tqdm(total=len(todo), desc=desc, unit="img", disable=not progress) as bar:
             for future in as_completed(futures):
                 for name, kp, desc, error in future.result():
                     if error:

@@ -14,6 +14,7 @@ import numpy as np
 from perloc.features.dense import dense_sift
 from perloc.features.matching import match_descriptors
 from perloc.features.store import FeatureStore, FeatureStoreError
+from perloc.layout import DENSE_GRIDS
 from perloc.localize.config import Correspondences, LocalizeConfig
 from perloc.localize.geometry import DatasetGeometry
 from perloc.localize.pose import estimate_pose, verify_2d
@@ -63,6 +64,24 @@ class Verifier:
         self.dataset, self.features, self.geometry = dataset, features, geometry
         self.has_depth = geometry is not None and geometry.has_depth
         self._dense_cache: dict = {}  # shared by localizers with other settings
+        self._grids: dict = {}  # the dataset's stored dense grids, per grid setting
+
+    def stored_grids(self, config) -> FeatureStore | None:
+        """The dataset's dense grids made with ``config`` (``dense.h5``, written with the
+        features by ``perloc build`` and ``perloc features --dense``), else None."""
+        if config not in self._grids:
+            store = None
+            path = self.dataset / DENSE_GRIDS
+            if path.is_file():
+                try:
+                    store = FeatureStore(path)
+                except FeatureStoreError:
+                    store = None  # unreadable: the grids are made from the images instead
+                if store is not None and store.config != config.to_json():
+                    store.close()
+                    store = None
+            self._grids[config] = store
+        return self._grids[config]
 
     def origin(self, name: str, position: np.ndarray) -> tuple[float, float, float]:
         """The point a photo's poses are computed relative to: the view's panorama, or
@@ -132,17 +151,22 @@ class Verifier:
         return dense_query[0][pairs[:, 0], :2], xy[pairs[:, 1]]
 
     def view_dense(self, cfg: LocalizeConfig, name: str) -> tuple[np.ndarray, np.ndarray]:
-        """A view's dense grid (pixels, descriptors), from its image on first use, then
-        from memory while the cache holds it (oldest dropped first)."""
+        """A view's dense grid (pixels, descriptors): on first use from the dataset's stored
+        grids, or made from its image where they lack it; then from memory while the cache
+        holds it (oldest dropped first)."""
         cache = self._dense_cache
         key = (name, cfg.dense)
         if key in cache:
             cache[key] = cache.pop(key)  # the most recently used last
             return cache[key]
-        image = cv2.imread(str(self.dataset / name), cv2.IMREAD_GRAYSCALE)
-        if image is None:
-            return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float16)
-        kps, desc = dense_sift(image, cfg.dense)
+        stored = self.stored_grids(cfg.dense)
+        if stored is not None and name in stored:
+            kps, desc = stored.stored(name)  # float16, as the cache keeps them
+        else:
+            image = cv2.imread(str(self.dataset / name), cv2.IMREAD_GRAYSCALE)
+            if image is None:
+                return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float16)
+            kps, desc = dense_sift(image, cfg.dense)
         budget = cfg.dense_cache_mb * 2 ** 20
         if budget <= 0:  # no cache: the grid's own float32 descriptors
             return np.ascontiguousarray(kps[:, :2], np.float32), desc

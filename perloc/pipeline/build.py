@@ -32,14 +32,12 @@ from perloc.collect.state import STATE_FILE
 from perloc.errors import PerlocError
 from perloc.evaluate.tune import FrozenSettings, train_config
 from perloc.features.encode import SAMPLE_IMAGES, encoding_step
-from perloc.features.extract import extract_features
 from perloc.features.images import list_images
 from perloc.io import atomic_write_json, file_digest
 from perloc.layout import (
     CHECK_FOLDER,
     CHECK_RECORD,
     DATASET,
-    FEATURES,
     MODELS,
     VIEWS_TABLE,
 )
@@ -61,6 +59,7 @@ from perloc.pipeline.steps import (
     BuildError,
     StepRunner,
     checked,
+    features_step,
     finish_record,
 )
 
@@ -162,12 +161,8 @@ def run_build(config: BuildConfig, out: str | Path, progress: bool = True) -> di
         if not (dataset / VIEWS_TABLE).is_file():
             raise BuildError(f"{out}: the crawl found no panoramas in the area ({summary})")
 
-        def features():
-            root, names = list_images(dataset)
-            return extract_features(root, names, dataset / FEATURES, n_workers=config.workers,
-                                    progress=progress)
-
-        step("features", features)
+        step("features", lambda: features_step(dataset, *list_images(dataset),
+                                               config.workers, progress))
         enc = step("encode", lambda: encoding_step(dataset, name,
                                                    sample_images=config.sample_images,
                                                    progress=progress))

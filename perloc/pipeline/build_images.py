@@ -30,7 +30,6 @@ from perloc.errors import PerlocError
 from perloc.evaluate.importers import BenchmarkFormatError, folder_positions, write_position_table
 from perloc.evaluate.tune import FrozenSettings, train_config
 from perloc.features.encode import PER_IMAGE, encoding_step
-from perloc.features.extract import extract_features
 from perloc.features.images import ImageSourceError, list_images
 from perloc.features.methods import PixelImageEncoder, parse_method
 from perloc.geo.naming import parse_file_name
@@ -40,7 +39,6 @@ from perloc.layout import (
     CHECK_FOLDER,
     CHECK_RECORD,
     DATASET,
-    FEATURES,
     MODELS,
     POSITIONS_TABLE,
 )
@@ -66,6 +64,7 @@ from perloc.pipeline.steps import (
     BuildError,
     StepRunner,
     checked,
+    features_step,
     finish_record,
 )
 
@@ -258,12 +257,8 @@ def run_image_build(config: ImageBuildConfig, out: str | Path, progress: bool = 
         queries = _query_table(config, out)
         table = dataset / POSITIONS_TABLE
 
-        def features():
-            root, names = list_images(dataset, table)
-            return extract_features(root, names, dataset / FEATURES, n_workers=config.workers,
-                                    progress=progress)
-
-        step("features", features)
+        step("features", lambda: features_step(dataset, *list_images(dataset, table),
+                                               config.workers, progress))
         enc = step("encode", lambda: encoding_step(dataset, config.encoding,
                                                    per_image=encoder_per_image(config.encoding),
                                                    progress=progress))

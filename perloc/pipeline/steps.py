@@ -16,8 +16,17 @@ from pathlib import Path
 import psutil
 
 from perloc.errors import PerlocError
+from perloc.features.extract import extract_features
 from perloc.io import atomic_write_json, atomic_write_text
-from perloc.layout import BUILD_PAGE, BUILD_RECORD, CHECK_RECORD, DATASET, FEATURES
+from perloc.layout import (
+    BUILD_PAGE,
+    BUILD_RECORD,
+    CHECK_RECORD,
+    DATASET,
+    DENSE_GRIDS,
+    FEATURES,
+)
+from perloc.localize import LocalizeConfig
 
 DEFAULT_SETTINGS = Path(__file__).with_name("tuning100.json")  # the benchmark's frozen ones
 
@@ -111,6 +120,19 @@ class StepRunner:
         return result
 
 
+def features_step(dataset: Path, root: Path, names: list[str], workers: int | None,
+                  progress: bool = True) -> str:
+    """The images' rootSIFT features, then the dense grids the verification matches
+    (``dense.h5``, the localizer's own grid): made once here, where localizing the tuning
+    and check photos would otherwise make each shortlisted view's grid again in every
+    worker whose cache had dropped it."""
+    features = extract_features(root, names, dataset / FEATURES, n_workers=workers,
+                                progress=progress)
+    grids = extract_features(root, names, dataset / DENSE_GRIDS, LocalizeConfig().dense,
+                             n_workers=workers, progress=progress)
+    return f"{features}\n{grids}"
+
+
 def finish_record(record: dict, out: Path, config, model: Path, enc, threshold: float
                   ) -> dict:
     """The build's record completed (the model, the sizes, the threshold, the config) and
@@ -119,6 +141,7 @@ def finish_record(record: dict, out: Path, config, model: Path, enc, threshold: 
     record["model"] = str(model.relative_to(out))
     record["sizes"] = {"dataset": folder_size(dataset), "model": folder_size(model),
                        "features": folder_size(dataset / FEATURES),
+                       "dense_grids": folder_size(dataset / DENSE_GRIDS),
                        "encoding": folder_size(enc.folder)}
     record["threshold"] = threshold
     record["config"] = json.loads(json.dumps(asdict(config), default=str))
@@ -147,7 +170,8 @@ def summary_text(record: dict, out: Path) -> str:
     sizes = record["sizes"]
     lines = [
         f"built:   {out / record['model']}  ({record['encoding']}; dataset "
-        f"{_mb(sizes['dataset'])}, model {_mb(sizes['model'])})",
+        f"{_mb(sizes['dataset'])}, of which dense grids {_mb(sizes.get('dense_grids', 0))}; "
+        f"model {_mb(sizes['model'])})",
         f"steps:   {times}; peak RSS {peak / 1024:.2f} GiB",
         f"check:   {_check_line(c)}",
     ]

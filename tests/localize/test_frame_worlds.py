@@ -10,6 +10,7 @@ import cv2
 import pytest
 
 from perloc.cli import main
+from perloc.features.dense import DenseConfig, dense_sift
 from perloc.localize import LocalizeConfig, Localizer
 
 FRAMES = range(0, 60)  # the database: day_right frames 000-059
@@ -105,3 +106,29 @@ def test_a_sure_dense_view_ends_the_verification(walk):
             assert max(s.inliers for s in b.supports) >= 60
             assert b.supports[0].inliers >= 60
     assert fewer >= 1  # the day photo's first views are that sure (2026-12-24: 1 of 30)
+
+
+def test_stored_dense_grids_give_the_same_answers_without_making_a_grid(walk, monkeypatch):
+    # last in the module: it writes the walk's dense.h5, which the tests above do without
+    import perloc.localize.verification as verification
+
+    model, photos = walk
+    made = Localizer(model)  # each view's grid made from its image, then kept in memory
+    assert made.verifier.stored_grids(made.config.dense) is None
+    before = [made.localize(cv2.imread(p), p) for p in photos]
+    assert main(["features", str(made.dataset), "--grids", "--workers", "0"]) == 0
+    grids = []
+    monkeypatch.setattr(verification, "dense_sift",
+                        lambda *a, **k: grids.append(1) or dense_sift(*a, **k))
+    stored = Localizer(model)
+    assert stored.verifier.stored_grids(stored.config.dense) is not None
+    for photo, a in zip(photos, before, strict=True):
+        b = stored.localize(cv2.imread(photo), photo)
+        assert b.best_view == a.best_view and b.probability == a.probability
+        # the stored grids are the cache's float16 ones: the same matches and inliers
+        assert [(s.image, s.matches, s.inliers) for s in b.supports] == \
+            [(s.image, s.matches, s.inliers) for s in a.supports]
+    assert not grids  # no view's grid was made again
+    # grids of another setting are not used: the view's own grid is made instead
+    other = stored.with_config(dense=DenseConfig(sizes=(6,), step=8))
+    assert other.verifier.stored_grids(other.config.dense) is None

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from perloc.cli import main
-from perloc.layout import BUILD_PAGE, BUILD_RECORD, FEATURES, TRAIN_TIMINGS
+from perloc.layout import BUILD_PAGE, BUILD_RECORD, DENSE_GRIDS, FEATURES, TRAIN_TIMINGS
 from perloc.sim.build import build_city
 from perloc.sim.city import CityConfig
 from perloc.sim.server import StreetViewServer
@@ -24,7 +24,7 @@ from tests.interrupt import ENV, digest, exists, glob, interrupt, leftovers
 
 # what differs between two builds by design: timings, the crawl's own state (timestamps)
 # and the HDF5 container's layout (its contents are compared instead)
-TIMED = [BUILD_RECORD, BUILD_PAGE, TRAIN_TIMINGS, "crawl_state.sqlite", FEATURES]
+TIMED = [BUILD_RECORD, BUILD_PAGE, TRAIN_TIMINGS, "crawl_state.sqlite", FEATURES, DENSE_GRIDS]
 
 
 def _same_features(a, b) -> bool:
@@ -85,7 +85,8 @@ def test_build_killed_in_every_step_resumes_to_the_same_model(tiny_server, tmp_p
     assert codes.count(0) < len(codes), codes
     assert main(args) == 0
     assert digest(out, TIMED) == digest(reference, TIMED)
-    assert _same_features(data / FEATURES, reference / "dataset" / FEATURES)
+    for name in (FEATURES, DENSE_GRIDS):
+        assert _same_features(data / name, reference / "dataset" / name), name
     assert not leftovers(out)
 
     # a rerun does nothing; a changed training setting redoes training and after, only

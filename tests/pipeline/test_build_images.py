@@ -18,7 +18,7 @@ import pytest
 
 from perloc.cli import main
 from perloc.evaluate.importers import BenchmarkFormatError, folder_positions
-from perloc.layout import BUILD_PAGE, BUILD_RECORD, FEATURES, TRAIN_TIMINGS
+from perloc.layout import BUILD_PAGE, BUILD_RECORD, DENSE_GRIDS, FEATURES, TRAIN_TIMINGS
 from tests.interrupt import digest, exists, glob, interrupt, leftovers
 from tests.pipeline.test_build import _same_features as same_features
 
@@ -154,9 +154,10 @@ def test_a_build_from_images_killed_in_every_step_resumes_to_the_same_model(walk
                       random.Random(36), timeout=600)
     assert codes.count(0) < len(codes), codes
     assert main(args) == 0
-    timed = [BUILD_RECORD, BUILD_PAGE, TRAIN_TIMINGS, FEATURES]
+    timed = [BUILD_RECORD, BUILD_PAGE, TRAIN_TIMINGS, FEATURES, DENSE_GRIDS]
     assert digest(out, timed) == digest(reference, timed)
-    assert same_features(data / FEATURES, reference / "dataset" / FEATURES)
+    for name in (FEATURES, DENSE_GRIDS):
+        assert same_features(data / name, reference / "dataset" / name), name
     assert not leftovers(out)
 
 
