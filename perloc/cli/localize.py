@@ -35,7 +35,7 @@ def add_localize(sub) -> None:
 def _cmd_localize(args: argparse.Namespace) -> int:
     import json
 
-    from perloc.localize.batch import localize_photos, read_photo
+    from perloc.localize.batch import localize_photos, read_photo, settings_unlike_map
 
     for photo in args.photos:  # every photo readable before the model is loaded
         read_photo(photo)
@@ -55,6 +55,13 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         print("perloc: note: the confidence map was fitted on other matches (perloc's own, "
               "unless it says otherwise): its threshold's precision is not promised for these; "
               "fit it with the same --matches", file=sys.stderr)
+    unlike = settings_unlike_map(loc)
+    if unlike:
+        import sys
+
+        print(f"perloc: note: the confidence map was fitted with other settings "
+              f"({', '.join(unlike)}): its threshold's precision is not promised for these; "
+              "fit it with the same ones", file=sys.stderr)
     answers = localize_photos(loc, args.photos, n_workers=args.workers,
                               progress=len(args.photos) > 1 and not args.json, near=near)
     if args.json:

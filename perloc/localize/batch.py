@@ -74,6 +74,26 @@ def _config_to_json(config: LocalizeConfig) -> str:
     return json.dumps(asdict(config), sort_keys=True)
 
 
+# the settings a confidence map's evidence depends on: a map fitted with other values of
+# these promises nothing at its threshold (the cache's size, the target precision and the
+# floor of features change no evidence)
+EVIDENCE_SETTINGS = ("shortlist", "calibration", "query_features", "database_features",
+                     "match", "verification", "verify_error", "pose", "place_radius",
+                     "pooled_views", "places", "dense_candidates", "dense_with_sparse",
+                     "dense_sure_inliers", "dense", "correct_radius")
+
+
+def settings_unlike_map(localizer: Localizer) -> list[str]:
+    """The localizer's settings that differ from those its confidence map was fitted with
+    (none without a map, or for a map that did not record them)."""
+    m = localizer.confidence
+    fitted = m.fitted_on.get("config") if m is not None else None
+    if not fitted:
+        return []
+    now = json.loads(_config_to_json(localizer.config))
+    return [k for k in EVIDENCE_SETTINGS if k in fitted and fitted[k] != now[k]]
+
+
 def _config_from_json(text: str) -> LocalizeConfig:
     d = json.loads(text)
     return LocalizeConfig(**{**d, "match": MatchConfig(**d["match"]),

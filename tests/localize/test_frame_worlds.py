@@ -9,8 +9,10 @@ from pathlib import Path
 import cv2
 import pytest
 
+import perloc.localize.verification as verification
 from perloc.cli import main
-from perloc.features.dense import DenseConfig, dense_sift
+from perloc.features.dense import DenseConfig
+from perloc.layout import DENSE_GRIDS
 from perloc.localize import LocalizeConfig, Localizer
 
 FRAMES = range(0, 60)  # the database: day_right frames 000-059
@@ -68,14 +70,16 @@ def test_night_photos_of_a_walk_are_answered_in_frames_as_strict_json(walk, caps
     assert "frames" in line and "nan" not in line, line
 
 
-def test_the_cached_dense_grid_finds_the_same_best_views(walk):
+def test_the_cached_dense_grid_finds_the_same_best_views(walk, monkeypatch):
     model, photos = walk
     cached = Localizer(model, LocalizeConfig(shortlist=30, dense_candidates=30))
     fresh = cached.with_config(dense_cache_mb=0)  # each view's grid from its image, float32
+    warm_answers = []
     for photo in photos:
         image = cv2.imread(photo)
         cached.localize(image, photo)  # the views' grids now in memory
         warm, cold = cached.localize(image, photo), fresh.localize(image, photo)
+        warm_answers.append(warm)
         assert warm.best_view == cold.best_view
         # the same views verified (near ties may swap places in their order)
         assert {s.image for s in warm.supports} == {s.image for s in cold.supports}
@@ -87,6 +91,28 @@ def test_the_cached_dense_grid_finds_the_same_best_views(walk):
             assert abs(w.matches - c.matches) <= max(2, c.matches // 50), (w, c)
             assert abs(w.inliers - c.inliers) <= 3 + 0.15 * c.inliers, (w, c)
     assert cached.verifier._dense_cache  # the cache was used
+    assert cached.verifier.stored_grids(cached.config.dense) is None
+
+    # the dataset's stored grids (dense.h5) are the cache's float16 ones: the same matches
+    # and inliers, and no view's grid made again
+    assert main(["features", str(cached.dataset), "--grids", "--workers", "0"]) == 0
+    try:
+        made, real = [], verification.dense_sift
+        monkeypatch.setattr(verification, "dense_sift",
+                            lambda *a, **k: made.append(1) or real(*a, **k))
+        stored = Localizer(model, cached.config)
+        assert stored.verifier.stored_grids(stored.config.dense) is not None
+        for photo, warm in zip(photos, warm_answers, strict=True):
+            b = stored.localize(cv2.imread(photo), photo)
+            assert b.best_view == warm.best_view
+            assert [(s.image, s.matches, s.inliers) for s in b.supports] == \
+                [(s.image, s.matches, s.inliers) for s in warm.supports]
+        assert not made
+        # grids of another setting are not read: the view's own grid is made instead
+        other = stored.with_config(dense=DenseConfig(sizes=(6,), step=8))
+        assert other.verifier.stored_grids(other.config.dense) is None
+    finally:
+        (Path(cached.dataset) / DENSE_GRIDS).unlink()  # the module's other tests make them
 
 
 def test_a_sure_dense_view_ends_the_verification(walk):
@@ -106,29 +132,3 @@ def test_a_sure_dense_view_ends_the_verification(walk):
             assert max(s.inliers for s in b.supports) >= 60
             assert b.supports[0].inliers >= 60
     assert fewer >= 1  # the day photo's first views are that sure (2026-12-24: 1 of 30)
-
-
-def test_stored_dense_grids_give_the_same_answers_without_making_a_grid(walk, monkeypatch):
-    # last in the module: it writes the walk's dense.h5, which the tests above do without
-    import perloc.localize.verification as verification
-
-    model, photos = walk
-    made = Localizer(model)  # each view's grid made from its image, then kept in memory
-    assert made.verifier.stored_grids(made.config.dense) is None
-    before = [made.localize(cv2.imread(p), p) for p in photos]
-    assert main(["features", str(made.dataset), "--grids", "--workers", "0"]) == 0
-    grids = []
-    monkeypatch.setattr(verification, "dense_sift",
-                        lambda *a, **k: grids.append(1) or dense_sift(*a, **k))
-    stored = Localizer(model)
-    assert stored.verifier.stored_grids(stored.config.dense) is not None
-    for photo, a in zip(photos, before, strict=True):
-        b = stored.localize(cv2.imread(photo), photo)
-        assert b.best_view == a.best_view and b.probability == a.probability
-        # the stored grids are the cache's float16 ones: the same matches and inliers
-        assert [(s.image, s.matches, s.inliers) for s in b.supports] == \
-            [(s.image, s.matches, s.inliers) for s in a.supports]
-    assert not grids  # no view's grid was made again
-    # grids of another setting are not used: the view's own grid is made instead
-    other = stored.with_config(dense=DenseConfig(sizes=(6,), step=8))
-    assert other.verifier.stored_grids(other.config.dense) is None

@@ -14,7 +14,12 @@ from perloc.cli import main
 from perloc.collect.cutouts import CutoutPlan, View
 from perloc.geo.naming import to_utm
 from perloc.localize import ConfidenceMap, LocalizeConfig, LocalizeError, Localizer
-from perloc.localize.batch import fit_confidence, localize_photos, position_errors
+from perloc.localize.batch import (
+    fit_confidence,
+    localize_photos,
+    position_errors,
+    settings_unlike_map,
+)
 from perloc.localize.confidence import CONFIDENCE_FILE
 from perloc.sim.build import write_queries
 from perloc.sim.city import City, CityConfig
@@ -95,7 +100,7 @@ def test_a_new_view_of_a_database_panorama_gives_its_pose(model, city_dataset):
     assert good >= 2
 
 
-def test_confidence_map_is_fitted_stored_and_used(model, queries, tmp_path):
+def test_confidence_map_is_fitted_stored_and_used(model, queries, tmp_path, capsys):
     path, rows = queries
     loc = Localizer(model, SPARSE)  # the map the pinned test reads (its verification)
     m = fit_confidence(loc, path, n_workers=0)
@@ -106,8 +111,19 @@ def test_confidence_map_is_fitted_stored_and_used(model, queries, tmp_path):
     assert m.threshold(0.5) <= m.threshold(0.99)
     again = ConfidenceMap.load(model / CONFIDENCE_FILE)
     assert np.allclose(again.coef_, m.coef_)
+    assert settings_unlike_map(Localizer(model, SPARSE)) == []
     loc = Localizer(model)
     assert loc.confidence is not None
+    # the defaults verify densely: not what this map was fitted with, and it says so
+    assert settings_unlike_map(loc) == ["shortlist", "dense_candidates"]
+    assert settings_unlike_map(loc.with_config(precision=0.5, dense_cache_mb=1)) == \
+        ["shortlist", "dense_candidates"]
+    capsys.readouterr()
+    assert main(["localize", str(model), rows[0]["path"]]) == 0
+    assert "fitted with other settings (shortlist, dense_candidates)" in capsys.readouterr().err
+    assert main(["localize", str(model), rows[0]["path"], "--shortlist", "50",
+                 "--dense-candidates", "0"]) == 0
+    assert "other settings" not in capsys.readouterr().err
     first = textured_photos([r["path"] for r in rows])[0]
     answer = loc.localize(cv2.imread(first), first)
     assert answer.probability is not None and 0 <= answer.probability <= 1

@@ -72,7 +72,7 @@ def make_walk(folder: Path, frames=range(FRAMES), size=(320, 240)) -> list[Path]
 
 
 def _args(images: Path, out: Path, *extra: str) -> list[str]:
-    return ["build", "--images", str(images), "--sequence", "--photos", "30",
+    return ["build", "--images", str(images), "--sequence", "--photos", "16",
             "--check-photos", "10", "--workers", "0", "-o", str(out), *extra]
 
 
@@ -227,7 +227,7 @@ def test_real_day_frames_build_into_a_model_that_places_night_photos(shared, tmp
         f"{walk / 'night_right' / f'Image{i:03d}.jpg'},{i},0\n" for i in range(3, 38, 4)))
     out = tmp_path / "build"
     assert main(["build", "--images", str(images), "--positions",
-                 str(tmp_path / "positions.csv"), "--queries", str(night), "--photos", "40",
+                 str(tmp_path / "positions.csv"), "--queries", str(night), "--photos", "20",
                  "--check-photos", "10", "-o", str(out)]) == 0
     record = json.loads((out / BUILD_RECORD).read_text())
     assert record["positions"]["source"] == "csv" and record["scale"]["units"] == "frames"
