@@ -51,6 +51,7 @@ RIGHT = 25.0  # metres: the benchmark's right answer
 SHORTLIST = 30  # the localizer's shortlist (LocalizeConfig.shortlist)
 PCA_DIM = 512  # 2 KB a view in float32: the issue's bound
 TIMED_QUERIES = 200
+REFINE = 300  # candidates re-scored with the full rows
 
 
 def unit(x: np.ndarray) -> np.ndarray:
@@ -112,7 +113,7 @@ def recalls(found: np.ndarray, right: list[set[int]]) -> dict[str, float]:
 
 
 def measure(index, name: str, queries: np.ndarray, right: list[set[int]], n: int,
-            built: float) -> dict:
+            built: float, memory: int) -> dict:
     faiss.omp_set_num_threads(1)
     _, found = index.search(queries, SHORTLIST)
     times = []
@@ -120,9 +121,8 @@ def measure(index, name: str, queries: np.ndarray, right: list[set[int]], n: int
         t = time.perf_counter()
         index.search(q[None], SHORTLIST)
         times.append(time.perf_counter() - t)
-    size = len(faiss.serialize_index(index))
     return {"index": name, "views": n, **recalls(found, right),
-            "query_ms": 1000 * float(np.median(times)), "bytes_per_view": size / n,
+            "query_ms": 1000 * float(np.median(times)), "bytes_per_view": memory / n,
             "build_s": built}
 
 
@@ -138,7 +138,27 @@ def indexes(n: int):
         (f"IVF{nlist}-PQ64, first {PCA_DIM} dims, nprobe 128", f"IVF{nlist},PQ64", PCA_DIM,
          {"nprobe": 128}),
         (f"HNSW32, first {PCA_DIM} dims, efSearch 128", "HNSW32", PCA_DIM, {"efSearch": 128}),
+        (f"IVF{nlist}-PQ64, first {PCA_DIM} dims, nprobe 128, its best {REFINE} re-scored "
+         "with the full rows", f"IVF{nlist},PQ64", PCA_DIM, {"nprobe": 128, "refine": REFINE}),
     ]
+
+
+class Refined:
+    """A compressed index's ``candidates`` best, scored again with the full rows (which a
+    localizer would read from the encoding's ``database.npy`` on disk, memory-mapped, not
+    keep in memory): faiss' IndexRefine with the full rows outside the index."""
+
+    def __init__(self, index, rows: np.ndarray, dims: int, candidates: int) -> None:
+        self.index, self.rows, self.dims, self.candidates = index, rows, dims, candidates
+
+    def search(self, queries: np.ndarray, k: int):
+        _, found = self.index.search(cut(queries, self.dims), self.candidates)
+        out = np.empty((len(queries), k), np.int64)
+        for i, (q, cand) in enumerate(zip(queries, found, strict=True)):
+            cand = cand[cand >= 0]
+            scores = self.rows[cand] @ q
+            out[i] = cand[np.argsort(-scores, kind="stable")[:k]]
+        return None, out
 
 
 def cut(rows: np.ndarray, dims: int) -> np.ndarray:
@@ -154,6 +174,7 @@ def main() -> int:
                     help="views of each other city encoded (0.7 s each for DenseVLAD)")
     ap.add_argument("--encoding", default="densevlad4096")
     ap.add_argument("--sizes", default="26000,250000")
+    ap.add_argument("--indexes", help="only the indexes whose name has this text")
     ap.add_argument("-o", "--output", required=True)
     args = ap.parse_args()
     out = Path(args.output)
@@ -181,6 +202,8 @@ def main() -> int:
         for name, factory, dims, params in indexes(len(rows)):
             if factory != "Flat" and size <= len(database):
                 continue  # the city alone: a flat scan is the index
+            if args.indexes and args.indexes not in name:
+                continue
             faiss.omp_set_num_threads(2)
             t = time.perf_counter()
             index = faiss.index_factory(cut(rows[:1], dims).shape[1], factory,
@@ -190,9 +213,13 @@ def main() -> int:
             for start in range(0, len(rows), 50_000):
                 index.add(cut(rows[start:start + 50_000], dims))
             built = time.perf_counter() - t
+            memory = len(faiss.serialize_index(index))  # in memory (not the refine's rows)
             for key, value in params.items():
-                faiss.ParameterSpace().set_index_parameter(index, key, value)
-            r = measure(index, name, cut(queries, dims), right, len(rows), built)
+                if key != "refine":
+                    faiss.ParameterSpace().set_index_parameter(index, key, value)
+            if "refine" in params:
+                index, dims = Refined(index, rows, dims, params["refine"]), 0
+            r = measure(index, name, cut(queries, dims), right, len(rows), built, memory)
             results.append(r)
             print(json.dumps(r), flush=True)
             del index
