@@ -60,7 +60,7 @@ from perloc.locks import writing
 from perloc.parallel import shared_cluster
 from perloc.sim.build import write_queries
 from perloc.sim.city import City, CityConfig
-from perloc.sim.config import DEFAULT_CAPTURES
+from perloc.sim.config import DEFAULT_CAPTURES, UNKNOWN_SEED_OFFSET
 from perloc.sim.crawl import crawl_city
 
 KS = (1, 5, 10, 20)
@@ -104,7 +104,7 @@ class BenchmarkConfig:
     # (seed + 1000) are the unknown places
     localize_encoding: str | None = AUTO
     unknown_photos: int = 160
-    unknown_seed_offset: int = 1000
+    unknown_seed_offset: int = UNKNOWN_SEED_OFFSET
     imported: tuple[str, ...] = ()  # folders of imported worlds (perloc.evaluate.worlds)
     nordland: str | None = None  # a folder with Nordland's summer/ and winter/ frames
     nordland_frames: int = 2400

@@ -34,6 +34,7 @@ from perloc.errors import PerlocError
 from perloc.evaluate.evaluate import EvaluateOptions, evaluate_models
 from perloc.evaluate.recall import load_results, results_with_conditions
 from perloc.evaluate.stats import conditions_markdown, intervals_markdown
+from perloc.evaluate.tune import FrozenSettings
 from perloc.features.dense import DenseConfig
 from perloc.features.encode import encoding_step
 from perloc.features.encoding_folder import Encoding
@@ -49,12 +50,14 @@ from perloc.learn.model import load_model
 from perloc.learn.negatives import NegativeConfig, fitting_radius, mine_negatives
 from perloc.learn.train import train
 from perloc.localize import Localizer
+from perloc.localize.batch import fit_self_confidence
+from perloc.localize.self_tuning import SelfTuningConfig
 from perloc.locks import writing
 from perloc.parallel import Runner
-from perloc.pipeline.steps import StageMonitor
-from perloc.sim.build import build_city
-from perloc.sim.city import CityConfig
-from perloc.sim.config import DEFAULT_CAPTURES
+from perloc.pipeline.steps import DEFAULT_SETTINGS, StageMonitor
+from perloc.sim.build import build_city, write_queries
+from perloc.sim.city import City, CityConfig
+from perloc.sim.config import DEFAULT_CAPTURES, UNKNOWN_SEED_OFFSET
 from perloc.sim.crawl import crawl_city
 
 STAGES_FILE = "stages.json"
@@ -75,8 +78,12 @@ class ScaleConfig:
     views: ViewConfig = SETTINGS_VIEWS
     encodings: tuple[str, ...] = ("bow100k", "fv128", "densevlad4096", "fv128+densevlad4096")
     # the model whose shortlist ``perloc localize`` verifies for every query (None: no
-    # localization stage); no confidence map: a city this size has no tuning photos
-    localize_encoding: str | None = "fv128+densevlad4096"
+    # localization stage), with its confidence map fitted on photos cut from the city's own
+    # panoramas (no labelled photo), then photos of another city's places, as perloc build
+    # does; by default the encoding perloc build localizes with (the frozen settings')
+    localize_encoding: str | None = field(default_factory=lambda: frozen_localize_encoding())
+    tuning_photos: int = SelfTuningConfig.photos  # the map's photos (perloc build's)
+    unknown_photos: int = 200  # photos of places the city does not have
     # the encoders' samples: 2M descriptors for the 100k words (bench_vocabulary's size)
     # the dense encoders' vocabulary / GMM: 500 images' descriptors, 1,000 of each
     samples: dict = field(default_factory=lambda: {"bow": (2000, 1000), "fv": (2000, 100),
@@ -169,6 +176,11 @@ def _config_json(config: ScaleConfig) -> dict:
     return json.loads(json.dumps(d))
 
 
+def frozen_localize_encoding() -> str | None:
+    """The encoding perloc build localizes with: the one the benchmark's rule chose."""
+    return FrozenSettings.load(DEFAULT_SETTINGS).localize_encoding
+
+
 def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> dict:
     """Every stage of one size into ``out``; the stage log."""
     config = config.validate()
@@ -234,18 +246,35 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
                                                           confusers=False))
             return {"methods": [r.method for r in load_results(eval_dir)]}
 
+        def confidence() -> dict:
+            localizer = Localizer(dataset / MODELS / config.localize_encoding, confidence=False)
+            fitted = fit_self_confidence(localizer, SelfTuningConfig(photos=config.tuning_photos),
+                                         n_workers=config.workers, progress=progress)
+            return {"tuning_answers": fitted.fitted_on["count"],
+                    "right": fitted.fitted_on["right"],
+                    "threshold": fitted.threshold(localizer.config.precision)}
+
+        def unknown() -> dict:
+            # another city's places: never in this one's database
+            other = City(replace(city_config, seed=config.seed + UNKNOWN_SEED_OFFSET,
+                                 blocks=(2, 2)))
+            write_queries(other, city_dir, config.unknown_photos, folder="unknown",
+                          query_pano_width=2048, progress=progress, workers=workers)
+            return {"photos": config.unknown_photos}
+
         def localize() -> dict:
             from perloc.evaluate.localization import evaluate_localization
 
             summary = evaluate_localization(
                 Localizer(dataset / MODELS / config.localize_encoding), queries_csv,
-                out / "evaluation", ks=KS, n_workers=config.workers,
-                progress=progress)
+                out / "evaluation", unknown_csv=city_dir / "unknown.csv", ks=KS,
+                n_workers=config.workers, progress=progress)
             # string keys, as stages.json gives them back on a rerun
             return {"method": summary["method"],
                     **{key: {str(k): v for k, v in summary[key].items()}
                        for key in ("recall_before", "recall_after")},
-                    "pose": summary["pose"]}
+                    "pose": summary["pose"], "answered": summary["answered"],
+                    "ece": summary.get("ece"), "unknown_places": summary.get("unknown_places")}
 
         def check_workers() -> dict:
             return workers_check(dataset, config, train_config(), progress)
@@ -259,6 +288,8 @@ def run_scale(config: ScaleConfig, out: str | Path, progress: bool = True) -> di
             log.run(f"train {name}", train_one(name), progress)
         log.run("evaluate", evaluate, progress)
         if config.localize_encoding:
+            log.run("confidence map (self-tuning photos)", confidence, progress)
+            log.run("unknown-place photos", unknown, progress)
             log.run(f"localize ({config.localize_encoding})", localize, progress)
         log.run("1 worker = 2 workers", check_workers, progress)
         return log.data
@@ -356,8 +387,8 @@ def scale_table(runs: dict[str, dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-PIPELINE = ("city", "crawl", "features", "encode", "train", "evaluate", "localize",
-            "1 worker")
+PIPELINE = ("city", "crawl", "features", "encode", "train", "evaluate", "confidence",
+            "unknown", "localize", "1 worker")
 
 
 def _pipeline_order(stage: str) -> tuple[int, str]:
@@ -419,4 +450,5 @@ def tiny(config: ScaleConfig = ScaleConfig()) -> ScaleConfig:
                    encodings=("bow1k", "fv128", "densevlad64", "fv128+densevlad64"),
                    localize_encoding="fv128+densevlad64",
                    samples={"bow": (100, 100), "fv": (100, 100), "densevlad": (40, 300)},
-                   negative_radius=25.0, negative_count=20, dense_step=4, check_images=10)
+                   negative_radius=25.0, negative_count=20, dense_step=4, check_images=10,
+                   tuning_photos=12, unknown_photos=4)

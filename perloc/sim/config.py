@@ -13,6 +13,9 @@ FACADE_DESIGNS = 800  # distinct facades before designs recur (and the atlas sta
 SIDE_DESIGNS = 200
 GROUND_KINDS = 8  # road surfaces and sidewalk pavings
 MAX_ZOOM = 3  # zoom levels served: 0..3
+# photos of places a city does not have come from the city of its seed plus this (the
+# benchmark's test cities and perloc scale's)
+UNKNOWN_SEED_OFFSET = 1000
 
 
 @dataclass(frozen=True)
