@@ -47,7 +47,9 @@ from perloc.geo.positions import image_positions, row_position  # noqa: E402
 from perloc.io import atomic_write_json, atomic_write_text, write_npy  # noqa: E402
 from perloc.layout import ENCODINGS  # noqa: E402
 
-RIGHT = 25.0  # metres: the benchmark's right answer
+# metres: a shortlisted view this close is right (the benchmark scores answers within 20 m;
+# this compares indexes with each other, on the same rule for all)
+RIGHT = 25.0
 SHORTLIST = 30  # the localizer's shortlist (LocalizeConfig.shortlist)
 PCA_DIM = 512  # 2 KB a view in float32: the bound
 TIMED_QUERIES = 200
@@ -177,6 +179,9 @@ def main() -> int:
     ap.add_argument("--indexes", help="only the indexes whose name has this text")
     ap.add_argument("-o", "--output", required=True)
     args = ap.parse_args()
+    # the code that runs: the commit when the run starts
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip()
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     folder = Path(args.city) / ENCODINGS / args.encoding
@@ -224,8 +229,6 @@ def main() -> int:
             print(json.dumps(r), flush=True)
             del index
         del rows
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()
     command = "python experiments/" + " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])
     lines = [f"Measured by `{command}` at commit {commit}, "
              f"{time.strftime('%Y-%m-%d')}: {len(database)} views of the city and "
