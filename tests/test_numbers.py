@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import subprocess
 
+import pytest
+
 from tools.numbers import MAX_COMMITS, check, main, mark_age
 
 
@@ -70,3 +72,15 @@ def test_tables_are_written_from_results_and_show_their_age_until_a_bound(tmp_pa
     assert main(["write", str(page), "t", str(results)]) == 0
     assert "measured at" not in page.read_text()
     assert check([page], repo) == 0
+
+
+def test_a_table_under_a_heading_of_the_results_file(tmp_path):
+    from tools.numbers import table_of
+
+    results = tmp_path / "benchmark.md"
+    results.write_text("# run\n| a |\n|---|\n| city 1 |\n\n## Pooled over 3 cities\n"
+                       "text\n| a |\n|---|\n| pooled |\n\n## next\n| a |\n|---|\n| no |\n")
+    assert table_of(results) == "| a |\n|---|\n| city 1 |\n"
+    assert table_of(tmp_path / "benchmark.md#Pooled") == "| a |\n|---|\n| pooled |\n"
+    with pytest.raises(SystemExit, match="no heading with 'Missing'"):
+        table_of(tmp_path / "benchmark.md#Missing")

@@ -9,7 +9,8 @@ A table stands between two markers that say where it comes from:
     <!-- /numbers -->
 
 ``write PAGE ID SOURCE [--commit REV]`` replaces the table ``ID`` of ``PAGE`` with the one
-in ``SOURCE`` (the first Markdown table of a ``.md`` file, or a ``.csv`` file as a table) and
+in ``SOURCE`` (the first Markdown table of a ``.md`` file, or of its part under a heading
+with ``FILE.md#TEXT``, or a ``.csv`` file as a table) and
 records the commit of the code that wrote it (default: the current one).
 
 A table whose ``depends`` paths changed in a later commit is *old*: the page itself shows,
@@ -63,7 +64,10 @@ def blocks(page: Path) -> list[tuple[dict[str, str], re.Match]]:
 
 
 def table_of(source: Path) -> str:
-    """The first Markdown table in a ``.md`` file, or a ``.csv`` file as one."""
+    """The first Markdown table in a ``.md`` file, or a ``.csv`` file as one; with
+    ``FILE.md#TEXT``, the first table after the first heading that has TEXT."""
+    path, _, heading = str(source).partition("#")
+    source = Path(path)
     if source.suffix == ".csv":
         with open(source, newline="") as f:
             rows = list(csv.reader(f))
@@ -73,7 +77,14 @@ def table_of(source: Path) -> str:
         lines += ["| " + " | ".join(r) + " |" for r in rows[1:]]
         return "\n".join(lines) + "\n"
     lines, started = [], False
-    for line in source.read_text().splitlines():
+    text = source.read_text().splitlines()
+    if heading:
+        at = next((i for i, line in enumerate(text)
+                   if line.startswith("#") and heading in line), None)
+        if at is None:
+            raise SystemExit(f"numbers: {source}: no heading with {heading!r}")
+        text = text[at + 1:]
+    for line in text:
         if line.startswith("|"):
             lines.append(line)
             started = True
