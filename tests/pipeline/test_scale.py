@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+import time
 
-import numpy as np
 import pytest
 
 from perloc.cli import main
@@ -13,14 +15,19 @@ from perloc.pipeline.steps import StageMonitor
 
 
 def test_monitor_sees_memory_of_the_stage(tmp_path):
+    # The memory is taken by a child process: this worker's own heap may hold freed
+    # memory from earlier tests that a new block would reuse without growing RSS.
+    hold = ("import sys, time, numpy as np; b = np.ones(300 * 2**20 // 8); b += 1; "
+            "print(flush=True); time.sleep(1.0)")
     with StageMonitor(interval=0.05) as idle:
-        pass
+        time.sleep(0.3)
     with StageMonitor(interval=0.05) as busy:
-        block = np.ones(300 * 2**20 // 8)  # 300 MiB, touched
-        block += 1
-        del block
+        child = subprocess.Popen([sys.executable, "-c", hold], stdout=subprocess.PIPE)
+        child.stdout.readline()  # the block is touched
+        time.sleep(0.3)
+        child.wait()
     assert busy.peak_rss - idle.peak_rss > 200 * 2**20
-    assert busy.elapsed > 0
+    assert busy.elapsed > idle.elapsed > 0
 
 
 def test_an_interrupted_stage_adds_its_earlier_time(tmp_path):
