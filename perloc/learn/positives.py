@@ -5,7 +5,11 @@ score is the number of rootSIFT matches (nearest neighbour with Lowe's ratio
 test, faiss) that are inliers of a fundamental matrix fitted by RANSAC (OpenCV):
 :mod:`perloc.features.matching`.
 Edges with fewer than ``min_matches`` are dropped; each image
-takes up to ``max_extra`` of its best remaining neighbours as extra positives.
+takes up to ``max_extra`` of its best remaining neighbours as extra positives. A pair
+with fewer ratio-test matches than ``min_matches`` cannot be an edge (its inliers are a
+subset of them), so it is not sent to RANSAC and its count is its number of matches: 72%
+of the tiny benchmark's candidate pairs, and most of RANSAC's time, since a pair that
+fails runs all its iterations. The edges, and so the models, are the same.
 Only the ``candidates`` most similar images within the radius are verified:
 verifying every close pair would cost hours at 24 views per panorama, and
 dissimilar pairs fail verification anyway.
@@ -58,10 +62,13 @@ class VerifiedPairs:
 
 def verified_matches(kp1: np.ndarray, d1: np.ndarray, kp2: np.ndarray, d2: np.ndarray,
                      config: PositiveConfig = PositiveConfig()) -> int:
-    """Number of ratio-test matches that are RANSAC inliers of a fundamental matrix."""
+    """Number of ratio-test matches that are RANSAC inliers of a fundamental matrix; the
+    number of matches itself where it is below ``config.min_matches`` (no edge either way)."""
     if len(d1) < 8 or len(d2) < 8:
         return 0
     matches = match_descriptors(d1, d2, MatchConfig(ratio=config.ratio, mutual=False))
+    if len(matches) < config.min_matches:
+        return len(matches)
     inliers = fundamental_inliers(kp1[matches[:, 0], :2], kp2[matches[:, 1], :2],
                                   config.ransac_px, seed=0)
     return 0 if inliers is None else int(np.count_nonzero(inliers))

@@ -43,15 +43,21 @@ def test_pairs_verified_before_are_not_verified_again(city_dataset):
     assert len(known) == len(pairs) and [known[k] for k in names[:5]] == fresh.tolist()
 
 
-def test_eight_matches_verify_nothing():
+def test_eight_matches_verify_nothing_and_too_few_are_not_an_edge():
+    from dataclasses import replace
+
     rng = np.random.default_rng(0)
     desc = rng.random((8, 128), np.float32)
     kp = rng.random((8, 4)) * 300
     # any 8 correspondences fit a fundamental matrix exactly: nothing is verified
-    assert verified_matches(kp, desc, kp + 5.0, desc) == 0
+    assert verified_matches(kp, desc, kp + 5.0, desc, replace(PositiveConfig(), min_matches=1)) == 0
     desc = rng.random((60, 128), np.float32)
     kp = rng.random((60, 4)) * 300
     assert verified_matches(kp, desc, kp + 5.0, desc) == 60  # a pure shift: all inliers
+    scattered = rng.random((60, 4)) * 300  # the same matches, no geometry
+    assert verified_matches(kp, desc, scattered, desc) < PositiveConfig().min_matches
+    # fewer matches than an edge needs: their number, below the bar, without RANSAC
+    assert verified_matches(kp[:30], desc[:30], scattered[:30], desc[:30]) == 30
 
 
 def test_a_training_takes_and_keeps_the_pairs_verified_before(city_dataset, tmp_path):
