@@ -42,6 +42,8 @@ SETTINGS = {
     "dense verification of 30 views, all verified (the default)": {},
     "dense verification of 30 views, past a view of 60 inliers only its place's":
         dict(dense_sure_inliers=60),
+    **{f"dense verification of 30 views on a quarter grid, the best {n} on all of it":
+       dict(dense_refine=n) for n in (3, 5, 8)},
 }
 SPLITS = {  # name -> (folder, frames, role)
     "night 000-049": ("night_right", range(0, 50), "tuning"),
@@ -135,17 +137,21 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("source", type=Path, help="gardens_point_walking/ (day_right, ...)")
     ap.add_argument("-o", "--output", type=Path, required=True)
+    ap.add_argument("--settings", default="",
+                    help="run only the settings whose names contain this text")
     args = ap.parse_args(argv)
     model = prepare(args.source, args.output)
     base = Localizer(model, LocalizeConfig())
     results = {}
     for name, changes in SETTINGS.items():
+        if args.settings not in name:
+            continue
         loc = base.with_config(**changes)
         for split, (folder, frames, role) in SPLITS.items():
             print(f"{name}: {split}", file=sys.stderr, flush=True)
             results[f"{name} | {split}"] = {"setting": name, "split": split, "role": role,
                                             **run(loc, args.source / folder, frames)}
-    shares = {split: inlier_shares(base, args.source / folder, frames)
+    shares = {} if args.settings else {split: inlier_shares(base, args.source / folder, frames)
               for split, (folder, frames, _) in SPLITS.items()}
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True, cwd=Path(__file__).parent).stdout.strip()

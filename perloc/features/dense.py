@@ -241,3 +241,22 @@ def dense_sift(image: np.ndarray, config: DenseConfig | None = None
     row order within each)."""
     parts = list(dense_sift_scales(image, config))
     return (np.concatenate([k for k, _ in parts]), np.concatenate([d for _, d in parts]))
+
+
+def subsample_grid(keypoints: np.ndarray, descriptors: np.ndarray, every: int = 2
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Every ``every``-th point of a :func:`dense_sift` grid along each axis, size by size
+    (``every`` = 2: a quarter of the points, a grid of twice the step)."""
+    keep = np.zeros(len(keypoints), bool)
+    for size in np.unique(keypoints[:, 2]):
+        part = np.flatnonzero(keypoints[:, 2] == size)
+        ok = np.ones(len(part), bool)
+        for axis in (0, 1):
+            v = keypoints[part, axis].astype(np.float64)
+            centres = np.unique(v)
+            if len(centres) < 2:
+                continue
+            index = np.rint((v - centres[0]) / np.diff(centres).min()).astype(np.int64)
+            ok &= index % every == 0
+        keep[part[ok]] = True
+    return keypoints[keep], descriptors[keep]

@@ -69,6 +69,11 @@ class LocalizeConfig:
     # map, which reads the other places' inliers, lost its 95% precision (89.4%): not the
     # default (docs/localize.md)
     dense_sure_inliers: int = 0
+    # a coarse pass first (0: none): each dense candidate matched with a quarter of the
+    # photo's grid (every other point along each axis, a quarter of the time), then only
+    # the ``dense_refine`` with the most matches matched with the whole grid; the others
+    # keep their coarse verification
+    dense_refine: int = 0
     dense: DenseConfig = DenseConfig(sizes=(8,), step=8)
     # the views' dense descriptors kept in memory (float16) after their first use: a
     # view shortlisted again (the next photo of the same street) costs no second grid
@@ -93,6 +98,12 @@ class LocalizeConfig:
         if self.dense_sure_inliers < 0:
             raise ConfigError("dense_sure_inliers", self.dense_sure_inliers,
                               "must be 0 (never stop) or more")
+        if self.dense_refine < 0:
+            raise ConfigError("dense_refine", self.dense_refine, "must be 0 (no coarse pass) "
+                              "or more")
+        if self.dense_refine and self.dense_sure_inliers:
+            raise ConfigError("dense_refine", self.dense_refine, "and dense_sure_inliers both "
+                              "cut the whole-grid matches: set one of them")
         for name in ("place_radius", "correct_radius"):
             value = getattr(self, name)
             if value is not None and not value > 0:

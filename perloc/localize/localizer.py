@@ -214,20 +214,8 @@ class Localizer:
         query = Query(photo, kps[: cfg.query_features, :2], desc[: cfg.query_features],
                       dense_query, (image.shape[1], image.shape[0]),
                       self.verifier.origin(names[int(idx[0])], self.positions[idx[0]]))
-        cands: list[Candidate] = []
-        sure = None  # the position of a view verified beyond doubt, once there is one
-        for r, (j, s) in enumerate(zip(idx.tolist(), scores.tolist(), strict=True)):
-            if sure is not None and np.hypot(*(self.positions[j] - sure)) > cfg.place_radius:
-                # past a sure view only its own place's views are verified (which of them is
-                # the best); the rest of the shortlist stays in it, unverified
-                cands.append(Candidate.unverified(j, r + 1, s, names[j]))
-                continue
-            cands.append(self.verifier.verify(cfg, j, r + 1, s, names[j], query,
-                                              self.correspondences))
-            if (sure is None and cfg.dense_sure_inliers > 0 and dense_query is not None and
-                    r + 1 <= cfg.dense_candidates and
-                    cands[-1].n_inliers >= cfg.dense_sure_inliers):
-                sure = self.positions[j]
+        cands = self.verifier.verify_shortlist(cfg, idx, scores, names, self.positions, query,
+                                               self.correspondences)
         timings["verification"] = time.perf_counter() - t
         t = time.perf_counter()
         answer = self._answer(photo, cands, scores, query)

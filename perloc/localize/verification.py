@@ -5,13 +5,13 @@ depth)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from perloc.features.dense import dense_sift
+from perloc.features.dense import dense_sift, subsample_grid
 from perloc.features.matching import match_descriptors
 from perloc.features.store import FeatureStore, FeatureStoreError
 from perloc.layout import DENSE_GRIDS
@@ -127,6 +127,38 @@ class Verifier:
             if inliers is not None:
                 cand.inliers = inliers
         return cand
+
+    def verify_shortlist(self, cfg: LocalizeConfig, idx: np.ndarray, scores: np.ndarray,
+                         names: list[str], positions: np.ndarray, query: Query,
+                         given: Correspondences | None = None) -> list[Candidate]:
+        """The shortlist's views verified in its order. Past a view of ``dense_sure_inliers``
+        only its own place's views are verified (the rest stay unverified); with
+        ``dense_refine`` the dense candidates are verified on a quarter of the photo's
+        grid first and the most matched of them again on all of it."""
+        coarse = query
+        if cfg.dense_refine and query.dense is not None:
+            coarse = replace(query, dense=subsample_grid(*query.dense))
+        cands: list[Candidate] = []
+        sure = None  # the position of a view verified beyond doubt, once there is one
+        for r, (j, s) in enumerate(zip(idx.tolist(), scores.tolist(), strict=True)):
+            if sure is not None and np.hypot(*(positions[j] - sure)) > cfg.place_radius:
+                cands.append(Candidate.unverified(j, r + 1, s, names[j]))
+                continue
+            cands.append(self.verify(cfg, j, r + 1, s, names[j], coarse, given))
+            if (sure is None and cfg.dense_sure_inliers > 0 and query.dense is not None and
+                    r + 1 <= cfg.dense_candidates and
+                    cands[-1].n_inliers >= cfg.dense_sure_inliers):
+                sure = positions[j]
+        if coarse is not query:
+            dense = [c for c in cands if c.rank <= cfg.dense_candidates]
+            # by matches, not inliers: a quarter of a night view's few matches often fits
+            # no model, yet their number still ranks it (on Gardens Point night 000-049 the
+            # best view of the whole grid is among the 3 most matched in 47 of 50 photos,
+            # among the 3 with most inliers in 37)
+            for c in sorted(dense, key=lambda c: (-c.matches, c.rank))[:cfg.dense_refine]:
+                cands[c.rank - 1] = self.verify(cfg, c.index, c.rank, c.score, c.name, query,
+                                                given)
+        return cands
 
     def sparse_matches(self, cfg: LocalizeConfig, name: str, query: Query,
                        given: Correspondences | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from perloc.features.dense import DenseConfig, dense_sift, dense_sift_scales, grid
+from perloc.features.dense import DenseConfig, dense_sift, dense_sift_scales, grid, subsample_grid
 
 
 def texture(h: int = 240, w: int = 320, seed: int = 0) -> np.ndarray:
@@ -93,3 +93,21 @@ def test_config_round_trips_through_json_and_refuses_bad_sizes():
         DenseConfig(sizes=(4, 5))
     with pytest.raises(ValueError):
         DenseConfig(step=0)
+
+
+def test_every_other_grid_point_is_the_grid_of_twice_the_step():
+    image = cv2.resize(texture(), (640, 480), interpolation=cv2.INTER_CUBIC)  # scaled down
+    fine = dense_sift(image, DenseConfig(sizes=(4, 8), step=4, contrast_threshold=0,
+                                         max_side=320))
+    coarse = dense_sift(image, DenseConfig(sizes=(4, 8), step=8, contrast_threshold=0,
+                                           max_side=320))
+    kept = subsample_grid(*fine)
+    assert np.array_equal(kept[0], coarse[0]) and np.allclose(kept[1], coarse[1], atol=1e-6)
+    assert abs(len(kept[0]) / len(fine[0]) - 0.25) < 0.02
+    # low-contrast points dropped: what stays is a subset of the same lattice
+    some = dense_sift(image, DenseConfig(sizes=(8,), step=4, max_side=320))
+    part = subsample_grid(*some)
+    assert 0 < len(part[0]) < len(some[0]) // 3
+    lattice = {tuple(p) for p in coarse[0][coarse[0][:, 2] == part[0][0, 2]].tolist()}
+    assert {tuple(p) for p in part[0].tolist()} <= lattice
+

@@ -132,3 +132,37 @@ def test_a_sure_dense_view_ends_the_verification(walk):
             assert max(s.inliers for s in b.supports) >= 60
             assert b.supports[0].inliers >= 60
     assert fewer >= 1  # the day photo's first views are that sure (2026-12-24: 1 of 30)
+
+
+def test_a_coarse_pass_matches_few_views_with_the_whole_grid(walk, monkeypatch):
+    model, photos = walk
+    full = Localizer(model, LocalizeConfig())
+    coarse = full.with_config(dense_refine=5)
+    grids = []  # (view, points of the photo's grid) of each dense match made
+    made = verification.Verifier.dense_matches
+    monkeypatch.setattr(verification.Verifier, "dense_matches", lambda self, cfg, name, grid:
+                        grids.append((name, len(grid[0]))) or made(self, cfg, name, grid))
+    same = 0
+    for photo in photos:
+        image = cv2.imread(photo)
+        grids.clear()
+        a = full.localize(image, photo)
+        whole = grids[0][1]
+        assert [n for _, n in grids] == [whole] * full.config.dense_candidates
+        grids.clear()
+        b = coarse.localize(image, photo)
+        # every dense candidate on a quarter of the grid, then the 5 most matched on all of it
+        refined = {name for name, n in grids if n == whole}
+        assert len(refined) == 5 and len(grids) == full.config.dense_candidates + 5
+        assert all(abs(n - whole / 4) < whole / 8 for _, n in grids if n != whole)
+        assert b.shortlist == a.shortlist
+        # a refined view is verified as without the coarse pass
+        by_image = {s.image: s for s in a.supports}
+        for s in b.supports:
+            if s.image in refined:
+                assert (s.matches, s.inliers) == (by_image[s.image].matches,
+                                                  by_image[s.image].inliers)
+        same += b.best_view == a.best_view
+    assert same >= len(photos) - 1  # 2026-12-25: 4 of 5 (night 54: 058 against 054)
+    with pytest.raises(Exception, match="set one of them"):
+        full.with_config(dense_refine=5, dense_sure_inliers=60)
