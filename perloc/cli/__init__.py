@@ -53,6 +53,7 @@ FLAGS = {"C1": "--C1", "C2": "--C2", "loss": "--loss", "negatives.count": "--neg
          "negatives.radius": "--negative-radius", "pvalue_k": "--pvalue-k",
          "calibration": "--calibration", "shortlist": "--shortlist", "precision": "--precision",
          "fov": "--fov", "ratio": "--ratio", "dense_candidates": "--dense-candidates",
+         "dense_refine": "--dense-refine",
          "near": "--near", "photos": "--photos"}
 
 

@@ -131,7 +131,8 @@ def localizer_of(args: argparse.Namespace, confidence: bool | None = None):
     # the options left unset keep LocalizeConfig's defaults: it is their one owner
     given = {"shortlist": args.shortlist, "calibration": args.calibration,
              "precision": getattr(args, "precision", None),
-             "dense_candidates": getattr(args, "dense_candidates", None)}
+             "dense_candidates": getattr(args, "dense_candidates", None),
+             "dense_refine": getattr(args, "dense_refine", None)}
     default = LocalizeConfig()
     config = replace(default, **{k: v for k, v in given.items() if v is not None},
                      match=(replace(default.match, ratio=args.ratio) if args.ratio is not None
@@ -186,6 +187,12 @@ def add_localize_options(p) -> None:
                    help="verify the first N shortlisted views with dense grid matches, the "
                         "others with rootSIFT (default: all 30, chosen on real night and "
                         "viewpoint-change frames, docs/localize.md; 0: rootSIFT only)")
+    from perloc.localize.config import LocalizeConfig
+
+    p.add_argument("--dense-refine", type=int, metavar="N",
+                   help="match the dense candidates with a quarter of the photo's grid first, "
+                        "then only the N most matched with all of it (default "
+                        f"{LocalizeConfig().dense_refine}; 0: every one with all of it)")
     p.add_argument("--dataset", help="the dataset with the features and depth (default: the "
                                      "model's own)")
     p.add_argument("--workers", type=int, default=0,

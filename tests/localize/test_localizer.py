@@ -171,6 +171,7 @@ def test_json_output_and_one_line_errors(model, queries, city_dataset, tmp_path,
     fails(["localize", str(model), str(tmp_path / "none.jpg")], "no such file")
     fails(["localize", str(model), rows[0]["path"], "--shortlist", "0"], "--shortlist 0")
     fails(["localize", str(model), rows[0]["path"], "--precision", "2"], "--precision 2")
+    fails(["localize", str(model), rows[0]["path"], "--dense-refine", "-1"], "--dense-refine -1")
     # a blank photo has no features: unknown, with the reason
     blank = tmp_path / "blank.png"
     cv2.imwrite(str(blank), np.full((480, 640, 3), 128, np.uint8))
@@ -203,6 +204,8 @@ def test_settings_are_checked(model, tmp_path):
     for bad, name in ((dict(shortlist=0), "shortlist"), (dict(precision=1.5), "precision"),
                       (dict(dense_candidates=-1), "dense_candidates"),
                       (dict(dense_sure_inliers=-1), "dense_sure_inliers"),
+                      (dict(dense_refine=-1), "dense_refine"),
+                      (dict(dense_refine=5, dense_sure_inliers=60), "set one of them"),
                       (dict(place_radius=0.0), "place_radius"),
                       (dict(correct_radius=-2.0), "correct_radius")):
         with pytest.raises(Exception, match=name):
