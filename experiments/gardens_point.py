@@ -137,14 +137,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("source", type=Path, help="gardens_point_walking/ (day_right, ...)")
     ap.add_argument("-o", "--output", type=Path, required=True)
-    ap.add_argument("--settings", default="",
-                    help="run only the settings whose names contain this text")
+    ap.add_argument("--settings", nargs="*", default=[],
+                    help="run only the settings whose names contain one of these texts")
     args = ap.parse_args(argv)
     model = prepare(args.source, args.output)
     base = Localizer(model, LocalizeConfig())
+    # every view's dense grid in memory first (the localizers share them), so that every
+    # setting's times are warm, not only the ones after the first
+    for name in base.model.database.names:
+        base.verifier.view_dense(base.config, name)
     results = {}
     for name, changes in SETTINGS.items():
-        if args.settings not in name:
+        if args.settings and not any(text in name for text in args.settings):
             continue
         loc = base.with_config(**changes)
         for split, (folder, frames, role) in SPLITS.items():
