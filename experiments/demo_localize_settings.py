@@ -66,6 +66,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("settings", nargs="+", help="'default' or KEY=VALUE[,KEY=VALUE]")
     ap.add_argument("-o", "--output", type=Path, required=True)
     args = ap.parse_args(argv)
+    # the commit at the start: the code that runs, whatever lands while it runs
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True, cwd=Path(__file__).parent).stdout.strip()
     conditions = np.array([r.get("condition", "") for r in
                            read_query_table(args.demo / "city" / "queries.csv")])
     results, rights = {}, {}
@@ -74,8 +77,6 @@ def main(argv: list[str] | None = None) -> int:
         results[setting] = run_setting(args.demo, setting, args.output / setting.replace(
             ",", "_").replace("=", "-"))
         rights[setting] = np.array(results[setting]["summary"]["first_rank_after"]) == 1
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True, cwd=Path(__file__).parent).stdout.strip()
     command = "python experiments/demo_localize_settings.py " + " ".join(argv or sys.argv[1:])
     names = sorted(set(conditions))
     lines = [f"The demo city's localization by setting, each with its map fitted on the "
@@ -93,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
             c = compare(right, rights[first])
             vs = (f"{100 * c.difference:+.1f} [{100 * c.low:+.1f}, {100 * c.high:+.1f}], "
                   f"{c.test.p_value:.3f}")
-        lines.append(f"| {setting} | {100 * s['recall_before']['1']:.1f} | "
+        lines.append(f"| {setting} | {100 * s['recall_before'][1]:.1f} | "
                      f"{100 * right.mean():.1f} | {by} | {100 * s['answered']['share']:.1f}% | "
                      f"{100 * s['answered']['precision']:.1f}% | {s['ece']:.3f} | "
                      f"{100 * s['unknown_places']['answered_unknown']:.1f}% | "

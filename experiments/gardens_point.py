@@ -39,10 +39,11 @@ from perloc.localize.verification import Query
 SETTINGS = {
     "rootSIFT verification of 50 views (the old default)": dict(shortlist=50,
                                                                  dense_candidates=0),
-    "dense verification of 30 views, all verified (the default)": {},
+    "dense verification of 30 views, all verified": dict(dense_refine=0),
     "dense verification of 30 views, past a view of 60 inliers only its place's":
-        dict(dense_sure_inliers=60),
-    **{f"dense verification of 30 views on a quarter grid, the best {n} on all of it":
+        dict(dense_sure_inliers=60, dense_refine=0),
+    **{f"dense verification of 30 views on a quarter grid, the best {n} on all of it"
+       + (" (the default)" if n == LocalizeConfig().dense_refine else ""):
        dict(dense_refine=n) for n in (3, 5, 8)},
 }
 SPLITS = {  # name -> (folder, frames, role)
@@ -140,6 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--settings", nargs="*", default=[],
                     help="run only the settings whose names contain one of these texts")
     args = ap.parse_args(argv)
+    # the commit at the start: the code that runs, whatever lands while it runs
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True, cwd=Path(__file__).parent).stdout.strip()
     model = prepare(args.source, args.output)
     base = Localizer(model, LocalizeConfig())
     # every view's dense grid in memory first (the localizers share them), so that every
@@ -157,8 +161,6 @@ def main(argv: list[str] | None = None) -> int:
                                             **run(loc, args.source / folder, frames)}
     shares = {} if args.settings else {split: inlier_shares(base, args.source / folder, frames)
               for split, (folder, frames, _) in SPLITS.items()}
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True, cwd=Path(__file__).parent).stdout.strip()
     command = "python experiments/gardens_point.py " + " ".join(argv or sys.argv[1:])
     lines = [f"Gardens Point Walking, day_right database (200 frames), right within 2 "
              f"frames; `{command}`, commit {commit}, {time.strftime('%Y-%m-%d')}", "",
@@ -169,11 +171,12 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {r['setting']} | {r['split']} | {r['role']} | {r['photos']} | "
                      f"{r['raw_recall1']:.1f} | {r['recall1']:.1f} [{lo:.1f}, {hi:.1f}] | "
                      f"{r['median_seconds']:.2f} |")
-    lines += ["", "Inlier shares (F-matrix inliers over matches, median) and the share of "
-              "pairs verified (at least the pose's minimum of inliers): the right pair "
-              "against 5 pairs more than 10 frames away, per photo", "",
-              "| frames | matches | pair | pairs | median matches | median inlier share | "
-              "verified |", "|---|---|---|---|---|---|---|"]
+    if shares:
+        lines += ["", "Inlier shares (F-matrix inliers over matches, median) and the share of "
+                  "pairs verified (at least the pose's minimum of inliers): the right pair "
+                  "against 5 pairs more than 10 frames away, per photo", "",
+                  "| frames | matches | pair | pairs | median matches | median inlier share "
+                  "| verified |", "|---|---|---|---|---|---|---|"]
     for split, table in shares.items():
         for key, r in table.items():
             kind, label = key.split()
