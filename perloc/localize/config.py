@@ -72,8 +72,10 @@ class LocalizeConfig:
     # a coarse pass first (0: none): each dense candidate matched with a quarter of the
     # photo's grid (every other point along each axis, a quarter of the time), then only
     # the ``dense_refine`` with the most matches matched with the whole grid; the others
-    # keep their coarse verification
-    dense_refine: int = 0
+    # keep their coarse verification. 3, chosen on Gardens Point's tuning frames (night
+    # 000-049, day_left) among 3, 5 and 8: no answer lost there, the verification in 0.56x
+    # the time; the synthetic demo city within its noise (docs/localize.md)
+    dense_refine: int = 3
     dense: DenseConfig = DenseConfig(sizes=(8,), step=8)
     # the views' dense descriptors kept in memory (float16) after their first use: a
     # view shortlisted again (the next photo of the same street) costs no second grid

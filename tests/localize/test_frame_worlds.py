@@ -118,7 +118,7 @@ def test_the_cached_dense_grid_finds_the_same_best_views(walk, monkeypatch):
 def test_a_sure_dense_view_ends_the_verification(walk):
     model, photos = walk
     day = str(Path(photos[0]).parents[1] / "day_left" / "Image030.jpg")  # a viewpoint shift
-    full = Localizer(model, LocalizeConfig(dense_sure_inliers=0))
+    full = Localizer(model, LocalizeConfig(dense_sure_inliers=0, dense_refine=0))
     stopped = full.with_config(dense_sure_inliers=60)
     fewer = 0
     for photo in (day, *photos):
@@ -136,8 +136,9 @@ def test_a_sure_dense_view_ends_the_verification(walk):
 
 def test_a_coarse_pass_matches_few_views_with_the_whole_grid(walk, monkeypatch):
     model, photos = walk
-    full = Localizer(model, LocalizeConfig())
-    coarse = full.with_config(dense_refine=5)
+    full = Localizer(model, LocalizeConfig(dense_refine=0))
+    coarse = full.with_config(dense_refine=LocalizeConfig().dense_refine)  # the default
+    refine = coarse.config.dense_refine
     grids = []  # (view, points of the photo's grid) of each dense match made
     made = verification.Verifier.dense_matches
     monkeypatch.setattr(verification.Verifier, "dense_matches", lambda self, cfg, name, grid:
@@ -151,9 +152,9 @@ def test_a_coarse_pass_matches_few_views_with_the_whole_grid(walk, monkeypatch):
         assert [n for _, n in grids] == [whole] * full.config.dense_candidates
         grids.clear()
         b = coarse.localize(image, photo)
-        # every dense candidate on a quarter of the grid, then the 5 most matched on all of it
+        # every dense candidate on a quarter of the grid, then the most matched on all of it
         refined = {name for name, n in grids if n == whole}
-        assert len(refined) == 5 and len(grids) == full.config.dense_candidates + 5
+        assert len(refined) == refine and len(grids) == full.config.dense_candidates + refine
         assert all(abs(n - whole / 4) < whole / 8 for _, n in grids if n != whole)
         assert b.shortlist == a.shortlist
         # a refined view is verified as without the coarse pass
