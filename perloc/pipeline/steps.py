@@ -47,6 +47,9 @@ def checked(out: Path, inputs: dict) -> dict | None:
 
 
 def folder_size(path: Path) -> int:
+    """Bytes of a folder's files, or of one file."""
+    if path.is_file():
+        return path.stat().st_size
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.exists() else 0
 
 

@@ -112,6 +112,8 @@ def test_a_sequence_builds_into_a_model_that_places_its_held_out_frames(walk, bu
     assert scale["sources"]["negative_radius"].startswith("10 spacings")
     assert record["positions"] == {"source": "sequence", "images": FRAMES - len(HELD_OUT)}
     assert record["encoding"] == "densevlad4096"
+    sizes = record["sizes"]  # the features and the dense grids are files, not folders
+    assert 0 < sizes["features"] < sizes["dataset"] and 0 < sizes["dense_grids"] < sizes["dataset"]
     check = record["check"]
     assert check["photos"] == 10 and check["units"] == "frames" and 0 <= check["ece"] <= 1
     assert "right within 2 frames" in printed and f"perloc serve {out / record['model']}" \
