@@ -75,13 +75,14 @@ def prepare(source: Path, out: Path) -> Path:
 
 
 def run(loc: Localizer, folder: Path, frames) -> dict:
-    raw, right, seconds = [], [], []
+    raw, right, seconds, verifying = [], [], [], []
     for frame in frames:
         photo = folder / f"Image{frame:03d}.jpg"
         image = cv2.imread(str(photo))
         t = time.perf_counter()
         answer = loc.localize(image, str(photo))
         seconds.append(time.perf_counter() - t)
+        verifying.append(answer.timings.get("verification", 0.0))
         raw.append(bool(answer.shortlist) and
                    abs(loc.positions[answer.shortlist[0], 0] - frame) <= 2)
         right.append(answer.east is not None and abs(answer.east - frame) <= 2)
@@ -89,7 +90,9 @@ def run(loc: Localizer, folder: Path, frames) -> dict:
     return {"photos": len(frames), "raw_recall1": 100 * raw.mean(),
             "recall1": 100 * right.mean(),
             "recall1_ci": [100 * v for v in bootstrap_interval(np.mean, right)],
-            "median_seconds": float(np.median(seconds)), "right": right.astype(int).tolist()}
+            "median_seconds": float(np.median(seconds)),
+            "median_verification_seconds": float(np.median(verifying)),
+            "right": right.astype(int).tolist()}
 
 
 def inlier_shares(loc: Localizer, folder: Path, frames, wrong: int = 5, seed: int = 0) -> dict:
@@ -165,12 +168,13 @@ def main(argv: list[str] | None = None) -> int:
     lines = [f"Gardens Point Walking, day_right database (200 frames), right within 2 "
              f"frames; `{command}`, commit {commit}, {time.strftime('%Y-%m-%d')}", "",
              "| verification | frames | role | photos | raw DenseVLAD r@1 | localize r@1 "
-             "[95% CI] | median s a photo |", "|---|---|---|---|---|---|---|"]
+             "[95% CI] | median s a photo | of which verification |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in results.values():
         lo, hi = r["recall1_ci"]
         lines.append(f"| {r['setting']} | {r['split']} | {r['role']} | {r['photos']} | "
                      f"{r['raw_recall1']:.1f} | {r['recall1']:.1f} [{lo:.1f}, {hi:.1f}] | "
-                     f"{r['median_seconds']:.2f} |")
+                     f"{r['median_seconds']:.2f} | {r['median_verification_seconds']:.2f} |")
     if shares:
         lines += ["", "Inlier shares (F-matrix inliers over matches, median) and the share of "
                   "pairs verified (at least the pose's minimum of inliers): the right pair "
