@@ -195,7 +195,8 @@ def main() -> None:
         t = time.perf_counter()
         folder = out / f"self_tuning_{n}"
         table = make_tuning_photos(loc.dataset, folder,
-                                   SelfTuningConfig(photos=n, seed=args.seed), progress=True)
+                                   SelfTuningConfig(photos=n, seed=args.seed), progress=True,
+                                   n_workers=args.workers)
         recipe = json.loads((folder / RECIPE_FILE).read_text())
         maps[f"self: {n} photos cut from the dataset"] = (
             fit_confidence(loc, table, n_workers=args.workers, progress=True, save=False,

@@ -60,11 +60,13 @@ def _localize_chunk(model: str, dataset: str | None, confidence_json: str | None
     key = (model, dataset, confidence_json, config_json, correspondences)
     loc = _WORKER_LOCALIZERS.get(key)
     if loc is None:  # one per worker process, reused by its later chunks
+        # the earlier one (another step's map) goes first: its dense-grid cache would
+        # otherwise stay beside the new one's while that fills
+        _WORKER_LOCALIZERS.clear()
         confidence = (ConfidenceMap.from_json(json.loads(confidence_json))
                       if confidence_json else False)  # False: none, not the folder's
         loc = Localizer(model, _config_from_json(config_json), dataset,
                         confidence).with_correspondences(correspondences)
-        _WORKER_LOCALIZERS.clear()
         _WORKER_LOCALIZERS[key] = loc
     return [_one(loc, p, ex, prior) for p, ex, prior in
             zip(paths, exclusions or [()] * len(paths), near or [None] * len(paths), strict=True)]
@@ -327,7 +329,7 @@ def fit_self_confidence(localizer: Localizer,
     folder = localizer.model.folder
     with writing(folder, "perloc fit-confidence"):
         out = folder / SELF_TUNING
-        table = make_tuning_photos(localizer.dataset, out, config, progress)
+        table = make_tuning_photos(localizer.dataset, out, config, progress, runner, n_workers)
         recipe = json.loads((out / RECIPE_FILE).read_text())
         current = (None if overwrite else
                    current_confidence_map(folder / CONFIDENCE_FILE, localizer, table, recipe,

@@ -33,7 +33,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from perloc.collect.cutouts import CutoutPlan, View
 from perloc.collect.depth import DepthModel
@@ -44,6 +43,7 @@ from perloc.geo.naming import from_utm
 from perloc.geo.prior import Prior, exif_radius
 from perloc.io import atomic_write_csv, atomic_write_json, write_image
 from perloc.layout import PANORAMAS_TABLE
+from perloc.parallel import Runner, local_runner
 from perloc.photo.camera import PhoneCamera, expose, linear_to_srgb, srgb_to_linear
 
 TUNING_TABLE = "tuning.csv"
@@ -295,10 +295,13 @@ def tuning_folder(out: Path, recipe: dict, photos: int) -> bool:
 
 def make_tuning_photos(dataset: str | Path, out: str | Path,
                        config: SelfTuningConfig = SelfTuningConfig(),
-                       progress: bool = False) -> Path:
+                       progress: bool = False, runner: Runner | None = None,
+                       n_workers: int | None = 0) -> Path:
     """Cut ``config.photos`` tuning photos from ``dataset``'s panoramas into ``out`` (its
     ``photos/`` and ``tuning.csv``: file, lat, lng, pano_id, ...); return the CSV. Photos
-    already there for the same recipe are kept; another recipe starts the folder afresh."""
+    already there for the same recipe are kept; another recipe starts the folder afresh.
+    The panoramas are cut on a Dask cluster unless ``n_workers=0``: each photo is seeded by
+    its index, so the bytes are the same in any process."""
     config = config.validate()
     dataset, out = Path(dataset), Path(out)
     panos = _panoramas(dataset)
@@ -307,41 +310,67 @@ def make_tuning_photos(dataset: str | Path, out: str | Path,
     table = out / TUNING_TABLE
     if tuning_folder(out, recipe, config.photos):
         return table
-    plans = [_plan(i, panos, config) for i in range(config.photos)]
-    rows = []
     by_pano: dict[str, list[_Plan]] = {}
-    for p in plans:
+    for i in range(config.photos):
+        p = _plan(i, panos, config)
         by_pano.setdefault(p.pano["pano_id"], []).append(p)
-    with tqdm(total=len(plans), desc="tuning photos", unit="photo", disable=not progress) as bar:
-        for pano_id, group in sorted(by_pano.items()):
-            panorama = None
-            pano = group[0].pano
-            heading = float(pano["heading"])
-            caster = _caster(dataset, pano) if config.offset != (0.0, 0.0) else None
-            utm = (float(pano["utm_east"]), float(pano["utm_north"]), int(pano["utm_zone"]),
-                   pano["utm_letter"] < "N")
-            for p in group:
-                name = f"photos/tuning_{p.index:05d}.jpg"
-                offset = _free_offset(caster, heading, p.offset)
-                if not (out / name).is_file():
-                    if panorama is None:
-                        panorama = cv2.imread(str(dataset / pano["image"]), cv2.IMREAD_COLOR)
-                        if panorama is None:
-                            raise SelfTuningError(f"{dataset / pano['image']}: not a readable "
-                                                  "panorama image")
-                    write_image(out / name, _photo(panorama, caster, offset, p, config),
-                                config.jpeg_quality)
-                v = p.view
-                lat, lng = ((float(pano["lat"]), float(pano["lng"])) if offset == (0.0, 0.0) else
-                            from_utm(utm[0] + offset[0], utm[1] + offset[1], utm[2], utm[3]))
-                rows.append({"file": name, "lat": f"{lat:.8f}", "lng": f"{lng:.8f}",
-                             "pano_id": pano_id, "offset_east": f"{offset[0]:.2f}",
-                             "offset_north": f"{offset[1]:.2f}", "condition": p.condition,
-                             "yaw": f"{v.yaw:.2f}",
-                             "pitch": f"{v.pitch:.2f}", "roll": f"{v.roll:.2f}",
-                             "fov": f"{v.fov:.2f}", "width": v.width, "height": v.height,
-                             "occluded": int(p.occluder is not None),
-                             "left_out": f"{p.left_out:g}", "_i": p.index})
-                bar.update()
-    rows.sort(key=lambda r: r.pop("_i"))
+    # a panorama's photos stay together (it is decoded once); chunks of a few photos
+    chunks: list[list[list[_Plan]]] = [[]]
+    for _, group in sorted(by_pano.items()):
+        if sum(map(len, chunks[-1])) >= _PHOTOS_PER_CHUNK:
+            chunks.append([])
+        chunks[-1].append(group)
+    runner, own = local_runner(runner, None, n_workers)
+    try:
+        parts = runner.map(_cut_chunk, [(str(dataset), str(out), c, config) for c in chunks],
+                           desc="tuning photos", progress=progress)
+    finally:
+        if own:
+            runner.close()
+    rows = sorted((r for part in parts for r in part), key=lambda r: r.pop("_i"))
     return atomic_write_csv(table, rows, PHOTO_FIELDS)
+
+
+_PHOTOS_PER_CHUNK = 8
+
+
+def _cut_chunk(dataset: str, out: str, groups: list[list[_Plan]],
+               config: SelfTuningConfig) -> list[dict]:
+    """The photos of a few panoramas' plans written into ``out`` (those not there yet), and
+    their table rows."""
+    dataset_dir, out_dir = Path(dataset), Path(out)
+    return [row for group in groups for row in _cut_panorama(dataset_dir, out_dir, group, config)]
+
+
+def _cut_panorama(dataset: Path, out: Path, group: list[_Plan],
+                  config: SelfTuningConfig) -> list[dict]:
+    rows = []
+    panorama = None
+    pano = group[0].pano
+    heading = float(pano["heading"])
+    caster = _caster(dataset, pano) if config.offset != (0.0, 0.0) else None
+    utm = (float(pano["utm_east"]), float(pano["utm_north"]), int(pano["utm_zone"]),
+           pano["utm_letter"] < "N")
+    for p in group:
+        name = f"photos/tuning_{p.index:05d}.jpg"
+        offset = _free_offset(caster, heading, p.offset)
+        if not (out / name).is_file():
+            if panorama is None:
+                panorama = cv2.imread(str(dataset / pano["image"]), cv2.IMREAD_COLOR)
+                if panorama is None:
+                    raise SelfTuningError(f"{dataset / pano['image']}: not a readable "
+                                          "panorama image")
+            write_image(out / name, _photo(panorama, caster, offset, p, config),
+                        config.jpeg_quality)
+        v = p.view
+        lat, lng = ((float(pano["lat"]), float(pano["lng"])) if offset == (0.0, 0.0) else
+                    from_utm(utm[0] + offset[0], utm[1] + offset[1], utm[2], utm[3]))
+        rows.append({"file": name, "lat": f"{lat:.8f}", "lng": f"{lng:.8f}",
+                     "pano_id": pano["pano_id"], "offset_east": f"{offset[0]:.2f}",
+                     "offset_north": f"{offset[1]:.2f}", "condition": p.condition,
+                     "yaw": f"{v.yaw:.2f}",
+                     "pitch": f"{v.pitch:.2f}", "roll": f"{v.roll:.2f}",
+                     "fov": f"{v.fov:.2f}", "width": v.width, "height": v.height,
+                     "occluded": int(p.occluder is not None),
+                     "left_out": f"{p.left_out:g}", "_i": p.index})
+    return rows

@@ -80,7 +80,7 @@ class BuildConfig:
     settings: str | Path = DEFAULT_SETTINGS  # frozen settings (perloc benchmark's file)
     negative_radius: float | None = None  # metres; default: the settings' (40 m)
     sample_images: int = SAMPLE_IMAGES  # the encoders' sample (perloc.features.encode)
-    tuning_photos: int = 600
+    tuning_photos: int = SelfTuningConfig.photos  # the confidence map's photos
     check_photos: int = 100
     seed: int = 0
     workers: int | None = None
@@ -123,7 +123,8 @@ def check_step(localizer, dataset: Path, out: Path, config: BuildConfig,
     from perloc.evaluate.answers import expected_calibration_error
 
     table = make_tuning_photos(dataset, out, SelfTuningConfig(photos=config.check_photos,
-                                                              seed=config.seed + 1), progress)
+                                                              seed=config.seed + 1), progress,
+                               n_workers=config.workers)
     inputs = {"photos": file_digest(table), "model": localizer.model_checksum,
               "confidence": localizer.confidence.to_json()}
     done = checked(out, inputs)

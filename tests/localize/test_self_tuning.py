@@ -41,11 +41,12 @@ def model(fv128_source):
 
 def test_tuning_photos_are_deterministic_and_kept(city_dataset, tmp_path):
     a = make_tuning_photos(city_dataset, tmp_path / "a", FEW)
-    b = make_tuning_photos(city_dataset, tmp_path / "b", FEW)
+    # cut on two Dask workers: the same table and the same bytes
+    b = make_tuning_photos(city_dataset, tmp_path / "b", FEW, n_workers=2)
     assert a.read_text() == b.read_text()
     rows = list(csv.DictReader(open(a)))
     assert len(rows) == FEW.photos
-    for r in rows[:5]:
+    for r in rows:
         pa = (tmp_path / "a" / r["file"]).read_bytes()
         assert pa == (tmp_path / "b" / r["file"]).read_bytes()
         image = cv2.imread(str(tmp_path / "a" / r["file"]))
@@ -70,6 +71,7 @@ def test_tuning_photos_are_deterministic_and_kept(city_dataset, tmp_path):
     assert moved > FEW.photos // 2
     # a rerun keeps the photos on disk (their times do not change)
     first = tmp_path / "a" / rows[0]["file"]
+    pa = first.read_bytes()
     stamp = first.stat().st_mtime_ns
     (tmp_path / "a" / "tuning.csv").unlink()
     make_tuning_photos(city_dataset, tmp_path / "a", FEW)
