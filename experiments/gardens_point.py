@@ -45,6 +45,8 @@ SETTINGS = {
     **{f"dense verification of 30 views on a quarter grid, the best {n} on all of it"
        + (" (the default)" if n == LocalizeConfig().dense_refine else ""):
        dict(dense_refine=n) for n in (3, 5, 8)},
+    **{f"dense verification of 30 views on quarter grids of photo and view, the best {n} on "
+       "all of them": dict(dense_refine=n, dense_coarse_views=True) for n in (3, 5, 8)},
 }
 SPLITS = {  # name -> (folder, frames, role)
     "night 000-049": ("night_right", range(0, 50), "tuning"),
@@ -143,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-o", "--output", type=Path, required=True)
     ap.add_argument("--settings", nargs="*", default=[],
                     help="run only the settings whose names contain one of these texts")
+    ap.add_argument("--roles", nargs="*", default=["tuning", "reported"],
+                    help="run only the frames of these roles (tuning, reported)")
     args = ap.parse_args(argv)
     # the commit at the start: the code that runs, whatever lands while it runs
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
@@ -159,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
             continue
         loc = base.with_config(**changes)
         for split, (folder, frames, role) in SPLITS.items():
+            if role not in args.roles:
+                continue
             print(f"{name}: {split}", file=sys.stderr, flush=True)
             results[f"{name} | {split}"] = {"setting": name, "split": split, "role": role,
                                             **run(loc, args.source / folder, frames)}

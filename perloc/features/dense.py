@@ -246,10 +246,12 @@ def dense_sift(image: np.ndarray, config: DenseConfig | None = None
 def subsample_grid(keypoints: np.ndarray, descriptors: np.ndarray, every: int = 2
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Every ``every``-th point of a :func:`dense_sift` grid along each axis, size by size
-    (``every`` = 2: a quarter of the points, a grid of twice the step)."""
+    (``every`` = 2: a quarter of the points, a grid of twice the step). Keypoints of two
+    columns (pixels only) are one grid: the sizes share their centres."""
     keep = np.zeros(len(keypoints), bool)
-    for size in np.unique(keypoints[:, 2]):
-        part = np.flatnonzero(keypoints[:, 2] == size)
+    sizes = keypoints[:, 2] if keypoints.shape[1] > 2 else np.zeros(len(keypoints))
+    for size in np.unique(sizes):
+        part = np.flatnonzero(sizes == size)
         ok = np.ones(len(part), bool)
         for axis in (0, 1):
             v = keypoints[part, axis].astype(np.float64)

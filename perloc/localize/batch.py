@@ -82,7 +82,8 @@ def _config_to_json(config: LocalizeConfig) -> str:
 EVIDENCE_SETTINGS = ("shortlist", "calibration", "query_features", "database_features",
                      "match", "verification", "verify_error", "pose", "place_radius",
                      "pooled_views", "places", "dense_candidates", "dense_with_sparse",
-                     "dense_sure_inliers", "dense_refine", "dense", "correct_radius")
+                     "dense_sure_inliers", "dense_refine", "dense_coarse_views", "dense",
+                     "correct_radius")
 
 
 def settings_unlike_map(localizer: Localizer) -> list[str]:

@@ -76,6 +76,8 @@ class LocalizeConfig:
     # 000-049, day_left) among 3, 5 and 8: no answer lost there, the verification in 0.56x
     # the time; the synthetic demo city within its noise (docs/localize.md)
     dense_refine: int = 3
+    # the coarse pass takes a quarter of each view's grid too (a sixteenth of the pairs)
+    dense_coarse_views: bool = False
     dense: DenseConfig = DenseConfig(sizes=(8,), step=8)
     # the views' dense descriptors kept in memory (float16) after their first use: a
     # view shortlisted again (the next photo of the same street) costs no second grid
@@ -103,6 +105,9 @@ class LocalizeConfig:
         if self.dense_refine < 0:
             raise ConfigError("dense_refine", self.dense_refine, "must be 0 (no coarse pass) "
                               "or more")
+        if self.dense_coarse_views and not self.dense_refine:
+            raise ConfigError("dense_coarse_views", self.dense_coarse_views, "needs the "
+                              "coarse pass (dense_refine > 0)")
         if self.dense_refine and self.dense_sure_inliers:
             raise ConfigError("dense_refine", self.dense_refine, "and dense_sure_inliers both "
                               "cut the whole-grid matches: set one of them")

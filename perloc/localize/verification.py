@@ -92,15 +92,19 @@ class Verifier:
         return float(position[0]), float(position[1]), 0.0
 
     def verify(self, cfg: LocalizeConfig, index: int, rank: int, score: float, name: str,
-               query: Query, given: Correspondences | None = None) -> Candidate:
-        """The view's matches with the photo and which of them its geometry keeps."""
+               query: Query, given: Correspondences | None = None,
+               coarse: bool = False) -> Candidate:
+        """The view's matches with the photo and which of them its geometry keeps
+        (``coarse``: the coarse pass, on a quarter of the view's grid where
+        ``cfg.dense_coarse_views``)."""
         dense = query.dense is not None and rank <= cfg.dense_candidates
+        coarse_view = coarse and cfg.dense_coarse_views
         if dense and not cfg.dense_with_sparse:
-            query_xy, database_xy = self.dense_matches(cfg, name, query.dense)
+            query_xy, database_xy = self.dense_matches(cfg, name, query.dense, coarse_view)
         else:
             query_xy, database_xy = self.sparse_matches(cfg, name, query, given)
             if dense:
-                dq, dd = self.dense_matches(cfg, name, query.dense)
+                dq, dd = self.dense_matches(cfg, name, query.dense, coarse_view)
                 query_xy = np.concatenate([query_xy, dq])
                 database_xy = np.concatenate([database_xy, dd])
         query_xy = np.asarray(query_xy, np.float32)
@@ -144,7 +148,8 @@ class Verifier:
             if sure is not None and np.hypot(*(positions[j] - sure)) > cfg.place_radius:
                 cands.append(Candidate.unverified(j, r + 1, s, names[j]))
                 continue
-            cands.append(self.verify(cfg, j, r + 1, s, names[j], coarse, given))
+            cands.append(self.verify(cfg, j, r + 1, s, names[j], coarse, given,
+                                     coarse is not query))
             if (sure is None and cfg.dense_sure_inliers > 0 and query.dense is not None and
                     r + 1 <= cfg.dense_candidates and
                     cands[-1].n_inliers >= cfg.dense_sure_inliers):
@@ -175,10 +180,13 @@ class Verifier:
         return query.xy[pairs[:, 0]], kps[pairs[:, 1], :2]
 
     def dense_matches(self, cfg: LocalizeConfig, name: str,
-                      dense_query: tuple[np.ndarray, np.ndarray]
+                      dense_query: tuple[np.ndarray, np.ndarray], coarse_view: bool = False
                       ) -> tuple[np.ndarray, np.ndarray]:
-        """Query and database pixels of the dense grid matches with view ``name``."""
+        """Query and database pixels of the dense grid matches with view ``name`` (with
+        ``coarse_view``, a quarter of the view's grid)."""
         xy, desc = self.view_dense(cfg, name)
+        if coarse_view:
+            xy, desc = subsample_grid(xy, desc)
         pairs = match_descriptors(dense_query[1], desc, cfg.match)
         return dense_query[0][pairs[:, 0], :2], xy[pairs[:, 1]]
 

@@ -104,6 +104,9 @@ def test_every_other_grid_point_is_the_grid_of_twice_the_step():
     kept = subsample_grid(*fine)
     assert np.array_equal(kept[0], coarse[0]) and np.allclose(kept[1], coarse[1], atol=1e-6)
     assert abs(len(kept[0]) / len(fine[0]) - 0.25) < 0.02
+    # the pixels alone (a view's grid as the verification keeps it): the same points
+    pixels = subsample_grid(np.ascontiguousarray(fine[0][:, :2]), fine[1])
+    assert np.array_equal(pixels[0], coarse[0][:, :2]) and np.array_equal(pixels[1], kept[1])
     # low-contrast points dropped: what stays is a subset of the same lattice
     some = dense_sift(image, DenseConfig(sizes=(8,), step=4, max_side=320))
     part = subsample_grid(*some)

@@ -141,8 +141,9 @@ def test_a_coarse_pass_matches_few_views_with_the_whole_grid(walk, monkeypatch):
     refine = coarse.config.dense_refine
     grids = []  # (view, points of the photo's grid) of each dense match made
     made = verification.Verifier.dense_matches
-    monkeypatch.setattr(verification.Verifier, "dense_matches", lambda self, cfg, name, grid:
-                        grids.append((name, len(grid[0]))) or made(self, cfg, name, grid))
+    monkeypatch.setattr(verification.Verifier, "dense_matches",
+                        lambda self, cfg, name, grid, *rest: grids.append((name, len(grid[0])))
+                        or made(self, cfg, name, grid, *rest))
     same = 0
     for photo in photos:
         image = cv2.imread(photo)

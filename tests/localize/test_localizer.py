@@ -206,6 +206,7 @@ def test_settings_are_checked(model, tmp_path):
                       (dict(dense_sure_inliers=-1), "dense_sure_inliers"),
                       (dict(dense_refine=-1), "dense_refine"),
                       (dict(dense_refine=5, dense_sure_inliers=60), "set one of them"),
+                      (dict(dense_refine=0, dense_coarse_views=True), "needs the coarse pass"),
                       (dict(place_radius=0.0), "place_radius"),
                       (dict(correct_radius=-2.0), "correct_radius")):
         with pytest.raises(Exception, match=name):
