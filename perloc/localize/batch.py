@@ -282,16 +282,20 @@ def fit_confidence(localizer: Localizer, queries_csv: str | Path, runner: Runner
     rows = read_query_table(queries_csv)
     plain = localizer.with_confidence(False)
     exclusions = panorama_exclusions(localizer, rows)
-    answers = localize_photos(plain, [r["path"] for r in rows], runner, n_workers=n_workers,
-                              progress=progress, confidence=None, exclusions=exclusions)
-    if priors is not None:
-        drawn = priors.draw(rows)
-        picked = [i for i, _ in drawn]
-        answers += localize_photos(plain, [rows[i]["path"] for i in picked], runner,
-                                   n_workers=n_workers, progress=progress, confidence=None,
-                                   exclusions=[exclusions[i] for i in picked] if exclusions
-                                   else None, near=[p for _, p in drawn])
-        rows = rows + [rows[i] for i in picked]
+    drawn = dict(priors.draw(rows)) if priors is not None else {}
+    # a photo with a prior right after its own first run: the worker's memo then has its
+    # features and most of its matches (perloc.localize.verification.PhotoMemo)
+    order: list[tuple[int, Prior | None]] = []
+    for i in range(len(rows)):
+        order += [(i, None), (i, drawn[i])] if i in drawn else [(i, None)]
+    made = localize_photos(plain, [rows[i]["path"] for i, _ in order], runner,
+                           n_workers=n_workers, progress=progress, confidence=None,
+                           exclusions=[exclusions[i] for i, _ in order] if exclusions else None,
+                           near=[p for _, p in order])
+    # the answers without a prior in the rows' order, then those with one
+    answers = ([a for (_, p), a in zip(order, made, strict=True) if p is None] +
+               [a for (_, p), a in zip(order, made, strict=True) if p is not None])
+    rows = rows + [rows[i] for i in sorted(drawn)]
     errors = position_errors(answers, rows)
     right = errors <= localizer.config.correct_radius
     X = np.array([evidence_vector(a.evidence) for a in answers])  # noqa: N806

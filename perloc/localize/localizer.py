@@ -50,7 +50,7 @@ from perloc.localize.places import (
     position_sigma,
     shortlist_spread,
 )
-from perloc.localize.verification import Candidate, Query, Verifier
+from perloc.localize.verification import Candidate, PhotoMemo, Query, Verifier
 
 # an answer's error radius is a scale times its position's sigma: the scale fitted with the
 # confidence map (90% of right tuning answers within it), or without a map the radius of a
@@ -93,6 +93,7 @@ class Localizer:
         except GeometryError:
             self.geometry = None  # a folder of images: positions from names, no depth
         self.verifier = Verifier(root, self.features, self.geometry)
+        self._memo = PhotoMemo()
         self.has_depth = self.verifier.has_depth
         self.latlng = self.model.latlng(np.arange(len(db)))
         self.positions = np.asarray(db.positions, np.float64)
@@ -126,6 +127,7 @@ class Localizer:
         """The same loaded model with other settings (``precision``, ``shortlist``...)."""
         other = copy.copy(self)  # the loaded model, features, depth and dense grids shared
         other.config = replace(self.config, **changes).validate().in_world(self.scale)
+        other._memo = PhotoMemo()  # other settings, other features and matches
         other._set_confidence(self.confidence)
         return other
 
@@ -144,7 +146,7 @@ class Localizer:
         The confidence map stays the one it has: its ``fitted_on["matches"]`` says which
         matches it was fitted on (absent: perloc's own)."""
         other = copy.copy(self)
-        other.correspondences = correspondences
+        other.correspondences, other._memo = correspondences, PhotoMemo()
         return other
 
     def localize(self, image: np.ndarray, photo: str = "photo",
@@ -191,10 +193,8 @@ class Localizer:
         cfg = self.config
         timings: dict[str, float] = {}
         t = time.perf_counter()
-        kps, desc = extract(image, self.sift)
-        # matches given from elsewhere (hloc's) replace perloc's own, its dense ones too
-        dense_query = (dense_sift(image, cfg.dense) if cfg.dense_candidates > 0 and
-                       self.correspondences is None else None)
+        memo = self._memo.get(image, lambda: self._photo_features(image))
+        kps, desc, dense_query = memo["kps"], memo["desc"], memo["dense"]
         timings["features"] = time.perf_counter() - t
         # a dense shortlist and dense matches need no keypoints; the others do
         dense_only = self.encoder.pixels and dense_query is not None
@@ -204,7 +204,9 @@ class Localizer:
                                 f"needs {cfg.min_features})", timings=timings)
         t = time.perf_counter()
         # a dense encoder describes the pixels itself; the others encode the photo's rootSIFT
-        idx, scores = self._shortlist(self.encoder.encode_photo(image, desc), exclude)
+        if "row" not in memo:
+            memo["row"] = self.encoder.encode_photo(image, desc)
+        idx, scores = self._shortlist(memo["row"], exclude)
         if not len(idx):
             return Localization(photo, UNKNOWN, "every database view was left out",
                                 timings=timings)
@@ -213,7 +215,8 @@ class Localizer:
         names = self.model.database.names
         query = Query(photo, kps[: cfg.query_features, :2], desc[: cfg.query_features],
                       dense_query, (image.shape[1], image.shape[0]),
-                      self.verifier.origin(names[int(idx[0])], self.positions[idx[0]]))
+                      self.verifier.origin(names[int(idx[0])], self.positions[idx[0]]),
+                      memo["matches"])
         cands = self.verifier.verify_shortlist(cfg, idx, scores, names, self.positions, query,
                                                self.correspondences)
         timings["verification"] = time.perf_counter() - t
@@ -222,6 +225,13 @@ class Localizer:
         timings["pose"] = time.perf_counter() - t
         answer.timings = {**timings, **answer.timings}
         return answer
+
+    def _photo_features(self, image: np.ndarray) -> dict:
+        kps, desc = extract(image, self.sift)
+        # matches given from elsewhere (hloc's) replace perloc's own, its dense ones too
+        dense = (dense_sift(image, self.config.dense) if self.config.dense_candidates > 0
+                 and self.correspondences is None else None)
+        return {"kps": kps, "desc": desc, "dense": dense, "matches": {}}
 
     def _answer(self, photo: str, cands: list[Candidate], scores: np.ndarray,
                 query: Query) -> Localization:

@@ -5,7 +5,11 @@ depth)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import hashlib
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -30,6 +34,34 @@ class Query:
     dense: tuple[np.ndarray, np.ndarray] | None  # its dense grid (pixels, descriptors)
     size: tuple[int, int]  # width, height
     origin: tuple[float, float, float]  # east, north, elevation the poses are relative to
+    # the photo's matches made so far, by kind, view and grid (shared by its coarse pass
+    # and by its localizations again: with a prior, with other views left out)
+    matches: dict = field(default_factory=dict)
+
+
+class PhotoMemo:
+    """What the last few photos computed (features, encoding, matches), by the image's
+    bytes: a photo localized again (the tuning photos with a drawn prior) recomputes none
+    of it. The same photo gives the same features, so an answer does not change."""
+
+    def __init__(self, size: int = 2) -> None:
+        self.size = size
+        self._items: OrderedDict[bytes, dict] = OrderedDict()
+        self._lock = threading.Lock()  # the server localizes on several threads
+
+    def get(self, image: np.ndarray, make: Callable[[], dict]) -> dict:
+        key = hashlib.blake2b(np.ascontiguousarray(image).data, digest_size=16,
+                              person=str(image.shape).encode()[:16]).digest()
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+                return self._items[key]
+        made = make()
+        with self._lock:
+            self._items[key] = made
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+        return made
 
 
 @dataclass
@@ -99,12 +131,24 @@ class Verifier:
         ``cfg.dense_coarse_views``)."""
         dense = query.dense is not None and rank <= cfg.dense_candidates
         coarse_view = coarse and cfg.dense_coarse_views
+
+        def dense_matches():
+            key = ("dense", name, len(query.dense[0]), coarse_view)
+            if key not in query.matches:
+                query.matches[key] = self.dense_matches(cfg, name, query.dense, coarse_view)
+            return query.matches[key]
+
         if dense and not cfg.dense_with_sparse:
-            query_xy, database_xy = self.dense_matches(cfg, name, query.dense, coarse_view)
+            query_xy, database_xy = dense_matches()
         else:
-            query_xy, database_xy = self.sparse_matches(cfg, name, query, given)
+            if given is not None:
+                query_xy, database_xy = self.sparse_matches(cfg, name, query, given)
+            else:
+                if ("sparse", name) not in query.matches:
+                    query.matches["sparse", name] = self.sparse_matches(cfg, name, query)
+                query_xy, database_xy = query.matches["sparse", name]
             if dense:
-                dq, dd = self.dense_matches(cfg, name, query.dense, coarse_view)
+                dq, dd = dense_matches()
                 query_xy = np.concatenate([query_xy, dq])
                 database_xy = np.concatenate([database_xy, dd])
         query_xy = np.asarray(query_xy, np.float32)

@@ -154,19 +154,38 @@ def test_self_fitted_map_is_stored_loaded_and_refused_after_retraining(model, tm
 
 
 def test_a_position_prior_restricts_the_shortlist_and_the_answer(model, city_dataset,
-                                                                  tmp_path, capsys):
+                                                                  tmp_path, capsys,
+                                                                  monkeypatch):
     from perloc.geo.naming import from_utm, to_utm
+    from perloc.localize import verification
 
     table = make_tuning_photos(city_dataset, tmp_path / "t", replace(FEW, photos=10, night=0,
                                                                      dusk=0, occluded=0))
     rows = read_query_table(table)
     loc = Localizer(model)
     near = [Prior(float(r["lat"]), float(r["lng"]), 30.0) for r in rows]
-    for r, prior in zip(rows, near, strict=True):
-        a = loc.localize(cv2.imread(r["path"]), r["file"], near=prior)
+    made = []  # the dense matches made, one entry each
+    match = verification.Verifier.dense_matches
+    monkeypatch.setattr(verification.Verifier, "dense_matches",
+                        lambda self, *args: made.append(1) or match(self, *args))
+    remade = fresh_made = 0
+    for k, (r, prior) in enumerate(zip(rows, near, strict=True)):
+        image = cv2.imread(r["path"])
+        if k < 3:  # localized without the prior first: its features and matches are kept
+            loc.localize(image, r["file"])
+        before = len(made)
+        a = loc.localize(image, r["file"], near=prior)
+        remade += (len(made) - before) if k < 3 else 0
         inside = set(range(len(loc.positions))) - set(prior.outside(loc.positions))
         assert a.shortlist and set(a.shortlist) <= inside
         assert a.evidence.prior_radius == 30.0
+        if k < 3:  # ... and the answer is that of a localizer that never saw the photo
+            before = len(made)
+            fresh = loc.with_config().localize(image, r["file"], near=prior)
+            fresh_made += len(made) - before
+            assert json.dumps(fresh.to_json() | {"timings": 0}) == json.dumps(
+                a.to_json() | {"timings": 0})
+    assert remade < fresh_made  # the prior's views verified before: not matched again
     # a prior 500 m away from the photo: nothing near it matches, so nothing is answered
     r = rows[0]
     utm = to_utm(float(r["lat"]), float(r["lng"]))
