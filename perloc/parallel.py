@@ -120,6 +120,17 @@ def shared_cluster(n_workers: int | None = None) -> Iterator[None]:
             close_client(None, slot.cluster)
 
 
+def release_shared_cluster() -> None:
+    """Close the workers of the innermost :func:`shared_cluster`, if they started: the next
+    step that asks for workers starts them afresh. A build calls it between its steps, so
+    that a step's memory (its freed arrays, which perloc's allocator keeps, and its caches)
+    does not stay in the workers through the steps after it (the 2x2 build's self-check
+    held 4.22 GiB with the workers of the steps before, its own step 3.9)."""
+    if _SHARED and _SHARED[-1].cluster is not None:
+        cluster, _SHARED[-1].cluster = _SHARED[-1].cluster, None
+        close_client(None, cluster)
+
+
 def make_client(scheduler: str | None = None, n_workers: int | None = None):
     """(client, cluster): on ``scheduler`` if given (cluster None), else on a new local
     cluster of ``n_workers`` single-threaded worker processes (inside

@@ -237,7 +237,7 @@ def _square(x: int) -> int:
 
 
 def test_steps_in_a_shared_cluster_start_their_workers_once():
-    from perloc.parallel import Runner, shared_cluster
+    from perloc.parallel import Runner, release_shared_cluster, shared_cluster
 
     cores = os.cpu_count() or 1
     with shared_cluster():  # of the default size, one worker per core, as the steps ask
@@ -255,7 +255,15 @@ def test_steps_in_a_shared_cluster_start_their_workers_once():
         with Runner(None, other_size) as other:  # another size: a cluster of its own
             assert other.client.scheduler.address != address
             assert len(other.client.scheduler_info()["workers"]) == other_size
+        # released between a build's steps: the next step's workers are new processes
+        release_shared_cluster()
+        with Runner() as third:
+            assert third.client.scheduler.address != address
+            assert not set(third.client.scheduler_info()["workers"]) & workers
+            assert third.map(_square, [(5,)]) == [25]
+            fresh = third.client.scheduler.address
     from dask.distributed import Client
 
-    with pytest.raises(OSError):  # closed with the block
-        Client(address, timeout=2)
+    for closed in (address, fresh):  # closed on release, and with the block
+        with pytest.raises(OSError):
+            Client(closed, timeout=2)

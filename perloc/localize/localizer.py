@@ -30,8 +30,7 @@ import faiss
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from perloc.features.dense import dense_sift
-from perloc.features.sift import SiftConfig, extract
+from perloc.features.sift import SiftConfig
 from perloc.features.store import FeatureStore
 from perloc.geo.naming import from_utm, utm_zone
 from perloc.geo.prior import Prior
@@ -50,7 +49,13 @@ from perloc.localize.places import (
     position_sigma,
     shortlist_spread,
 )
-from perloc.localize.verification import Candidate, PhotoMemo, Query, Verifier
+from perloc.localize.verification import (
+    Candidate,
+    PhotoMemo,
+    Query,
+    Verifier,
+    photo_features,
+)
 
 # an answer's error radius is a scale times its position's sigma: the scale fitted with the
 # confidence map (90% of right tuning answers within it), or without a map the radius of a
@@ -83,11 +88,7 @@ class Localizer:
             raise LocalizeError(f"{root}: no local features ({FEATURES}); run 'perloc "
                                 "features' on the dataset")
         self.features = FeatureStore(root / FEATURES)
-        self.encoder = db.encoding.encoder()
-        # the sparse features the photo is matched with are the dataset's (a dense encoder
-        # was fitted on pixels, not on them)
-        self.sift = SiftConfig.from_json(self.features.config if self.encoder.pixels
-                                         else self.encoder.sift_ or {})
+        self._encoder: list = []  # loaded on first use, shared with the copies (with_config)
         try:
             self.geometry = DatasetGeometry(root)
         except GeometryError:
@@ -107,6 +108,20 @@ class Localizer:
         self.config = config.validate().in_world(self.scale)
         self.confidence = self._threshold = None
         self._set_confidence(self.load_confidence(confidence))
+
+    @property
+    def encoder(self):
+        """The model's encoder (DenseVLAD's: 155 MB), loaded when a photo first needs it: a
+        process that hands its photos to workers never does."""
+        if not self._encoder:
+            self._encoder.append(self.model.database.encoding.encoder())
+        return self._encoder[0]
+
+    @property
+    def sift(self) -> SiftConfig:
+        """The photo's rootSIFT settings: the dataset's (a dense encoder fits pixels)."""
+        enc = self.encoder
+        return SiftConfig.from_json(self.features.config if enc.pixels else enc.sift_ or {})
 
     def load_confidence(self, confidence) -> ConfidenceMap | None:
         """A map given, or the one at a path, or (None) the model folder's if it has one;
@@ -193,7 +208,9 @@ class Localizer:
         cfg = self.config
         timings: dict[str, float] = {}
         t = time.perf_counter()
-        memo = self._memo.get(image, lambda: self._photo_features(image))
+        # matches given from elsewhere (hloc's) replace perloc's own, its dense ones too
+        grid = cfg.dense if cfg.dense_candidates > 0 and self.correspondences is None else None
+        memo = self._memo.get(image, lambda: photo_features(image, self.sift, grid))
         kps, desc, dense_query = memo["kps"], memo["desc"], memo["dense"]
         timings["features"] = time.perf_counter() - t
         # a dense shortlist and dense matches need no keypoints; the others do
@@ -225,13 +242,6 @@ class Localizer:
         timings["pose"] = time.perf_counter() - t
         answer.timings = {**timings, **answer.timings}
         return answer
-
-    def _photo_features(self, image: np.ndarray) -> dict:
-        kps, desc = extract(image, self.sift)
-        # matches given from elsewhere (hloc's) replace perloc's own, its dense ones too
-        dense = (dense_sift(image, self.config.dense) if self.config.dense_candidates > 0
-                 and self.correspondences is None else None)
-        return {"kps": kps, "desc": desc, "dense": dense, "matches": {}}
 
     def _answer(self, photo: str, cands: list[Candidate], scores: np.ndarray,
                 query: Query) -> Localization:

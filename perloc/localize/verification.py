@@ -15,8 +15,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from perloc.features.dense import dense_sift, subsample_grid
+from perloc.features.dense import DenseConfig, dense_sift, subsample_grid
 from perloc.features.matching import match_descriptors
+from perloc.features.sift import SiftConfig, extract
 from perloc.features.store import FeatureStore, FeatureStoreError
 from perloc.layout import DENSE_GRIDS
 from perloc.localize.config import Correspondences, LocalizeConfig
@@ -37,6 +38,13 @@ class Query:
     # the photo's matches made so far, by kind, view and grid (shared by its coarse pass
     # and by its localizations again: with a prior, with other views left out)
     matches: dict = field(default_factory=dict)
+
+
+def photo_features(image: np.ndarray, sift: SiftConfig, grid: DenseConfig | None) -> dict:
+    """A photo's rootSIFT and dense grid (``grid`` None: none), for :class:`PhotoMemo`."""
+    kps, desc = extract(image, sift)
+    return {"kps": kps, "desc": desc, "dense": dense_sift(image, grid) if grid else None,
+            "matches": {}}
 
 
 class PhotoMemo:

@@ -27,6 +27,7 @@ from perloc.layout import (
     FEATURES,
 )
 from perloc.localize import LocalizeConfig
+from perloc.parallel import release_shared_cluster
 
 DEFAULT_SETTINGS = Path(__file__).with_name("tuning100.json")  # the benchmark's frozen ones
 
@@ -112,6 +113,7 @@ class StepRunner:
     progress: bool = True
 
     def __call__(self, label: str, what):
+        release_shared_cluster()  # each step on fresh workers: its peak RSS is its own
         t0 = time.perf_counter()
         if self.progress:
             print(f"[{self.steps.index(label) + 1}/{len(self.steps)}] {label}", flush=True)
