@@ -75,7 +75,7 @@ def add_build(sub) -> None:
                    help="images whose descriptors train the encoding (default 600)")
     p.add_argument("--photos", type=int,
                    help="tuning photos for the confidence map, cut from the panoramas or made "
-                        "from the images (default 600, or 300 with --images)")
+                        "from the images (default 300)")
     p.add_argument("--check-photos", type=int, help="other such photos for the self-check "
                                                      "(default 100)")
     p.add_argument("--workers", type=int, help="local workers (default: cores)")

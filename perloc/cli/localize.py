@@ -84,8 +84,9 @@ def add_fit_confidence(sub) -> None:
                    help="tuning photos of known position: CSV with file, lat, lng (default: "
                         "photos cut from the model's dataset, each localized without its own "
                         "panorama's views)")
-    p.add_argument("--photos", type=int, default=600,
-                   help="how many tuning photos to cut when no CSV is given (default 600)")
+    p.add_argument("--photos", type=int,
+                   help="how many tuning photos to cut when no CSV is given (default 300: "
+                        "perloc.localize.self_tuning.SelfTuningConfig's)")
     p.add_argument("--seed", type=int, default=0, help="their random seed (default 0)")
     p.add_argument("--priors", type=float, metavar="SHARE",
                    help="the share of tuning photos localized once more with a GPS prior drawn "
@@ -120,8 +121,11 @@ def _cmd_fit_confidence(args: argparse.Namespace) -> int:
         from perloc.localize.batch import fit_self_confidence
         from perloc.localize.self_tuning import SelfTuningConfig
 
-        m = fit_self_confidence(loc, SelfTuningConfig(photos=args.photos, seed=args.seed),
-                                n_workers=args.workers, progress=True, priors=priors)
+        tuning = SelfTuningConfig(seed=args.seed)
+        if args.photos is not None:
+            tuning = replace(tuning, photos=args.photos)
+        m = fit_self_confidence(loc, tuning, n_workers=args.workers, progress=True,
+                                priors=priors)
         what = "tuning photos cut from the dataset's own panoramas"
     else:
         m = fit_confidence(loc, args.queries, n_workers=args.workers, progress=True,

@@ -87,7 +87,11 @@ GPS_ERROR = GpsError()
 
 @dataclass(frozen=True)
 class SelfTuningConfig:
-    photos: int = 600
+    # 300: on the tuning city 100 (240 labelled queries, 160 unknown places) the map of 300
+    # photos was the map of 600 (AUC-PR 0.345 both, 32.1% answered at 94.8% against 32.5%
+    # at 94.9%, unknown places rejected 96.2% against 96.9%) in 0.54x the fit's time
+    # (docs/localize.md)
+    photos: int = 300
     seed: int = 0
     # a phone's main camera sees ~65-75 degrees across; zoomed or cropped photos less
     fov: tuple[float, float] = (40.0, 75.0)
