@@ -115,6 +115,14 @@ class ScaleConfig:
         return f"{self.blocks[0]}x{self.blocks[1]}"
 
 
+# settings only a late stage reads: a run may continue with other values of them while that
+# stage is not done (a default changed between two sessions of an 8x8 run); the stage's
+# own step sees that its photos are not those (perloc.localize.self_tuning's recipe)
+LATE_SETTINGS = {"tuning_photos": "confidence map (self-tuning photos)",
+                 "unknown_photos": "unknown-place photos",
+                 "check_images": "1 worker = 2 workers"}
+
+
 class StageLog:
     """``stages.json``: per stage its status, seconds (summed over runs), peak RSS, notes."""
 
@@ -123,9 +131,18 @@ class StageLog:
         self.data = {"config": _config_json(config), "stages": {}}
         if path.is_file():
             stored = json.loads(path.read_text())
-            if stored.get("config") != self.data["config"]:
-                raise ScaleError(f"{path}: a run with other settings; use another output "
-                                 "folder")
+            old, new = stored.get("config") or {}, self.data["config"]
+            changed = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
+            late = [k for k in changed if k in LATE_SETTINGS and
+                    stored["stages"].get(LATE_SETTINGS[k], {}).get("status") != "done"]
+            if changed != late:
+                raise ScaleError(f"{path}: a run with other settings "
+                                 f"({', '.join(k for k in changed if k not in late)}); use "
+                                 "another output folder")
+            if late:  # the record says which value each stage ran with
+                stored.setdefault("changed", []).extend(
+                    {"setting": k, "from": old.get(k), "to": new[k]} for k in late)
+                stored["config"] = new
             self.data = stored
         self._lock = threading.Lock()
 

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 import time
+from dataclasses import replace
 
 import pytest
 
@@ -44,8 +45,17 @@ def test_an_interrupted_stage_adds_its_earlier_time(tmp_path):
     calls = []
     again.run("features", lambda: calls.append(1), progress=False)
     assert not calls  # done: skipped
-    with pytest.raises(ScaleError, match="other settings"):
+    with pytest.raises(ScaleError, match=r"other settings \(blocks\)"):
         StageLog(tmp_path / "stages.json", ScaleConfig(blocks=(2, 2)))
+    # a setting only a stage not yet done reads may change (a default moved between two
+    # sessions of a run); the record keeps what it was
+    fewer = StageLog(tmp_path / "stages.json", replace(config, tuning_photos=7))
+    assert fewer.data["config"]["tuning_photos"] == 7
+    assert fewer.data["changed"] == [{"setting": "tuning_photos",
+                                      "from": config.tuning_photos, "to": 7}]
+    fewer.update("confidence map (self-tuning photos)", status="done")
+    with pytest.raises(ScaleError, match="tuning_photos"):  # its stage is done now
+        StageLog(tmp_path / "stages.json", replace(config, tuning_photos=9))
     table = scale_table({"1x1": again.data})
     assert "| features | 40 s" in table
 
