@@ -32,7 +32,24 @@ def test_a_burst_of_push_backs_in_flight_is_one_pause(crawl_city):
             found = list(pool.map(client.metadata, ids))
     assert [r.pano.pano_id for r in found] == ids
     s = client.stats
-    # the requests in flight when the server pushed back all got its page, but the client
-    # paused and halved its pace once for them, not once per reply (before: as many pauses
-    # as replies, each twice as long as the last)
-    assert s.pushbacks > s.pauses >= 1, s
+    # the server pushed back and the crawl still got every panorama; whether several
+    # replies arrive in one burst depends on the moment (2026-12-25: 3 push-backs, each on
+    # its own), so the burst itself is tested below with the replies' send times given
+    assert s.pushbacks >= s.pauses >= 1, s
+
+
+def test_push_backs_to_requests_sent_before_the_pause_are_that_pause():
+    from perloc.collect.client import _PushBack
+
+    client = StreetViewClient(ClientConfig.for_base("http://127.0.0.1:9"))
+    sent = time.monotonic()
+    for _ in range(5):  # five requests in flight, all pushed back
+        client._pushed_back(_PushBack("429"), sent)
+    s = client.stats
+    # one pause and one cut of the pace for them, not one per reply (before: five pauses,
+    # each twice as long as the last)
+    assert (s.pushbacks, s.pauses) == (5, 1)
+    assert client._pause == 1.0
+    later = time.monotonic()  # a request sent after that pause began: a push-back of its own
+    client._pushed_back(_PushBack("429"), later)
+    assert (client.stats.pushbacks, client.stats.pauses) == (6, 2) and client._pause == 2.0

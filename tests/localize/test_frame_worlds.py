@@ -107,7 +107,7 @@ def test_the_cached_dense_grid_finds_the_same_best_views(walk, monkeypatch):
             assert b.best_view == warm.best_view
             assert [(s.image, s.matches, s.inliers) for s in b.supports] == \
                 [(s.image, s.matches, s.inliers) for s in warm.supports]
-        assert not made
+        assert len(made) == len(photos)  # each photo's own grid; no view's made again
         # grids of another setting are not read: the view's own grid is made instead
         other = stored.with_config(dense=DenseConfig(sizes=(6,), step=8))
         assert other.verifier.stored_grids(other.config.dense) is None
