@@ -122,10 +122,10 @@ def shared_cluster(n_workers: int | None = None) -> Iterator[None]:
 
 def release_shared_cluster() -> None:
     """Close the workers of the innermost :func:`shared_cluster`, if they started: the next
-    step that asks for workers starts them afresh. A build calls it between its steps, so
-    that a step's memory (its freed arrays, which perloc's allocator keeps, and its caches)
-    does not stay in the workers through the steps after it (the 2x2 build's self-check
-    held 4.22 GiB with the workers of the steps before, its own step 3.9)."""
+    step that asks for workers starts them afresh. A build calls it before its steps that
+    localize, so that what the earlier steps left in the workers (freed arrays, which
+    perloc's allocator keeps; caches) does not stay under the localizers (the 2x2 build's
+    self-check held 4.22 GiB with the workers of the steps before, 3.3 on fresh ones)."""
     if _SHARED and _SHARED[-1].cluster is not None:
         cluster, _SHARED[-1].cluster = _SHARED[-1].cluster, None
         close_client(None, cluster)

@@ -332,16 +332,23 @@ def fit_self_confidence(localizer: Localizer,
     stored map when it was fitted so already (unless ``overwrite``). ``priors``: a share of
     the photos localized once more with a drawn GPS prior (None: none)."""
     folder = localizer.model.folder
-    with writing(folder, "perloc fit-confidence"):
-        out = folder / SELF_TUNING
-        table = make_tuning_photos(localizer.dataset, out, config, progress, runner, n_workers)
-        recipe = json.loads((out / RECIPE_FILE).read_text())
-        current = (None if overwrite else
-                   current_confidence_map(folder / CONFIDENCE_FILE, localizer, table, recipe,
-                                          priors))
-        if current is not None:
-            return current
-        fitted = fit_confidence(localizer, table, runner, n_workers, progress, save=False,
-                                recipe=recipe, priors=priors)
-        fitted.save(folder / CONFIDENCE_FILE)
-        return fitted
+    # one cluster cuts the photos and localizes them (outside a shared one, each would
+    # start its own)
+    runner, own = local_runner(runner, None, n_workers)
+    try:
+        with writing(folder, "perloc fit-confidence"):
+            out = folder / SELF_TUNING
+            table = make_tuning_photos(localizer.dataset, out, config, progress, runner)
+            recipe = json.loads((out / RECIPE_FILE).read_text())
+            current = (None if overwrite else
+                       current_confidence_map(folder / CONFIDENCE_FILE, localizer, table,
+                                              recipe, priors))
+            if current is not None:
+                return current
+            fitted = fit_confidence(localizer, table, runner, progress=progress, save=False,
+                                    recipe=recipe, priors=priors)
+            fitted.save(folder / CONFIDENCE_FILE)
+            return fitted
+    finally:
+        if own:
+            runner.close()

@@ -103,6 +103,10 @@ class StageMonitor:
         self.elapsed = time.monotonic() - self._t0
 
 
+# the steps of both builds that localize photos on the workers
+LOCALIZING_STEPS = ("confidence", "check")
+
+
 @dataclass
 class StepRunner:
     """Runs a build's steps in order, saying which, and records each one's time and the
@@ -113,7 +117,11 @@ class StepRunner:
     progress: bool = True
 
     def __call__(self, label: str, what):
-        release_shared_cluster()  # each step on fresh workers: its peak RSS is its own
+        if label in LOCALIZING_STEPS:
+            # on fresh workers: their localizers and grid caches would come on top of what
+            # the workers of the steps before kept (the 2x2 build's check: 4.22 GiB, with
+            # fresh workers 3.3); the other steps share theirs (a start costs seconds)
+            release_shared_cluster()
         t0 = time.perf_counter()
         if self.progress:
             print(f"[{self.steps.index(label) + 1}/{len(self.steps)}] {label}", flush=True)
