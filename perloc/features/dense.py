@@ -132,15 +132,23 @@ def orientation_channels(gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     else:
         gy[:] = 0
     magnitude, angle = cv2.cartToPolar(gx, gy)
-    t = angle.ravel() * np.float32(ORIENTATIONS / (2 * np.pi))
+    t = angle.ravel()
+    t *= np.float32(ORIENTATIONS / (2 * np.pi))
     lower = np.floor(t)
     frac = t - lower
-    lower = lower.astype(np.int64) % ORIENTATIONS
     m = magnitude.ravel()
+    upper_share = frac * m
+    lower_share = frac
+    lower_share -= 1
+    lower_share *= -m  # (1 - frac) m, to the bit: frac's buffer reused
+    index = lower.astype(np.intp)
+    index &= ORIENTATIONS - 1  # % 8 of a non-negative bin (the angle is in [0, 2 pi])
+    index += np.arange(0, h * w * ORIENTATIONS, ORIENTATIONS)
     channels = np.zeros(h * w * ORIENTATIONS, np.float32)
-    base = np.arange(0, h * w * ORIENTATIONS, ORIENTATIONS)
-    channels[base + lower] = (1 - frac) * m
-    channels[base + (lower + 1) % ORIENTATIONS] = frac * m
+    channels[index] = lower_share
+    index += 1  # the next bin, wrapping from 7 to 0 within the pixel's 8
+    index[(index & (ORIENTATIONS - 1)) == 0] -= ORIENTATIONS
+    channels[index] = upper_share
     return channels.reshape(h, w, ORIENTATIONS), magnitude
 
 
@@ -196,6 +204,31 @@ def _bins(image: np.ndarray, origin: int, size: int, step: int, ny: int, nx: int
         (step * s[0], step * s[1], size * s[0], size * s[1]) + s[2:], writeable=False)
 
 
+# grid rows whose descriptors are gathered, weighted and normalised together: a block
+# (0.6 MB at 640 x 480, step 2) stays in the cache through the passes that the whole
+# size's 35 MB made through main memory (1.1x faster dense SIFT in paired runs on ten of
+# the 2x2 build's views, one core; 2 to 16 rows measured alike)
+_BLOCK_ROWS = 4
+
+
+def _descriptors(bins: np.ndarray, keep: np.ndarray, weights: np.ndarray, root: bool
+                 ) -> np.ndarray:
+    """(n, 128) float32: the kept grid centres' 4 x 4 bins (``bins``: ny, nx, 4, 4, 8),
+    times the window's ``weights``, normalised (:func:`_normalise`), in row order."""
+    counts = keep.sum(axis=1)
+    out = np.empty((int(counts.sum()), DIMENSION), np.float32)
+    start = 0
+    for row in range(0, len(keep), _BLOCK_ROWS):
+        rows = slice(row, row + _BLOCK_ROWS)
+        block = bins[rows][keep[rows]]  # (m, 4, 4, 8), a copy
+        block *= weights[None, :, :, None]
+        block = block.reshape(len(block), DIMENSION)
+        _normalise(block, root)
+        out[start:start + len(block)] = block
+        start += len(block)
+    return out
+
+
 def dense_sift_scales(image: np.ndarray, config: DenseConfig | None = None
                       ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """(keypoints, descriptors) of each bin size in turn; see :func:`dense_sift`. The
@@ -223,14 +256,12 @@ def dense_sift_scales(image: np.ndarray, config: DenseConfig | None = None
                           origin, size, step, ny, nx)
             mass = np.einsum("yxij,ij->yx", total, weights.astype(np.float64))
             keep = mass / (3 * size + 1) ** 2 >= config.contrast_threshold
-        desc = _bins(binned, origin, size, step, ny, nx)[keep]  # (n, 4, 4, 8), a copy
-        desc *= weights[None, :, :, None]
-        desc = desc.reshape(len(desc), DIMENSION)
+        desc = _descriptors(_bins(binned, origin, size, step, ny, nx), keep, weights,
+                            config.root)
         ys, xs = np.nonzero(keep)
         centre = origin + 1.5 * size
         keypoints = np.stack([centre + xs * step, centre + ys * step,
                               np.full(len(xs), size, np.float64)], axis=1) / scale
-        _normalise(desc, config.root)
         yield keypoints.astype(np.float32), desc
 
 
