@@ -1,5 +1,6 @@
-"""What a perloc process costs before it does any work: ``perloc --help``, and a Dask step's
-two worker processes loading perloc's features code.
+"""What a perloc process costs before it does any work: ``perloc --help``, a Dask step's
+two worker processes loading perloc's features code, and three steps' clusters in one
+process (their workers forked from perloc's fork server against spawned ones).
 
 perloc imports scikit-learn (and the scipy.stats it loads) where a model is fitted, not when
 a module loads (perloc/features/fisher.py, perloc/localize/confidence.py,
@@ -38,7 +39,26 @@ DASK = ("import sys{eager}\n"
         "if __name__ == '__main__':\n"
         "    from perloc.parallel import Runner\n"
         "    with Runner(n_workers=2) as runner:\n"
-        "        runner.client.run(load)\n")
+        "        runner.client.run(load)\n"
+        "    import multiprocessing.forkserver  # (stopped: its CPU counted, as below)\n"
+        "    multiprocessing.forkserver._forkserver._stop()\n")
+
+# three steps' clusters one after another in one process (a build's fresh workers for its
+# localizing steps, a test process' many steps), each worker loading the features code:
+# perloc forks them from its fork server (perloc.parallel.fork_context); the peer spawns
+# each, as perloc did before. The fork server is stopped at the end (a private call of
+# multiprocessing's) so that its CPU and its children's are counted.
+CLUSTERS = ("import multiprocessing.forkserver\n"
+            "import perloc.parallel\n"
+            "def load():\n"
+            "    import perloc.features.encode\n"
+            "if __name__ == '__main__':\n"
+            "    if {spawn}:\n"
+            "        perloc.parallel._fork_workers = lambda: None\n"
+            "    for _ in range(3):\n"
+            "        with perloc.parallel.Runner(n_workers=2) as runner:\n"
+            "            runner.client.run(load)\n"
+            "    multiprocessing.forkserver._forkserver._stop()\n")
 
 MEASURE = ("import json, resource, subprocess, sys, time\n"
            "t = time.perf_counter()\n"
@@ -62,16 +82,22 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=7)
     args = parser.parse_args(argv)
-    for name, code in (("perloc --help", HELP), ("a Dask step's 2 workers", DASK)):
-        runs: dict[str, list[dict]] = {"perloc": [], "eager imports (peer)": []}
+    cases = (("perloc --help", HELP.format(eager=""), HELP.format(eager=", " + EAGER),
+              "eager imports"),
+             ("a Dask step's 2 workers", DASK.format(eager=""), DASK.format(eager=", " + EAGER),
+              "eager imports"),
+             ("3 clusters of 2 workers in one process", CLUSTERS.format(spawn=False),
+              CLUSTERS.format(spawn=True), "spawned workers"))
+    for name, code, peer_code, peer_name in cases:
+        runs: dict[str, list[dict]] = {"perloc": [], "peer": []}
         for _ in range(args.repeat):
-            runs["perloc"].append(_run(code.format(eager="")))
-            runs["eager imports (peer)"].append(_run(code.format(eager=", " + EAGER)))
+            runs["perloc"].append(_run(code))
+            runs["peer"].append(_run(peer_code))
         med = {k: {m: statistics.median(r[m] for r in v) for m in ("cpu", "wall")}
                for k, v in runs.items()}
-        ours, peer = med["perloc"], med["eager imports (peer)"]
+        ours, peer = med["perloc"], med["peer"]
         print(f"{name}: perloc {ours['cpu']:.2f} CPU-s, {ours['wall']:.2f} s wall; "
-              f"eager imports {peer['cpu']:.2f} CPU-s, {peer['wall']:.2f} s wall; "
+              f"{peer_name} {peer['cpu']:.2f} CPU-s, {peer['wall']:.2f} s wall; "
               f"{peer['cpu'] / ours['cpu']:.2f}x less CPU, "
               f"{peer['wall'] / ours['wall']:.2f}x less wall (medians of {args.repeat})")
     return 0

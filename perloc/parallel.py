@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ast
 import logging
+import multiprocessing
 import os
 import sys
 import time
@@ -153,6 +154,36 @@ def make_client(scheduler: str | None = None, n_workers: int | None = None):
     return Client(slot.cluster), None
 
 
+# What every worker imports before its first task (Dask, numpy, scipy, OpenCV, faiss, h5py:
+# about 2 CPU-s a worker when each one imports them anew), imported once by the process the
+# workers are forked from (multiprocessing's fork server): it starts with this process'
+# first cluster and serves every later one (a build's fresh workers, a command's
+# one-worker check, the test suite's clusters). A fork from it is as clean as a spawn:
+# the server runs no thread of this process and holds none of its locks, and it starts
+# after the CPU pin and PARENT_ENV are set (its environment is the workers').
+# (perloc first: a Ctrl-C while the server imports the rest is left to this process)
+FORK_SERVER_IMPORTS = (PRELOAD, "distributed", "numpy", "scipy.sparse", "cv2", "faiss",
+                       "h5py")
+
+
+def fork_context() -> multiprocessing.context.BaseContext:
+    """The context of processes forked by this process' fork server, which imports
+    :data:`FORK_SERVER_IMPORTS` when it starts (a worker's environment is this process'
+    at that time: set the CPU pin and PARENT_ENV before)."""
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(list(FORK_SERVER_IMPORTS))
+    return context
+
+
+def _fork_workers() -> None:
+    import dask
+    from distributed.utils import get_mp_context
+
+    dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"})
+    get_mp_context()  # (Dask sets its own list of imports on its first call: then ours)
+    fork_context()
+
+
 def _local_cluster(workers: int):
     from dask.distributed import Client, LocalCluster
 
@@ -160,8 +191,10 @@ def _local_cluster(workers: int):
 
     # worker processes exit with this one (their nannies live in it), even after kill -9
     preload = {} if where else {"preload": [PRELOAD]}
-    os.environ[PARENT_ENV] = str(os.getpid())  # spawned workers inherit the environment
+    os.environ[PARENT_ENV] = str(os.getpid())  # the workers inherit the environment
     pin(warn_late=False)  # and with it the CPU pin, whether or not this process has it
+    if not where:
+        _fork_workers()
     # The scheduler first, then the workers: a Ctrl-C while they start finds a cluster
     # this function holds, and can close. No dashboard, and the scheduler's HTTP server
     # (health, metrics) on a free loopback port, not 8787: two perloc jobs at once would

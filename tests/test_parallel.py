@@ -187,7 +187,19 @@ def _ignores_sigint(pid: int) -> bool:
 
 
 def _spawned(pid: int) -> list[int]:
-    return [k for k in _process_tree(pid) if b"--multiprocessing-fork" in _cmdline(k)]
+    """The worker processes under ``pid``: spawned, or forked by its fork server."""
+    tree = _process_tree(pid)
+    # (a forked worker has its server's command line)
+    servers = {k for k in tree if b"multiprocessing.forkserver import main" in _cmdline(k)
+               and _parent(k) == pid}
+    return [k for k in tree if b"--multiprocessing-fork" in _cmdline(k) or _parent(k) in servers]
+
+
+def _parent(pid: int) -> int | None:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def _cmdline(pid: int) -> bytes:

@@ -7,14 +7,14 @@ functions that take the worker's city as their first argument.
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 from collections.abc import Callable
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 
 import cv2
 
-from perloc.parallel import warn_if_unguarded
+from perloc.cpu import pin
+from perloc.parallel import fork_context, warn_if_unguarded
 from perloc.sim.city import City, CityConfig
 from perloc.watchdog import PARENT_ENV, exit_with_parent
 
@@ -37,13 +37,15 @@ def run_in_worker(task: Callable, *args):
 def city_pool(config: CityConfig, workers: int) -> Executor:
     """``workers`` processes, each holding the city of ``config``.
 
-    Spawned, not forked: the server is threaded, and a forked lock can stay locked.
+    Forked by the fork server (:func:`perloc.parallel.fork_context`), not by this
+    process: the server is threaded, and a lock forked from it can stay locked.
     Called from a script's top level without the ``__main__`` guard, one thread of this
     process instead (a spawned process would run the script again).
     """
     if warn_if_unguarded("render processes"):
         return ThreadPoolExecutor(1, initializer=_start_worker, initargs=(config.to_json(),))
     os.environ[PARENT_ENV] = str(os.getpid())  # they leave Ctrl-C to this process
-    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+    pin(warn_late=False)  # (the fork server's environment is the workers')
+    return ProcessPoolExecutor(workers, mp_context=fork_context(),
                                initializer=_start_worker,
                                initargs=(config.to_json(), os.getpid()))
