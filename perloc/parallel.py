@@ -11,6 +11,7 @@ from __future__ import annotations
 import ast
 import logging
 import multiprocessing
+import multiprocessing.forkserver
 import os
 import sys
 import time
@@ -176,12 +177,12 @@ def fork_context() -> multiprocessing.context.BaseContext:
 
 
 def _fork_workers() -> None:
-    import dask
-    from distributed.utils import get_mp_context
+    import dask.distributed
 
     dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"})
-    get_mp_context()  # (Dask sets its own list of imports on its first call: then ours)
     fork_context()
+    # started now, with these imports: Dask sets its own list when it first starts a worker
+    multiprocessing.forkserver.ensure_running()
 
 
 def _local_cluster(workers: int):

@@ -19,6 +19,8 @@ import sys
 import threading
 import time
 
+import psutil
+
 PRELOAD = __name__  # the Dask worker preload that installs the watch
 PARENT_ENV = "PERLOC_PARENT_PID"  # the pid a Dask worker's parent had when it started it
 
@@ -58,8 +60,6 @@ def dask_setup(*_args) -> None:
 
 
 def _parent_of(pid: int) -> int | None:
-    import psutil
-
     try:
         return psutil.Process(pid).ppid()
     except psutil.Error:
