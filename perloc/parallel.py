@@ -167,10 +167,21 @@ FORK_SERVER_IMPORTS = (PRELOAD, "distributed", "numpy", "scipy.sparse", "cv2", "
                        "h5py")
 
 
+# What a worker needs in its environment before numpy loads: one thread for BLAS and
+# OpenMP (a worker per core) and a fixed hash seed. Dask's nanny sets these (its
+# pre-spawn environment) in this process before it starts a worker; a forked worker has
+# the fork server's environment instead, so the server starts with them. A value already
+# set is kept, as Dask keeps it.
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+              "PYTHONHASHSEED": "6640"}
+
+
 def fork_context() -> multiprocessing.context.BaseContext:
     """The context of processes forked by this process' fork server, which imports
     :data:`FORK_SERVER_IMPORTS` when it starts (a worker's environment is this process'
-    at that time: set the CPU pin and PARENT_ENV before)."""
+    at that time, :data:`WORKER_ENV` included: set the CPU pin and PARENT_ENV before)."""
+    for name, value in WORKER_ENV.items():
+        os.environ.setdefault(name, value)
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(list(FORK_SERVER_IMPORTS))
     return context
@@ -180,6 +191,9 @@ def _fork_workers() -> None:
     import dask.distributed
 
     dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"})
+    for name, value in dask.config.get("distributed.nanny.pre-spawn-environ").items():
+        if value is not None:  # (the nanny's own rule: a value already set is kept)
+            os.environ.setdefault(name, str(value))
     fork_context()
     # started now, with these imports: Dask sets its own list when it first starts a worker
     multiprocessing.forkserver.ensure_running()
