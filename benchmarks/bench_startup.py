@@ -1,6 +1,7 @@
 """What a perloc process costs before it does any work: ``perloc --help``, a Dask step's
-two worker processes loading perloc's features code, and three steps' clusters in one
-process (their workers forked from perloc's fork server against spawned ones).
+two worker processes loading perloc's features code, three steps' clusters in one
+process (their workers forked from perloc's fork server against spawned ones), and a
+step's tasks without Dask's statistical profiler against with it.
 
 perloc imports scikit-learn (and the scipy.stats it loads) where a model is fitted, not when
 a module loads (perloc/features/fisher.py, perloc/localize/confidence.py,
@@ -60,6 +61,23 @@ CLUSTERS = ("import multiprocessing.forkserver\n"
             "            runner.client.run(load)\n"
             "    multiprocessing.forkserver._forkserver._stop()\n")
 
+# a step's work on 2 workers: each runs the same 40 tasks of dense SIFT on a 640x480 image
+# (numpy and OpenCV calls from Python, as perloc's tasks are); perloc's clusters run no
+# statistical profiler (perloc.parallel.CLUSTER_CONFIG), the peer runs Dask's default one
+WORK = ("import multiprocessing.forkserver\n"
+        "import perloc.parallel\n"
+        "def task(seed):\n"
+        "    import numpy as np\n"
+        "    from perloc.features.dense import dense_sift\n"
+        "    image = np.random.default_rng(seed).integers(0, 255, (480, 640), np.uint8)\n"
+        "    return float(dense_sift(image)[1].sum())\n"
+        "if __name__ == '__main__':\n"
+        "    if {profiled}:\n"
+        "        perloc.parallel.CLUSTER_CONFIG = {{}}\n"
+        "    with perloc.parallel.Runner(n_workers=2) as runner:\n"
+        "        runner.map(task, [(i % 4,) for i in range(40)])\n"
+        "    multiprocessing.forkserver._forkserver._stop()\n")
+
 MEASURE = ("import json, resource, subprocess, sys, time\n"
            "t = time.perf_counter()\n"
            "rc = subprocess.run(sys.argv[1:], capture_output=True).returncode\n"
@@ -87,7 +105,9 @@ def main(argv: list[str] | None = None) -> int:
              ("a Dask step's 2 workers", DASK.format(eager=""), DASK.format(eager=", " + EAGER),
               "eager imports"),
              ("3 clusters of 2 workers in one process", CLUSTERS.format(spawn=False),
-              CLUSTERS.format(spawn=True), "spawned workers"))
+              CLUSTERS.format(spawn=True), "spawned workers"),
+             ("40 dense SIFT tasks on 2 workers", WORK.format(profiled=False),
+              WORK.format(profiled=True), "Dask's profiler"))
     for name, code, peer_code, peer_name in cases:
         runs: dict[str, list[dict]] = {"perloc": [], "peer": []}
         for _ in range(args.repeat):

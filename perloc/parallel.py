@@ -199,7 +199,15 @@ def _fork_workers() -> None:
     multiprocessing.forkserver.ensure_running()
 
 
+# Dask's statistical profiler samples every thread of every scheduler, nanny and worker
+# process 100 times a second (for its dashboard's profile page, which perloc's clusters do
+# not serve): 3% of the test suite's samples under py-spy. Off in perloc's clusters
+# (benchmarks/bench_startup.py measures it); a cluster of the user's keeps its own settings.
+CLUSTER_CONFIG = {"distributed.worker.profile.enabled": False}
+
+
 def _local_cluster(workers: int):
+    import dask.config
     from dask.distributed import Client, LocalCluster
 
     where = warn_if_unguarded("Dask workers")
@@ -214,15 +222,17 @@ def _local_cluster(workers: int):
     # this function holds, and can close. No dashboard, and the scheduler's HTTP server
     # (health, metrics) on a free loopback port, not 8787: two perloc jobs at once would
     # warn that the port is taken.
-    cluster = LocalCluster(n_workers=0, threads_per_worker=1, processes=not where,
-                           dashboard_address=None,
-                           scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
-                           silence_logs=logging.CRITICAL, **preload)
-    client = None
+    client = cluster = None
     try:
-        client = Client(cluster)
-        cluster.scale(workers)
-        client.wait_for_workers(workers)
+        # (a nanny hands the configuration it was made under to its worker process)
+        with dask.config.set(CLUSTER_CONFIG):
+            cluster = LocalCluster(n_workers=0, threads_per_worker=1, processes=not where,
+                                   dashboard_address=None,
+                                   scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                                   silence_logs=logging.CRITICAL, **preload)
+            client = Client(cluster)
+            cluster.scale(workers)
+            client.wait_for_workers(workers)
     except BaseException:
         close_client(client, cluster)
         raise

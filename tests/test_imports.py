@@ -12,6 +12,7 @@ import perloc
 ROOT = Path(perloc.__file__).parent
 # the measured exceptions of docs/layout.md ("Imports"), and the CLI's command modules
 LAZY = ("sklearn", "scipy.stats", "scipy.io", "scipy.spatial", "dask.distributed",
+        "dask.config",
         "matplotlib", "fastapi", "perloc.evaluate.figures", "perloc.evaluate.answers",
         "perloc.evaluate.benchmark_figures", "perloc.evaluate.localization",
         "perloc.evaluate.report")

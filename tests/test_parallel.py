@@ -279,3 +279,24 @@ def test_steps_in_a_shared_cluster_start_their_workers_once():
     for closed in (address, fresh):  # closed on release, and with the block
         with pytest.raises(OSError):
             Client(closed, timeout=2)
+
+
+def _profiler_threads() -> list[str]:
+    import threading
+
+    return [t.name for t in threading.enumerate() if t.name == "Profile"]
+
+
+def test_perlocs_workers_run_no_statistical_profiler():
+    # Dask's profiler samples each of its processes' threads 100 times a second; perloc's
+    # clusters serve no dashboard that would show it (perloc.parallel.CLUSTER_CONFIG)
+    import dask.config
+
+    from perloc.parallel import Runner
+
+    with Runner(n_workers=2) as runner:
+        assert runner.client.run(_profiler_threads) and \
+            all(names == [] for names in runner.client.run(_profiler_threads).values())
+        assert set(runner.client.run(dask.config.get, "distributed.worker.profile.enabled")
+                   .values()) == {False}
+    assert dask.config.get("distributed.worker.profile.enabled")  # the user's setting kept
