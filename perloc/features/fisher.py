@@ -97,9 +97,8 @@ class FisherEncoder:
     gmm_iter: int = 100
 
     def fit(self, descriptors: np.ndarray, progress: bool = False) -> FisherEncoder:
-        """The PCA, then the GMM by EM: one EM iteration at a time (scikit-learn's warm
-        start, the same steps and the same stop as one ``fit``), so that ``progress`` shows
-        a bar of the iterations (a large sample's fit took minutes behind a still bar)."""
+        """The PCA, then the GMM by EM in one scikit-learn ``fit``; ``progress`` shows a
+        bar of its iterations (a large sample's fit took minutes behind a still bar)."""
         x = np.asarray(descriptors, dtype=np.float32)
         if len(x) < max(self.n_components * 4, self.pca_dim):
             raise FisherError(f"Fisher vectors: {len(x)} descriptors are too few to learn "
@@ -108,21 +107,29 @@ class FisherEncoder:
         from sklearn.exceptions import ConvergenceWarning
         from sklearn.mixture import GaussianMixture
 
+        class CountedMixture(GaussianMixture):
+            """A GaussianMixture that ticks ``bar_`` after each EM iteration's M-step.
+            (Before, one-iteration warm-started fits gave the bar: the same parameters,
+            but each fit ends with an E-step of its own for the labels, which doubled the
+            E-steps: 1.5x the time of one fit.)"""
+
+            def _m_step(self, *args, **kwargs):
+                super()._m_step(*args, **kwargs)
+                self.bar_.update(1)
+
         with threadpool_limits(FIT_THREADS):  # the same GMM on every machine
             self.pca_ = PCA(self.pca_dim, random_state=self.seed).fit(x)
             y = self.pca_.transform(x)
-            self.gmm_ = GaussianMixture(self.n_components, covariance_type="diag",
-                                        max_iter=1, random_state=self.seed,
-                                        reg_covar=1e-4, warm_start=True)
+            self.gmm_ = CountedMixture(self.n_components, covariance_type="diag",
+                                       max_iter=self.gmm_iter, random_state=self.seed,
+                                       reg_covar=1e-4)
             with tqdm(total=self.gmm_iter, desc="FV vocabulary (EM)", unit="iteration",
                       disable=not progress) as bar, warnings.catch_warnings():
-                # each one-iteration fit "did not converge"; converged_ says when EM did
+                # EM stopped at gmm_iter iterations is what the encoder is (converged_ says)
                 warnings.simplefilter("ignore", ConvergenceWarning)
-                for _ in range(self.gmm_iter):
-                    self.gmm_.fit(y)
-                    bar.update(1)
-                    if self.gmm_.converged_:
-                        break
+                self.gmm_.bar_ = bar
+                self.gmm_.fit(y)
+                del self.gmm_.bar_
         # the fitted state is these five arrays (what an encoder file stores)
         self.set_arrays(self.pca_.mean_, self.pca_.components_, self.gmm_.weights_,
                         self.gmm_.means_, self.gmm_.covariances_)

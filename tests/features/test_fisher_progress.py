@@ -14,10 +14,12 @@ def test_the_em_shown_iteration_by_iteration_is_the_fit_in_one_go(capsys):
     x = np.concatenate([rng.normal(i, 1 + i / 10, (400, 32)) for i in range(6)])
     x = x.astype(np.float32)
     shown = FisherEncoder(pca_dim=8, n_components=8, gmm_iter=100).fit(x, progress=True)
-    assert "FV vocabulary (EM)" in capsys.readouterr().err
+    bar = capsys.readouterr().err
+    assert "FV vocabulary (EM)" in bar
     y = PCA(8, random_state=0).fit(x).transform(x)
     once = GaussianMixture(8, covariance_type="diag", max_iter=100, random_state=0,
                            reg_covar=1e-4).fit(y)
     assert 1 < once.n_iter_ < 100  # it stopped by converging, as the shown fit must
+    assert f" {once.n_iter_}/100 " in bar  # the bar counted each iteration
     for name in ("weights_", "means_", "covariances_"):
         assert np.array_equal(getattr(once, name), getattr(shown.gmm_, name)), name
