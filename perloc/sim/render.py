@@ -228,7 +228,12 @@ def _cast_walls(walls: Walls, cam: np.ndarray, heading: float, width: int, heigh
         rows = np.arange(r_start, r_end + 1)
         z = cam[2] + t_h[None, :] * tan_phi[rows, None]
         rng = t_h[None, :] * inv_cos_phi[rows, None]
-        block = np.ix_(rows - window.row0, cols)
+        if cols[-1] - cols[0] == len(cols) - 1 and (np.diff(cols) == 1).all():
+            # consecutive columns (all but a wall across the seam): a view, not a copy
+            block = (slice(r_start - window.row0, r_end + 1 - window.row0),
+                     slice(int(cols[0]), int(cols[-1]) + 1))
+        else:
+            block = np.ix_(rows - window.row0, cols)
         hit = (z >= walls.z0[k]) & (z <= walls.z1[k]) & (rng < buf.rng[block])
         if not hit.any():
             continue
@@ -380,6 +385,12 @@ def _shade(scene: Scene, buf: _Buffers, cam: np.ndarray, heading: float, width: 
     walls = scene.walls
     right, fwd = _pano_axes(heading)
     pixel_angle = 2 * np.pi / width
+    # what depends on a pixel's column (its ray's azimuth) or row (its elevation) alone,
+    # computed once per column or row and gathered: the same numbers as per pixel
+    sin_lam, cos_lam = np.sin(lam), np.cos(lam)
+    col_x = sin_lam * right[0] + cos_lam * fwd[0]  # the ray's horizontal direction
+    col_y = sin_lam * right[1] + cos_lam * fwd[1]
+    cos_phi, sin_phi = np.cos(phi), np.sin(phi)
 
     # per surface pixel: texture index, fractional texture coordinates, light, footprint
     wr, wc = np.nonzero(is_wall)
@@ -399,25 +410,24 @@ def _shade(scene: Scene, buf: _Buffers, cam: np.ndarray, heading: float, width: 
     wall_light = (light.ambient + light.diffuse * lambert) * walls.shade
     shade = [wall_light[w_idx]]
     # obliqueness: |cos| between the ray and the wall normal
-    dir_x = np.sin(lam[wc]) * right[0] + np.cos(lam[wc]) * fwd[0]
-    dir_y = np.sin(lam[wc]) * right[1] + np.cos(lam[wc]) * fwd[1]
-    cos_inc = np.abs(dir_x * nx[w_idx] + dir_y * ny[w_idx]) * np.cos(phi[wr])
+    dir_x, dir_y = col_x[wc], col_y[wc]
+    cos_inc = np.abs(dir_x * nx[w_idx] + dir_y * ny[w_idx]) * cos_phi[wr]
     texel = walls.tex_u[w_idx] / t
     foot = [buf.rng[wr, wc] * pixel_angle / np.maximum(cos_inc, 0.05) / texel]
     lamps = scene.lamps if light.lamps > 0 and scene.lamps is not None else None
     if lamps is not None and len(lamps):
         r_w = buf.rng[wr, wc]
-        points = np.stack([cam[0] + r_w * np.cos(phi[wr]) * dir_x,
-                           cam[1] + r_w * np.cos(phi[wr]) * dir_y,
-                           cam[2] + r_w * np.sin(phi[wr])], -1)
+        points = np.stack([cam[0] + r_w * cos_phi[wr] * dir_x,
+                           cam[1] + r_w * cos_phi[wr] * dir_y,
+                           cam[2] + r_w * sin_phi[wr]], -1)
         normals = np.stack([nx[w_idx] * side[w_idx], ny[w_idx] * side[w_idx],
                             np.zeros(len(w_idx))], -1)
         shade[0] = shade[0] + _lamp_light(lamps, points, normals, light.lamps)
 
     gr, gc = np.nonzero(is_ground)
-    r_h = ground_rng[gr] * np.cos(phi[gr])
-    gx = cam[0] + r_h * (np.sin(lam[gc]) * right[0] + np.cos(lam[gc]) * fwd[0])
-    gy = cam[1] + r_h * (np.sin(lam[gc]) * right[1] + np.cos(lam[gc]) * fwd[1])
+    r_h = (ground_rng * cos_phi)[gr]
+    gx = cam[0] + r_h * col_x[gc]
+    gy = cam[1] + r_h * col_y[gc]
     rep = scene.ground_repeat
     tex.append(np.asarray(scene.ground(gx, gy), np.int64))
     fu.append((gx / rep) % 1.0)
@@ -429,16 +439,15 @@ def _shade(scene: Scene, buf: _Buffers, cam: np.ndarray, heading: float, width: 
         up[:, 2] = 1.0
         shade[1] = shade[1] + _lamp_light(lamps, np.stack([gx, gy, np.zeros(len(gx))], -1),
                                           up, light.lamps)
-    foot.append(ground_rng[gr] * pixel_angle / np.maximum(-np.sin(phi[gr]), 0.05) / (rep / t))
+    foot.append((ground_rng * pixel_angle / np.maximum(-sin_phi, 0.05) / (rep / t))[gr])
 
-    rows = np.concatenate([wr, gr])
-    cols = np.concatenate([wc, gc])
+    n_surface = len(wr) + len(gr)  # the wall pixels, then the ground's
     tex_all = np.concatenate(tex)
     fu_all, fv_all = np.concatenate(fu), np.concatenate(fv)
     level = np.clip(np.floor(np.log(np.maximum(np.concatenate(foot), 1e-9)) / np.log(4) + 0.5),
                     0, MIP_LEVELS - 1).astype(np.int8)
-    colour = np.empty((rows.size, 3), np.float32)
-    glow = np.empty(rows.size, np.float32)
+    colour = np.empty((n_surface, 3), np.float32)
+    glow = np.empty(n_surface, np.float32)
     tex_col = (tex_all % ATLAS_COLUMNS).astype(np.float32)
     tex_row = (tex_all // ATLAS_COLUMNS).astype(np.float32)
     for lv, (atlas, emission) in enumerate(scene.levels):
@@ -463,7 +472,9 @@ def _shade(scene: Scene, buf: _Buffers, cam: np.ndarray, heading: float, width: 
     else:
         colour *= np.concatenate(shade).astype(np.float32)[:, None]
     image = np.empty((*window.shape, 3), np.float32)
-    image[rows, cols] = colour
+    # each part's pixels in row-major order (np.nonzero's): the order a mask assigns in
+    image[is_wall] = colour[:len(wr)]
+    image[is_ground] = colour[len(wr):]
     sky = ~is_wall & ~is_ground
     if sky.any():
         image[sky] = _sky(lam, phi, light, sky)
@@ -486,10 +497,11 @@ def _chunked(values: np.ndarray) -> np.ndarray:
 
 def _sky(lam: np.ndarray, phi: np.ndarray, light: Lighting, mask: np.ndarray) -> np.ndarray:
     rows, cols = np.nonzero(mask)
-    elev = np.clip(phi[rows] / (np.pi / 2), 0, 1)[:, None]
+    row_elev = np.clip(phi / (np.pi / 2), 0, 1)[:, None]  # per row, then gathered
     top = np.asarray(light.sky_top, np.float32)
     hor = np.asarray(light.sky_horizon, np.float32)
-    colour = hor * (1 - elev) + top * elev
+    elev = row_elev[rows]
+    colour = (hor * (1 - row_elev) + top * row_elev)[rows]
     if light.cloud_cover > 0:
         noise = _cloud_noise(light.cloud_seed)
         n_h, n_w = noise.shape

@@ -300,15 +300,17 @@ def ground_of(c: CityConfig, plan: StreetPlan, tex: dict):
     box = c.road / 2 + c.sidewalk
 
     def ground(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
-        dx = gx - np.round(gx / plan.pitch_x) * plan.pitch_x
-        dy = gy - np.round(gy / plan.pitch_y) * plan.pitch_y
+        qx, qy = gx / plan.pitch_x, gy / plan.pitch_y  # in blocks (each quotient once)
+        nearest_x, nearest_y = np.round(qx), np.round(qy)
+        dx = gx - nearest_x * plan.pitch_x
+        dy = gy - nearest_y * plan.pitch_y
         adx, ady = np.abs(dx), np.abs(dy)
         on_v = adx < half_road  # on a south-north road
         on_h = ady < half_road
-        bi = np.floor(gx / plan.pitch_x).astype(np.int64) % 16
-        bj = np.floor(gy / plan.pitch_y).astype(np.int64) % 16
-        ri = np.round(gx / plan.pitch_x).astype(np.int64) % 16
-        rj = np.round(gy / plan.pitch_y).astype(np.int64) % 16
+        bi = np.floor(qx).astype(np.int64) % 16
+        bj = np.floor(qy).astype(np.int64) % 16
+        ri = nearest_x.astype(np.int64) % 16
+        rj = nearest_y.astype(np.int64) % 16
         paving = tex["paving"]
         out = np.asarray(tex["sidewalks"])[paving[2, bi, bj]]
         out = np.where(on_h, np.asarray(tex["asphalts"])[paving[1, bi, rj]], out)
