@@ -216,7 +216,8 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
                                       "by": "the settings file, frozen before the rule"}
         if frozen.localize_encoding is None and config.localize_encoding:
             # the real tuning worlds first: the rule chooses on them where they are there
-            worlds = {w.name: run_world(w, frozen, progress) for w in imported if w.tuning}
+            worlds = {w.name: run_world(w, frozen, config, progress) for w in imported
+                      if w.tuning}
             real = {name: encoding_recalls(results, frozen)
                     for name, results in worlds.items()}
             frozen.localize_encoding = frozen.choose_localize_encoding(
@@ -252,7 +253,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, progress: bool = Tru
                 localization[f"city {seed}"] = summary
                 results.append(verified_result(summary, query_order(eval_dir, results)))
             per_city[seed] = (results, conditions)
-        worlds |= {w.name: run_world(w, frozen, progress) for w in imported
+        worlds |= {w.name: run_world(w, frozen, config, progress) for w in imported
                    if w.name not in worlds}
         return write_tables(out, per_city, frozen, config, localization, worlds)
 
@@ -325,10 +326,11 @@ def imported_worlds(out: Path, config: BenchmarkConfig) -> list:
     return worlds
 
 
-def run_world(world, frozen: FrozenSettings, progress: bool = True) -> list[MethodResult]:
+def run_world(world, frozen: FrozenSettings, config: BenchmarkConfig,
+              progress: bool = True) -> list[MethodResult]:
     """An imported world with the frozen settings of each of its encodings (its own
     negative radius and threshold: its positions' units are not the cities' metres; no
-    extra positives, whose radius is in metres)."""
+    extra positives, whose radius is in metres) and the benchmark's dense grid."""
     db = world.database
     root, names = list_images(db)
     sift = SiftConfig.from_json({**SiftConfig().to_json(), **world.sift})
@@ -340,7 +342,7 @@ def run_world(world, frozen: FrozenSettings, progress: bool = True) -> list[Meth
                                  f"(the benchmark chose {', '.join(frozen.per_encoding)})")
         enc = encoding_step(db, name, world.folder / "queries",
                             sample_images=world.sample_images, per_image=world.per_image,
-                            progress=progress)
+                            progress=progress, dense=DenseConfig(step=config.dense_step))
         cfg = train_config(frozen.per_encoding[name])
         # the world's radius, narrowed where a small world (a short Nordland excerpt)
         # would leave an image fewer far images than the negatives asked for
