@@ -87,24 +87,24 @@ def main() -> None:
 def query_photos(city: City, n: int) -> None:
     import numpy as np
 
-    import perloc.sim.city as sim_city
+    import perloc.sim.queries as sim_queries  # where a query photo's window is chosen
 
     specs = city.query_specs(n)
     window, whole, encode, same = [], [], [], 0
-    keep = sim_city.sampled_window
+    keep = sim_queries.sampled_window
     for spec in specs:
         city.scene(spec.condition)  # the lighting's scene is built once, outside the timing
     for spec in specs:
         t0 = time.perf_counter()
         photo = city.render_query(spec, pano_width=2048).image
         window.append(time.perf_counter() - t0)
-        sim_city.sampled_window = lambda *a, **k: None  # the whole panorama, then the cut
+        sim_queries.sampled_window = lambda *a, **k: None  # the whole panorama, then the cut
         try:
             t0 = time.perf_counter()
             before = city.render_query(spec, pano_width=2048).image
             whole.append(time.perf_counter() - t0)
         finally:
-            sim_city.sampled_window = keep
+            sim_queries.sampled_window = keep
         same += bool(np.array_equal(photo, before))
         encode.append(median_time(lambda p=photo: cv2.imencode(".jpg", p), 3))
     w, f, e = (statistics.median(t) for t in (window, whole, encode))
