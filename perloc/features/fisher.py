@@ -83,6 +83,39 @@ def power_l2(v: np.ndarray, alpha: float = 0.5) -> np.ndarray:
     return v / np.maximum(norm, 1e-12)
 
 
+_COUNTED_MIXTURE: type | None = None
+
+
+def counted_mixture() -> type:
+    """``CountedMixture``: scikit-learn's GaussianMixture that ticks its ``bar_`` after each
+    EM iteration's M-step. (Before, one-iteration warm-started fits gave the bar: the same
+    parameters, but each fit ends with an E-step of its own for the labels, which doubled
+    the E-steps: 1.5x the time of one fit, benchmarks/bench_fv_vocabulary.py.) Made on
+    first use, as scikit-learn is imported where a model is fitted; a module attribute by
+    its name (``__getattr__`` below), so that a fitted encoder pickles and unpickles."""
+    global _COUNTED_MIXTURE
+    if _COUNTED_MIXTURE is None:
+        from sklearn.mixture import GaussianMixture
+
+        class CountedMixture(GaussianMixture):
+            def _m_step(self, *args, **kwargs):
+                super()._m_step(*args, **kwargs)
+                bar = getattr(self, "bar_", None)
+                if bar is not None:
+                    bar.update(1)
+
+        CountedMixture.__qualname__ = "CountedMixture"
+        CountedMixture.__module__ = __name__
+        _COUNTED_MIXTURE = CountedMixture
+    return _COUNTED_MIXTURE
+
+
+def __getattr__(name: str):
+    if name == "CountedMixture":  # pickle finds the class by its name
+        return counted_mixture()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 @dataclass
 class FisherEncoder:
     """``fit(sample descriptors)`` learns the PCA and GMM; ``transform`` gives raw-normalised FVs.
@@ -105,24 +138,13 @@ class FisherEncoder:
                               f"{self.n_components} components")
         from sklearn.decomposition import PCA  # (here, not at the top: see there)
         from sklearn.exceptions import ConvergenceWarning
-        from sklearn.mixture import GaussianMixture
-
-        class CountedMixture(GaussianMixture):
-            """A GaussianMixture that ticks ``bar_`` after each EM iteration's M-step.
-            (Before, one-iteration warm-started fits gave the bar: the same parameters,
-            but each fit ends with an E-step of its own for the labels, which doubled the
-            E-steps: 1.5x the time of one fit.)"""
-
-            def _m_step(self, *args, **kwargs):
-                super()._m_step(*args, **kwargs)
-                self.bar_.update(1)
 
         with threadpool_limits(FIT_THREADS):  # the same GMM on every machine
             self.pca_ = PCA(self.pca_dim, random_state=self.seed).fit(x)
             y = self.pca_.transform(x)
-            self.gmm_ = CountedMixture(self.n_components, covariance_type="diag",
-                                       max_iter=self.gmm_iter, random_state=self.seed,
-                                       reg_covar=1e-4)
+            self.gmm_ = counted_mixture()(self.n_components, covariance_type="diag",
+                                          max_iter=self.gmm_iter, random_state=self.seed,
+                                          reg_covar=1e-4)
             with tqdm(total=self.gmm_iter, desc="FV vocabulary (EM)", unit="iteration",
                       disable=not progress) as bar, warnings.catch_warnings():
                 # EM stopped at gmm_iter iterations is what the encoder is (converged_ says)
