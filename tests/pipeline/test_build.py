@@ -52,7 +52,7 @@ def tiny_server(tmp_path_factory):
 def _args(url: str, circle: str, out, *extra: str) -> list[str]:
     # in-process steps (--workers 0): ten runs would start ten Dask clusters, and the
     # resumption of Dask's steps after a kill is tested beside each step (tests/*/test_interrupt)
-    return ["build", "--circle", circle, "--base", url, "--max-panoramas", "12", "--zoom", "1",
+    return ["build", "--circle", circle, "--base", url, "--max-panoramas", "16", "--zoom", "1",
             "--yaws", "4", "--pitches", "8", "--size", "320x240", "--encoding", "fv128",
             "--negative-radius", "25", "--sample-images", "60", "--photos", "12",
             "--check-photos", "10", "--workers", "0", "-o", str(out), *extra]
